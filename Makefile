@@ -1,0 +1,34 @@
+# All set-up happens here so a fresh clone needs only `make test` or `make run`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# The CPU wheel of torch; override for CUDA (see environment-notes.md), e.g. make TORCH_SPEC="torch==2.13.0" ...
+TORCH_SPEC ?= torch==2.13.0
+HFRL_RUNS_DIR ?= runs
+MAIN_NOTEBOOK ?= notebooks/01_ks_solver.py
+
+.PHONY: setup test run bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (hfrl)" >/dev/null
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	HFRL_PROFILE=smoke $(BIN)/python -m pytest -q tests
+
+run: $(STAMP)
+	mkdir -p $(HFRL_RUNS_DIR)
+	$(BIN)/papermill $(MAIN_NOTEBOOK) $(HFRL_RUNS_DIR)/$(basename $(notdir $(MAIN_NOTEBOOK))).ipynb
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/env_throughput.py
+
+clean:
+	rm -rf build .pytest_cache
