@@ -1,0 +1,238 @@
+"""Notebook I/O: a papermill reader for jupytext text notebooks, and the CI smoke-run helper.
+
+The notebooks in ``notebooks/`` are jupytext percent-format ``.py`` files (the source of truth; no
+``.ipynb`` is committed). Two things need them as real notebooks:
+
+1. **papermill** (``papermill notebooks/01_ks_solver.py runs/01_ks_solver.ipynb -p name value``).
+   papermill only reads nbformat JSON, but it lets packages plug in I/O handlers through the
+   ``papermill.io`` entry-point group and picks one by ``path.startswith(scheme)``, entry points first.
+   :class:`JupytextHandler` is registered there (see ``pyproject.toml``). It converts *local* ``.py`` /
+   ``.md`` files with jupytext and hands everything else — ``.ipynb`` reads, every write, ``listdir``,
+   ``pretty_path``, ``s3://``/``gs://``/``http(s)://``/``-`` paths — to the handler papermill itself
+   would have chosen had this one not been registered.
+
+   *How paths are caught.* An entry point cannot have an empty name (``entrypoints`` reads
+   ``entry_points.txt`` with ``configparser``, which rejects an empty key and would break papermill's
+   import for everyone), so there is no "match everything" scheme. Instead the handler is registered
+   under every character a path can start with in practice: ``/`` (absolute POSIX paths), ``.``
+   (``./``, ``../``, hidden folders), ``~``, ``_``, the digits and the ASCII letters (relative paths
+   such as ``notebooks/01_ks_solver.py`` or ``01_ks_solver.py``, Windows drive letters). Because
+   non-notebook and remote paths are delegated, catching more than needed is harmless. A path starting
+   with any other character (e.g. a non-ASCII file name) falls through to papermill's own local handler,
+   which cannot parse ``.py``; prefix it with ``./`` in that case.
+
+   *Parameters.* jupytext keeps the ``tags=["parameters"]`` cell metadata of percent notebooks, so
+   papermill injects its ``injected-parameters`` cell right after it. A Python text notebook without a
+   kernelspec header gets the ``python3`` kernelspec so papermill needs no ``-k``.
+
+2. **CI smoke tests** (``tests/test_notebooks.py``): :func:`execute_notebook_smoke` converts a text
+   notebook to ``.ipynb`` in a build folder and runs it with ``python -m pytest --nbmake`` under
+   ``HFRL_PROFILE=smoke``, in a subprocess with cwd = repo root. nbmake executes the notebook with cwd =
+   the folder of the ``.ipynb`` (the build folder), so notebooks must not rely on their cwd: they locate
+   files through :func:`hfrl.config.repo_root` / :func:`hfrl.config.figures_dir`.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import nbformat
+
+__all__ = [
+    "TEXT_NOTEBOOK_EXTENSIONS",
+    "JupytextHandler",
+    "read_text_notebook",
+    "text_to_notebook",
+    "SmokeRun",
+    "execute_notebook_smoke",
+]
+
+#: File endings read as jupytext text notebooks (percent/light ``.py``, jupytext/MyST ``.md``).
+TEXT_NOTEBOOK_EXTENSIONS = (".py", ".md")
+
+_PYTHON_KERNELSPEC = {"display_name": "Python 3", "language": "python", "name": "python3"}
+
+# papermill warns that "notebooks/x.py" "does not end in one of ['.ipynb', '.json']" before it picks a
+# handler. For text notebooks that is exactly the case this module handles, so silence only that message.
+warnings.filterwarnings(
+    "ignore",
+    message=r"The specified file \(.*\.(py|md)\) does not end in one of",
+    category=UserWarning,
+)
+
+
+def _text_extension(path) -> str | None:
+    """The jupytext extension of ``path`` (``".py"``/``".md"``) or None if it is not a text notebook."""
+    if not isinstance(path, (str, os.PathLike)):
+        return None
+    ext = os.path.splitext(os.fspath(path).split("?")[0])[1].lower()
+    return ext if ext in TEXT_NOTEBOOK_EXTENSIONS else None
+
+
+def _ensure_kernelspec(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
+    """Give a Python notebook without kernelspec metadata the ``python3`` kernelspec (in place)."""
+    language = nb.metadata.get("jupytext", {}).get("main_language", "python")
+    if "kernelspec" not in nb.metadata and language == "python":
+        nb.metadata["kernelspec"] = dict(_PYTHON_KERNELSPEC)
+    return nb
+
+
+def text_to_notebook(text: str, extension: str) -> nbformat.NotebookNode:
+    """Parse the contents of a jupytext text notebook whose file ends in ``extension`` (``".py"``...)."""
+    if extension.lower() not in TEXT_NOTEBOOK_EXTENSIONS:
+        raise ValueError(f"extension must be one of {TEXT_NOTEBOOK_EXTENSIONS}, got {extension!r}")
+    import jupytext  # deferred: papermill imports this module at start-up, for every path
+
+    return _ensure_kernelspec(jupytext.reads(text, fmt=extension.lower()))
+
+
+def read_text_notebook(path) -> nbformat.NotebookNode:
+    """Read a jupytext text notebook file (``.py`` or ``.md``) with ``jupytext.read``."""
+    if _text_extension(path) is None:
+        raise ValueError(f"path must end in one of {TEXT_NOTEBOOK_EXTENSIONS}, got {os.fspath(path)!r}")
+    import jupytext
+
+    return _ensure_kernelspec(jupytext.read(os.fspath(path)))
+
+
+class JupytextHandler:
+    """papermill I/O handler: local jupytext text notebooks are converted, everything else delegated.
+
+    Registered as the class itself (stateless, classmethods only, like papermill's ``S3Handler``).
+    Delegation re-runs papermill's own handler choice (``PapermillIO.get_handler``) over the registered
+    handlers with this one left out, so ``s3://...``, ``https://...``, ``-`` and ``.ipynb`` paths behave
+    exactly as without hfrl installed. A path counts as local when papermill would give it to its
+    ``"local"`` handler (no other scheme prefix matches); the raw text is read through that handler so
+    its working-directory setting (``local_file_io_cwd``) is honoured.
+    """
+
+    @classmethod
+    def _choose(cls, path):
+        """(scheme, handler) papermill would pick for ``path`` if this handler were not registered."""
+        from papermill.exceptions import PapermillException
+        from papermill.iorw import papermill_io
+
+        local = None
+        for scheme, handler in getattr(papermill_io, "_handlers", []):
+            if handler is cls or isinstance(handler, cls):
+                continue
+            if scheme == "local":
+                local = handler
+            if isinstance(path, str) and path.startswith(scheme):
+                return scheme, handler
+        if local is None:
+            raise PapermillException(f"Could not find a registered schema handler for: {path}")
+        return "local", local
+
+    @classmethod
+    def _delegate(cls, path):
+        return cls._choose(path)[1]
+
+    @classmethod
+    def read(cls, path):
+        scheme, handler = cls._choose(path)
+        extension = _text_extension(path)
+        if scheme != "local" or extension is None:
+            return handler.read(path)
+        text = handler.read(path)
+        if isinstance(text, (bytes, bytearray)):
+            text = text.decode("utf-8")
+        return nbformat.writes(text_to_notebook(text, extension))
+
+    @classmethod
+    def write(cls, buf, path):
+        return cls._delegate(path).write(buf, path)
+
+    @classmethod
+    def listdir(cls, path):
+        return cls._delegate(path).listdir(path)
+
+    @classmethod
+    def pretty_path(cls, path):
+        return cls._delegate(path).pretty_path(path)
+
+    @classmethod
+    def cwd(cls, new_path):
+        """Forward papermill's ``local_file_io_cwd`` to the real local handler (we may shadow "local")."""
+        return cls._delegate("local").cwd(new_path)
+
+
+@dataclass
+class SmokeRun:
+    """Result of :func:`execute_notebook_smoke`."""
+
+    notebook: Path
+    ipynb: Path
+    returncode: int | None  # None when killed on timeout
+    output: str
+    timed_out: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.returncode == 0 and not self.timed_out
+
+
+def execute_notebook_smoke(
+    path,
+    build_dir,
+    *,
+    timeout: float = 300,
+    profile: str = "smoke",
+    cwd=None,
+) -> SmokeRun:
+    """Convert the text notebook ``path`` to ``build_dir/<stem>.ipynb`` and run it with ``pytest --nbmake``.
+
+    The subprocess gets ``HFRL_PROFILE=profile`` and runs with cwd = ``cwd`` (default: the repo root).
+    ``timeout`` bounds the whole run (pytest + kernel start + every cell; nbmake's per-cell limit is set
+    slightly lower); on expiry the process group is killed and the run reported as failed. A failing cell makes
+    nbmake's pytest exit non-zero, i.e. ``SmokeRun.ok`` is False; the pytest output is in ``.output``.
+    """
+    from hfrl.config import PROFILES, repo_root
+
+    path = Path(path)
+    build_dir = Path(build_dir)
+    if profile not in PROFILES:
+        raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
+    if "_build" in build_dir.resolve().parts:
+        raise ValueError(f"build_dir must not contain a folder named '_build' (nbmake skips it), got {build_dir}")
+    if not timeout > 0:
+        raise ValueError(f"timeout must be > 0 seconds, got {timeout!r}")
+
+    nb = read_text_notebook(path)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    ipynb = build_dir / f"{path.stem}.ipynb"
+    nbformat.write(nb, str(ipynb))
+
+    env = dict(os.environ, HFRL_PROFILE=profile)
+    # nbmake's per-cell limit sits a little below the overall one, so a hanging cell is usually reported
+    # by nbmake (with the cell) before the process-group kill below has to step in.
+    cell_timeout = max(1, int(timeout - min(30.0, timeout / 4)))
+    cmd = [
+        sys.executable, "-m", "pytest", "--nbmake", f"--nbmake-timeout={cell_timeout}",
+        "-q", "-p", "no:cacheprovider", str(ipynb),
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd,
+        cwd=str(cwd if cwd is not None else repo_root()),
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # own process group, so a timeout also ends the kernel it started
+    )
+    try:
+        output, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        if hasattr(os, "killpg"):
+            os.killpg(proc.pid, signal.SIGKILL)
+        else:  # pragma: no cover - non-POSIX
+            proc.kill()
+        output, _ = proc.communicate()
+        return SmokeRun(path, ipynb, None, f"{output}\n[timed out after {timeout} s]", timed_out=True)
+    return SmokeRun(path, ipynb, proc.returncode, output)
