@@ -1,0 +1,711 @@
+"""Hypernetwork actor–critic of *hyperFastRL* (paper §2.3 "Hypernetwork and its Variants", Appendix B).
+
+Three separate hypernetworks (actor, critic 1, critic 2), each ``encoder(μ̃) -> z -> heads`` producing every
+``(W_ℓ, b_ℓ, s_ℓ)`` of its generated target network (paper eq. ``eq:hypernet``), with ``s_ℓ = 1 + head_s(z)``.
+The generated networks apply ``h_ℓ = σ_ℓ(s_ℓ ⊙ (W_ℓ h_{ℓ-1}) + b_ℓ)`` (eq. ``eq:target_fwd``; ReLU hidden,
+softsign at the actor output, identity at the critic output):
+
+* actor  64 -> 256 -> 8 (softsign, actions in [-1, 1]);
+* critic 72 -> 256 -> 25 quantiles (TQC) or -> 1 (TD3); input = [state (64), action (8)].
+
+Encoders (Appendix B, Table 5):
+
+* ``mlp``: residual MLP 1 -> 256 -> 512 -> 1024, two residual blocks (ReLU-Linear-ReLU-Linear + skip) and a
+  LayerNorm per stage, spectral normalisation (Miyato et al. 2018) on every linear layer, affine heads.
+* ``fourier``: γ(μ̃) = [μ̃, sin(2πσBμ̃), cos(2πσBμ̃)] (eq. for γ in §2.3) with frozen buffers B (256) and σ,
+  then the same ResNet with first layer 513 -> 256.
+* ``kan``: ActNet layers (Guilhoto & Perdikaris 2024) as §2.3 writes them: shared sinusoidal basis
+  ψ_k(x) = sin(ω_k w0_ℓ x + φ_k) with learnable ω, φ, per-layer w0_ℓ, closed-form Gaussian mean/variance
+  normalisation, mixing h' = Σ_k β_k ⊙ (ψ̂_k(h) Λ) + W_lin h + b, LayerNorm in the backbone; the heads are
+  sinusoidal KAN maps (see :class:`KANHeads` for the tractable shared-basis form and why).
+* ``concat``: non-hypernetwork baseline, plain MLPs with μ̃ concatenated to the input (65 -> 256 -> 8,
+  73 -> 256 -> M), same public methods.
+
+Unique-μ optimisation (eq. ``eq:unique_weight``): the hypernetworks run on the U unique μ̃ of a batch only;
+the generated networks are applied per group of samples sharing a μ̃ (samples sorted by group, one small GEMM
+per group and layer), so no per-sample weight tensor (B × 70k floats) is ever built. Memory O(U·P + B·width).
+
+Initialisation: spectral normalisation divides every head matrix by its top singular value, which overwrites
+the head's init scale (reference-facts "Initialisation warning"). Each head therefore carries a fixed,
+shape-derived gain so the generated weights start fan-in-correct: std(W_ℓ) ≈ 1/√fan_in, s_ℓ ≈ 1 ± 0.01,
+b_ℓ ≈ 0 ± 0.01 (head biases start at zero).
+
+How the trainer should call it (generate once per update):
+    mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
+    with torch.no_grad():
+        tw_a = target.actor_weights(mu_u); tw_c = target.critic_weights(mu_u)
+        a2 = target.act(next_obs, mu, tw_a) (+ smoothing noise)
+        y  = critics.tqc_target(target.q_values(next_obs, a2, mu, tw_c), r_n, disc_n, d)
+    cw = agent.critic_weights(mu_u)                 # one hypernet pass (+ one SN power iteration) per critic
+    loss = critics.quantile_huber_loss(agent.q_values(obs, act, mu, cw), y)   -> critic step
+    aw = agent.actor_weights(mu_u)                  # one actor-hypernet pass per actor update
+    q1 = agent.q1(obs, agent.act(obs, mu, aw), mu, [w.detach() for w in cw])  # reuse critic weights
+    critics.actor_loss(q1)                           -> actor step;  polyak_update(target, agent, tau)
+Spectral-norm power iterations run only in a forward with grad enabled in training mode, i.e. exactly once per
+``*_weights`` call of the online agent; ``no_grad`` calls (targets, rollouts) reuse the stored vector.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ENCODERS = ("mlp", "fourier", "kan", "concat")
+CRITICS = ("tqc", "td3")
+
+#: μ̃ is scaled to roughly [-10, 10] by the environment; a uniform variable on that range has std 10/√3.
+#: The KAN stem divides by this so its analytic basis normalisation (which assumes x ~ N(0, 1)) applies.
+MU_TILDE_STD = 10.0 / math.sqrt(3.0)
+
+#: Paper Table 5 (trainable, non-trainable) counted over the three hypernetworks.
+PAPER_PARAM_COUNTS = {
+    "mlp": (90_011_252, 0),
+    "fourier": (90_404_468, 771),
+    "kan": (95_975_322, 0),
+}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class HyperConfig:
+    """All architecture choices of one agent (Table 5 defaults; small widths give the CPU profile)."""
+
+    encoder: str = "mlp"
+    critic: str = "tqc"
+    widths: Tuple[int, ...] = (256, 512, 1024)  # backbone stage widths; z has widths[-1] entries
+    blocks_per_stage: int = 2
+    n_quantiles: int = 25  # M (TQC); TD3 uses a scalar critic output
+    hidden: int = 256  # target-network hidden width
+    obs_dim: int = 64
+    act_dim: int = 8
+    fourier_features: int = 256  # mapping size of B
+    fourier_sigma: float = 0.1  # frequency scale σ (not given in the paper; see README "Networks")
+    kan_basis: int = 8  # K sinusoidal basis functions per ActNet layer
+    kan_eps: float = 1e-5  # eps in the basis normalisation sqrt(Var + eps)
+    spectral_norm: bool = True
+    sn_init_iters: int = 10  # power iterations at construction (then one per training forward)
+    s_init_std: float = 0.01  # std of s_ℓ - 1 at init
+    b_init_std: float = 0.01  # std of b_ℓ at init
+
+    def __post_init__(self):
+        def bad(name, allowed):
+            raise ValueError(f"HyperConfig.{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
+
+        if self.encoder not in ENCODERS:
+            bad("encoder", "one of " + ", ".join(ENCODERS))
+        if self.critic not in CRITICS:
+            bad("critic", "one of " + ", ".join(CRITICS))
+        w = self.widths
+        if not isinstance(w, (tuple, list)) or len(w) == 0 or not all(isinstance(x, int) and x > 0 for x in w):
+            bad("widths", "a non-empty tuple of positive ints, e.g. (256, 512, 1024)")
+        object.__setattr__(self, "widths", tuple(w))
+        for name in ("blocks_per_stage",):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                bad(name, "an int >= 0")
+        for name in ("n_quantiles", "hidden", "obs_dim", "act_dim", "fourier_features", "kan_basis"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                bad(name, "an int >= 1")
+        if not isinstance(self.sn_init_iters, int) or self.sn_init_iters < 1:
+            bad("sn_init_iters", "an int >= 1")
+        for name in ("fourier_sigma", "kan_eps", "s_init_std", "b_init_std"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+                bad(name, "a finite float >= 0")
+        if self.fourier_sigma <= 0 or self.kan_eps <= 0:
+            bad("fourier_sigma" if self.fourier_sigma <= 0 else "kan_eps", "a float > 0")
+        if not isinstance(self.spectral_norm, bool):
+            bad("spectral_norm", "True or False")
+
+    @property
+    def z_dim(self) -> int:
+        return self.widths[-1]
+
+    @property
+    def critic_out(self) -> int:
+        return self.n_quantiles if self.critic == "tqc" else 1
+
+    @property
+    def actor_layers(self) -> List[Tuple[int, int, str]]:
+        """(fan_in, fan_out, activation) per generated actor layer."""
+        return [(self.obs_dim, self.hidden, "relu"), (self.hidden, self.act_dim, "softsign")]
+
+    @property
+    def critic_layers(self) -> List[Tuple[int, int, str]]:
+        return [(self.obs_dim + self.act_dim, self.hidden, "relu"), (self.hidden, self.critic_out, "identity")]
+
+
+def make_config(encoder: str = "mlp", critic: str = "tqc", **overrides) -> HyperConfig:
+    """HyperConfig from keyword overrides; unknown names raise ValueError listing the allowed fields."""
+    names = {f.name for f in dataclasses.fields(HyperConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"unknown HyperConfig field(s) {unknown}; allowed: {sorted(names - {'encoder', 'critic'})}")
+    return HyperConfig(encoder=encoder, critic=critic, **overrides)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# spectral-normalised linear layer
+# --------------------------------------------------------------------------------------------------------------
+class SNLinear(nn.Module):
+    """``y = gain · (W / σ(W)) x + c`` with σ from one power iteration per training forward.
+
+    The power-iteration vector v is folded into the forward GEMM as an extra input row, so ``W v`` (needed for
+    σ = u·Wv with u = Wv/‖Wv‖) costs no extra pass over W and W/σ is never materialised: the result is
+    ``(x Wᵀ) · gain/σ``. Gradients flow through σ as in torch's spectral_norm (u, v treated as constants).
+    With ``sn=False`` it is a plain linear map whose weights are initialised to the same output scale.
+    """
+
+    def __init__(self, fan_in: int, fan_out: int, gain: float = 1.0, sn: bool = True, init_iters: int = 10,
+                 out_std: Optional[float] = None, zero_bias: bool = False):
+        super().__init__()
+        self.fan_in, self.fan_out, self.sn = fan_in, fan_out, sn
+        bound = 1.0 / math.sqrt(fan_in)  # torch's nn.Linear default (kaiming_uniform with a=√5) bounds
+        w = torch.empty(fan_out, fan_in).uniform_(-bound, bound)
+        if out_std is not None:
+            if sn:
+                # entries of W/σ have std ≈ 1/(√m+√n) (Marchenko–Pastur edge), so a unit-rms input of size n
+                # gives outputs of std √n/(√m+√n); this gain restores the requested std.
+                gain = out_std * (math.sqrt(fan_out) + math.sqrt(fan_in)) / math.sqrt(fan_in)
+            else:
+                w = w * (out_std * math.sqrt(3.0))  # uniform entries of std out_std/√n
+                gain = 1.0
+        self.gain = float(gain)
+        self.weight = nn.Parameter(w)
+        self.bias = nn.Parameter(torch.zeros(fan_out) if zero_bias else torch.empty(fan_out).uniform_(-bound, bound))
+        if sn:
+            v = F.normalize(torch.randn(fan_in), dim=0)
+            self.register_buffer("_sn_v", v)
+            with torch.no_grad():
+                for _ in range(init_iters):
+                    self._power_step(F.normalize(self.weight @ self._sn_v, dim=0))
+
+    @torch.no_grad()
+    def _power_step(self, u: torch.Tensor) -> None:
+        self._sn_v.copy_(F.normalize(self.weight.t() @ u, dim=0, eps=1e-12))
+
+    def sigma(self) -> torch.Tensor:
+        return torch.linalg.vector_norm(self.weight @ self._sn_v)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.sn:
+            return F.linear(x, self.weight * self.gain if self.gain != 1.0 else self.weight, self.bias)
+        v = self._sn_v.to(x.dtype)
+        y = torch.cat([x, v[None]], 0) @ self.weight.t()  # (U+1, m): last row is W v
+        wv = y[-1]
+        u = F.normalize(wv.detach(), dim=0, eps=1e-12)
+        sigma = torch.dot(u, wv)
+        if self.training and torch.is_grad_enabled():
+            self._power_step(u)  # one power iteration per training forward (= per generate call)
+        return torch.addcmul(self.bias, y[:-1], (self.gain / sigma).expand(1))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# encoders
+# --------------------------------------------------------------------------------------------------------------
+def _as_column(mu: torch.Tensor) -> torch.Tensor:
+    if mu.dim() == 2 and mu.shape[1] == 1:
+        return mu
+    if mu.dim() == 1:
+        return mu[:, None]
+    raise ValueError(f"mu_tilde must have shape (U,) or (U, 1), got {tuple(mu.shape)}")
+
+
+class ResBlock(nn.Module):
+    """x + Linear(ReLU(Linear(ReLU(x)))) (reference-facts MLP layout)."""
+
+    def __init__(self, width: int, sn: bool, iters: int):
+        super().__init__()
+        self.l1 = SNLinear(width, width, sn=sn, init_iters=iters)
+        self.l2 = SNLinear(width, width, sn=sn, init_iters=iters)
+
+    def forward(self, x):
+        return x + self.l2(F.relu(self.l1(F.relu(x))))
+
+
+class MLPEncoder(nn.Module):
+    """Linear(in→w0); per stage: blocks, LayerNorm(w_i), Linear(w_i→w_{i+1}) between stages."""
+
+    def __init__(self, cfg: HyperConfig, in_features: int = 1):
+        super().__init__()
+        w, sn, it = cfg.widths, cfg.spectral_norm, cfg.sn_init_iters
+        layers: List[nn.Module] = [SNLinear(in_features, w[0], sn=sn, init_iters=it)]
+        for i, width in enumerate(w):
+            layers += [ResBlock(width, sn, it) for _ in range(cfg.blocks_per_stage)]
+            layers.append(nn.LayerNorm(width))
+            if i + 1 < len(w):
+                layers.append(SNLinear(width, w[i + 1], sn=sn, init_iters=it))
+        self.net = nn.Sequential(*layers)
+        self.in_features = in_features
+
+    def forward(self, x):
+        return self.net(_as_column(x) if self.in_features == 1 else x)
+
+
+class FourierEncoder(nn.Module):
+    """γ(μ̃) = [μ̃, sin(2πσBμ̃), cos(2πσBμ̃)] with frozen buffers B ~ N(0,1) and σ, then the MLP ResNet."""
+
+    def __init__(self, cfg: HyperConfig):
+        super().__init__()
+        self.register_buffer("fourier_B", torch.randn(cfg.fourier_features))
+        self.register_buffer("fourier_sigma", torch.tensor(float(cfg.fourier_sigma)))
+        self.resnet = MLPEncoder(cfg, in_features=1 + 2 * cfg.fourier_features)
+
+    def features(self, mu):
+        mu = _as_column(mu)
+        ang = (2 * math.pi) * self.fourier_sigma * mu * self.fourier_B[None, :]
+        return torch.cat([mu, torch.sin(ang), torch.cos(ang)], dim=1)
+
+    def forward(self, mu):
+        return self.resnet(self.features(mu))
+
+
+class SinusoidalBasis(nn.Module):
+    """ψ̂_k(x) = (sin(ω_k w0 x + φ_k) − E[ψ_k]) / sqrt(Var[ψ_k] + eps), moments for x ~ N(0, 1) (§2.3)."""
+
+    def __init__(self, K: int, eps: float, w0: float = 1.0):
+        super().__init__()
+        self.omega = nn.Parameter(torch.randn(K))  # ActNet init: ω ~ N(0, 1), φ = 0
+        self.phase = nn.Parameter(torch.zeros(K))
+        self.w0 = nn.Parameter(torch.tensor(float(w0)))  # learnable per-layer scale (paper's change to ActNet)
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (U, d) -> (U, K, d)
+        w = self.omega * self.w0
+        mean = torch.exp(-0.5 * w * w) * torch.sin(self.phase)
+        var = 0.5 - 0.5 * torch.exp(-2 * w * w) * torch.cos(2 * self.phase) - mean * mean
+        arg = w[None, :, None] * x[:, None, :] + self.phase[None, :, None]
+        return (torch.sin(arg) - mean[None, :, None]) * torch.rsqrt(var + self.eps)[None, :, None]
+
+
+class ActLayer(nn.Module):
+    """h' = Σ_k β_k ⊙ (ψ̂_k(h) Λ) + W_lin h + b  (ActNet layer of §2.3; β ∈ R^{K×m}, Λ ∈ R^{d×m})."""
+
+    def __init__(self, d: int, m: int, cfg: HyperConfig):
+        super().__init__()
+        K = cfg.kan_basis
+        self.basis = SinusoidalBasis(K, cfg.kan_eps)
+        a, c = math.sqrt(3.0 / K), math.sqrt(3.0 / d)  # ActNet uniform init: unit-variance output
+        self.beta = nn.Parameter(torch.empty(K, m).uniform_(-a, a))
+        self.lam = nn.Parameter(torch.empty(d, m).uniform_(-c, c))
+        self.lin = SNLinear(d, m, sn=cfg.spectral_norm, init_iters=cfg.sn_init_iters)  # W_lin h + b
+
+    def forward(self, h):
+        t = torch.matmul(self.basis(h), self.lam)  # (U, K, m)
+        return (t * self.beta[None]).sum(1) + self.lin(h)
+
+
+class KANEncoder(nn.Module):
+    """KAN-ResNet: ActLayer(1→w0); per stage: blocks h + ActLayer(LN(h)), LN(w_i), ActLayer(w_i→w_{i+1})."""
+
+    def __init__(self, cfg: HyperConfig):
+        super().__init__()
+        w = cfg.widths
+        self.stem = ActLayer(1, w[0], cfg)
+        self.stages = nn.ModuleList()
+        for i, width in enumerate(w):
+            st = nn.Module()
+            st.block_norms = nn.ModuleList(nn.LayerNorm(width) for _ in range(cfg.blocks_per_stage))
+            st.blocks = nn.ModuleList(ActLayer(width, width, cfg) for _ in range(cfg.blocks_per_stage))
+            st.norm = nn.LayerNorm(width)
+            st.up = ActLayer(width, w[i + 1], cfg) if i + 1 < len(w) else None
+            self.stages.append(st)
+
+    def forward(self, mu):
+        h = self.stem(_as_column(mu) / MU_TILDE_STD)  # unit-variance input for the analytic normalisation
+        for st in self.stages:
+            for ln, blk in zip(st.block_norms, st.blocks):
+                h = h + blk(ln(h))
+            h = st.norm(h)
+            if st.up is not None:
+                h = st.up(h)
+        return h
+
+
+# --------------------------------------------------------------------------------------------------------------
+# heads and generated weights
+# --------------------------------------------------------------------------------------------------------------
+@dataclass
+class GroupedWeights:
+    """Generated weights of one target network for U unique μ̃ values (sorted ascending).
+
+    ``layers[ℓ] = (W (U, out, in), b (U, out), s (U, out))``; sample i uses group ``index_of(mu_i)``.
+    """
+
+    mu: torch.Tensor
+    layers: List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+    def detach(self) -> "GroupedWeights":
+        return GroupedWeights(self.mu, [(W.detach(), b.detach(), s.detach()) for W, b, s in self.layers])
+
+    def index_of(self, mu_tilde: torch.Tensor) -> torch.Tensor:
+        """Group index per sample; ValueError if a μ̃ was not generated."""
+        mu_tilde = mu_tilde.reshape(-1).to(self.mu.dtype)
+        idx = torch.searchsorted(self.mu, mu_tilde).clamp_(max=self.mu.numel() - 1)
+        if not torch.equal(self.mu[idx], mu_tilde):
+            raise ValueError("mu_tilde contains values for which no weights were generated; "
+                             "pass weights generated for (a superset of) torch.unique(mu_tilde)")
+        return idx
+
+    def n_params(self) -> int:
+        return sum(W[0].numel() + b[0].numel() + s[0].numel() for W, b, s in self.layers)
+
+
+class AffineHeads(nn.Module):
+    """One affine SN head per generated tensor (vec W_ℓ, b_ℓ, s_ℓ = 1 + A z + c); Appendix B."""
+
+    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig):
+        super().__init__()
+        n, sn, it = cfg.z_dim, cfg.spectral_norm, cfg.sn_init_iters
+        self.shapes = [(i, o) for i, o, _ in layers]
+        self.heads = nn.ModuleList()
+        for fi, fo, _ in layers:
+            self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=1.0 / math.sqrt(fi), zero_bias=True))
+            self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.b_init_std, zero_bias=True))
+            self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.s_init_std, zero_bias=True))
+
+    def head_inputs(self, z):
+        return [z] * len(self.heads)
+
+    def forward(self, z):
+        xs = self.head_inputs(z)
+        out = []
+        for li, (fi, fo) in enumerate(self.shapes):
+            hw, hb, hs = self.heads[3 * li: 3 * li + 3]
+            W = hw(xs[3 * li]).view(-1, fo, fi)
+            out.append((W, hb(xs[3 * li + 1]), 1.0 + hs(xs[3 * li + 2])))
+        return out
+
+
+class KANHeads(AffineHeads):
+    """Sinusoidal KAN heads in shared-basis ActNet form.
+
+    A full ActNet head 1024 → m with output-indexed β (Σ_k β_{k,i} Σ_j Λ_{ij} ψ̂_k(z_j)) costs K GEMMs of the
+    affine-head size (K × 71.5M MACs per μ̃); instead each head's edge function is φ_ij(t) = Λ_ij φ_j(t) with
+    φ_j(t) = Σ_k β_{jk} ψ̂_k(t): input-indexed β (1024 × K per head) over one basis (ω, φ, w0) shared by all
+    heads of a hypernetwork, then the spectral-normalised mixing Λ (+ bias). Still sinusoidal (not affine in
+    z), and costs one head-size GEMM like the affine heads.
+    """
+
+    def __init__(self, layers, cfg: HyperConfig):
+        super().__init__(layers, cfg)
+        K, n = cfg.kan_basis, cfg.z_dim
+        self.basis = SinusoidalBasis(K, cfg.kan_eps)
+        a = math.sqrt(3.0 / K)  # unit-variance φ_j at init
+        self.betas = nn.ParameterList(nn.Parameter(torch.empty(n, K).uniform_(-a, a)) for _ in self.heads)
+
+    def head_inputs(self, z):
+        psi = self.basis(z)  # (U, K, n) — z is LayerNorm output, ≈ N(0, 1) per entry
+        return [torch.einsum("ukn,nk->un", psi, beta) for beta in self.betas]
+
+
+class HyperNetwork(nn.Module):
+    """encoder(μ̃) → z → heads → :class:`GroupedWeights` of one generated target network."""
+
+    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig):
+        super().__init__()
+        self.layer_spec = list(layers)
+        if cfg.encoder == "mlp":
+            self.encoder = MLPEncoder(cfg)
+        elif cfg.encoder == "fourier":
+            self.encoder = FourierEncoder(cfg)
+        elif cfg.encoder == "kan":
+            self.encoder = KANEncoder(cfg)
+        else:
+            raise ValueError(f"encoder must be one of mlp, fourier, kan for a HyperNetwork, got {cfg.encoder!r}")
+        self.heads = KANHeads(layers, cfg) if cfg.encoder == "kan" else AffineHeads(layers, cfg)
+
+    def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
+        mu = mu_unique.reshape(-1)
+        return GroupedWeights(mu, self.heads(self.encoder(mu)))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# generated-network application
+# --------------------------------------------------------------------------------------------------------------
+def _act(name: str, x: torch.Tensor) -> torch.Tensor:
+    if name == "relu":
+        return F.relu(x)
+    if name == "softsign":
+        return F.softsign(x)
+    return x
+
+
+class _Groups:
+    """Sort order of a batch by group so each group is one contiguous slice (computed once per call)."""
+
+    def __init__(self, idx: torch.Tensor, n_groups: int):
+        self.single = n_groups == 1
+        if self.single:
+            return
+        self.order = torch.argsort(idx, stable=True)
+        self.counts = torch.bincount(idx, minlength=n_groups).tolist()  # one host sync per call
+        self.inverse = torch.empty_like(self.order)
+        self.inverse[self.order] = torch.arange(idx.numel(), device=idx.device)
+
+    def apply(self, x: torch.Tensor, fns: List[Callable[[torch.Tensor, int], torch.Tensor]]):
+        if self.single:
+            return [fn(x, 0) for fn in fns]
+        segs = x.index_select(0, self.order).split(self.counts)
+        outs = [[fn(seg, g) for g, seg in enumerate(segs) if seg.shape[0] > 0] for fn in fns]
+        return [torch.cat(o, 0).index_select(0, self.inverse) for o in outs]
+
+
+def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
+    # fold the per-neuron scale into the rows of W once per group (U·P work instead of B·width)
+    folded = [(W * s[:, :, None], b) for W, b, s in weights.layers]
+
+    def fn(x, g):
+        h = x
+        for (W, b), a in zip(folded, acts):
+            h = _act(a, torch.addmm(b[g], h, W[g].t()))
+        return h
+
+    return fn
+
+
+def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[GroupedWeights],
+                    acts: Sequence[str]) -> List[torch.Tensor]:
+    """Apply one or more generated networks (same grouping) to x (B, in); returns a list of (B, out)."""
+    idx = weights[0].index_of(mu_tilde)
+    groups = _Groups(idx, weights[0].mu.numel())
+    for w in weights[1:]:
+        if not torch.equal(w.mu, weights[0].mu):
+            raise ValueError("all weights passed together must be generated for the same mu values")
+    return groups.apply(x, [_net_fn(w, acts) for w in weights])
+
+
+def _check_batch(name: str, x: torch.Tensor, width: int, batch: Optional[int] = None):
+    if x.dim() != 2 or x.shape[1] != width or (batch is not None and x.shape[0] != batch):
+        want = f"({batch if batch is not None else 'B'}, {width})"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+
+
+def _mu_vector(mu_tilde: torch.Tensor, batch: int) -> torch.Tensor:
+    if not torch.is_tensor(mu_tilde):
+        raise ValueError("mu_tilde must be a tensor of shape (B,) or (B, 1)")
+    mu = mu_tilde.reshape(-1) if (mu_tilde.dim() == 1 or (mu_tilde.dim() == 2 and mu_tilde.shape[1] == 1)) else None
+    if mu is None or mu.numel() != batch:
+        raise ValueError(f"mu_tilde must have shape ({batch},) or ({batch}, 1), got {tuple(mu_tilde.shape)}")
+    return mu
+
+
+# --------------------------------------------------------------------------------------------------------------
+# agents
+# --------------------------------------------------------------------------------------------------------------
+class CachedPolicy:
+    """``obs -> actions`` for a fixed μ̃ per env; actor weights and the grouping are computed once.
+
+    Call :meth:`refresh` (or build a new one with ``agent.policy_for``) after the actor hypernetwork changed.
+    """
+
+    def __init__(self, agent: "HyperAgent", mu_per_env: torch.Tensor):
+        self.agent = agent
+        self.mu = mu_per_env.reshape(-1)
+        self.refresh()
+
+    @torch.no_grad()
+    def refresh(self):
+        self.weights = self.agent.actor_weights(torch.unique(self.mu))
+        if self.weights is not None:
+            self._fn = _net_fn(self.weights, [a for _, _, a in self.agent.config.actor_layers])
+            self._groups = _Groups(self.weights.index_of(self.mu), self.weights.mu.numel())
+        return self
+
+    @torch.no_grad()
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        _check_batch("obs", obs, self.agent.config.obs_dim, self.mu.numel())
+        if self.weights is None:
+            return self.agent.act(obs, self.mu)
+        return self._groups.apply(obs, [self._fn])[0]
+
+
+class HyperAgent(nn.Module):
+    """Actor hypernetwork + two critic hypernetworks (no target copies; see :func:`polyak_update`)."""
+
+    def __init__(self, cfg: HyperConfig):
+        super().__init__()
+        self.config = cfg
+        self.actor_hyper = HyperNetwork(cfg.actor_layers, cfg)
+        self.critic_hypers = nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg) for _ in range(2))
+
+    # parameter groups for the two AdamW optimisers
+    def actor_parameters(self) -> Iterator[nn.Parameter]:
+        return (p for p in self.actor_hyper.parameters() if p.requires_grad)
+
+    def critic_parameters(self) -> Iterator[nn.Parameter]:
+        return (p for p in self.critic_hypers.parameters() if p.requires_grad)
+
+    # weight generation (run on unique μ̃ only)
+    def actor_weights(self, mu_tilde_unique: torch.Tensor) -> GroupedWeights:
+        return self.actor_hyper(_unique_sorted(mu_tilde_unique))
+
+    def critic_weights(self, mu_tilde_unique: torch.Tensor) -> List[GroupedWeights]:
+        mu = _unique_sorted(mu_tilde_unique)
+        return [h(mu) for h in self.critic_hypers]
+
+    # generated-network evaluation
+    def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None) -> torch.Tensor:
+        cfg = self.config
+        _check_batch("obs", obs, cfg.obs_dim)
+        mu = _mu_vector(mu_tilde, obs.shape[0])
+        if weights is None:
+            weights = self.actor_weights(mu)
+        return apply_generated(obs, mu, [_unwrap(weights)], [a for _, _, a in cfg.actor_layers])[0]
+
+    def q_values(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None) -> torch.Tensor:
+        """(2, B, M) quantiles (TQC, M = n_quantiles) or (2, B, 1) values (TD3)."""
+        x, mu = self._critic_input(obs, actions, mu_tilde)
+        if weights is None:
+            weights = self.critic_weights(mu)
+        if len(weights) != 2:
+            raise ValueError("weights must be the list of 2 critic GroupedWeights from critic_weights()")
+        return torch.stack(apply_generated(x, mu, list(weights), [a for _, _, a in self.config.critic_layers]))
+
+    def q1(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None) -> torch.Tensor:
+        """Critic 1 only, (B, M): the actor objective needs no critic-2 evaluation."""
+        x, mu = self._critic_input(obs, actions, mu_tilde)
+        w = self.critic_hypers[0](_unique_sorted(mu)) if weights is None else weights[0]
+        return apply_generated(x, mu, [w], [a for _, _, a in self.config.critic_layers])[0]
+
+    def _critic_input(self, obs, actions, mu_tilde):
+        cfg = self.config
+        _check_batch("obs", obs, cfg.obs_dim)
+        _check_batch("actions", actions, cfg.act_dim, obs.shape[0])
+        return torch.cat([obs, actions], 1), _mu_vector(mu_tilde, obs.shape[0])
+
+    def policy_for(self, mu_tilde_per_env: torch.Tensor) -> CachedPolicy:
+        return CachedPolicy(self, mu_tilde_per_env)
+
+
+def _unwrap(weights):
+    if isinstance(weights, GroupedWeights):
+        return weights
+    if isinstance(weights, tuple) and len(weights) == 2 and isinstance(weights[1], GroupedWeights):
+        return weights[1]  # (unique_mu, weights) pair
+    raise ValueError("weights must be a GroupedWeights from actor_weights() (or a (unique_mu, GroupedWeights) pair)")
+
+
+def _unique_sorted(mu: torch.Tensor) -> torch.Tensor:
+    if not torch.is_tensor(mu):
+        raise ValueError("mu_tilde_unique must be a tensor of shape (U,) or (U, 1)")
+    return torch.unique(mu.reshape(-1))  # sorted; cheap no-op on already-unique input
+
+
+class ConcatAgent(nn.Module):
+    """Non-hypernetwork baseline: plain MLPs on [obs, μ̃] (65→256→8) and [obs, action, μ̃] (73→256→M)."""
+
+    def __init__(self, cfg: HyperConfig):
+        super().__init__()
+        self.config = cfg
+        h = cfg.hidden
+        self.actor_net = nn.Sequential(nn.Linear(cfg.obs_dim + 1, h), nn.ReLU(), nn.Linear(h, cfg.act_dim),
+                                       nn.Softsign())
+        self.critic_nets = nn.ModuleList(
+            nn.Sequential(nn.Linear(cfg.obs_dim + cfg.act_dim + 1, h), nn.ReLU(), nn.Linear(h, cfg.critic_out))
+            for _ in range(2))
+        # attribute names shared with HyperAgent so trainer code can address the parts uniformly
+        self.actor_hyper = self.actor_net
+        self.critic_hypers = self.critic_nets
+
+    def actor_parameters(self):
+        return iter(self.actor_net.parameters())
+
+    def critic_parameters(self):
+        return iter(self.critic_nets.parameters())
+
+    def actor_weights(self, mu_tilde_unique):
+        return None  # nothing to generate
+
+    def critic_weights(self, mu_tilde_unique):
+        return [None, None]
+
+    def act(self, obs, mu_tilde, weights=None):
+        _check_batch("obs", obs, self.config.obs_dim)
+        mu = _mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype)
+        return self.actor_net(torch.cat([obs, mu[:, None]], 1))
+
+    def q_values(self, obs, actions, mu_tilde, weights=None):
+        _check_batch("obs", obs, self.config.obs_dim)
+        _check_batch("actions", actions, self.config.act_dim, obs.shape[0])
+        mu = _mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype)
+        x = torch.cat([obs, actions, mu[:, None]], 1)
+        return torch.stack([net(x) for net in self.critic_nets])
+
+    def q1(self, obs, actions, mu_tilde, weights=None):
+        mu = _mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype)
+        return self.critic_nets[0](torch.cat([obs, actions, mu[:, None]], 1))
+
+    def policy_for(self, mu_tilde_per_env):
+        return CachedPolicy(self, mu_tilde_per_env)
+
+
+def build_agent(encoder: str = "mlp", critic: str = "tqc", device: Union[str, torch.device, None] = None,
+                dtype: Optional[torch.dtype] = None, **overrides) -> nn.Module:
+    """Build an agent; ``overrides`` are :class:`HyperConfig` fields (unknown or invalid ones → ValueError).
+
+    ``encoder``: "mlp" | "fourier" | "kan" | "concat"; ``critic``: "tqc" | "td3"; device/dtype are applied
+    after construction (construction itself always runs on CPU in float32, so seeds give identical models).
+    """
+    cfg = make_config(encoder, critic, **overrides)
+    if dtype is not None and dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    agent = ConcatAgent(cfg) if cfg.encoder == "concat" else HyperAgent(cfg)
+    return agent.to(device=device, dtype=dtype)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# helpers for the trainer and notebooks
+# --------------------------------------------------------------------------------------------------------------
+def count_parameters(module: nn.Module) -> dict:
+    """Trainable / non-trainable / total as Table 5 counts them.
+
+    Non-trainable = frozen parameters + constant buffers (Fourier B and σ); the spectral-norm power-iteration
+    vectors are optimiser-free running state, not model parameters, and are excluded (as in torch's own
+    spectral_norm, whose u/v are buffers too).
+    """
+    trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
+    frozen = sum(p.numel() for p in module.parameters() if not p.requires_grad)
+    frozen += sum(b.numel() for n, b in module.named_buffers() if not n.endswith("_sn_v"))
+    return {"trainable": trainable, "non_trainable": frozen, "total": trainable + frozen}
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target ← (1−τ) target + τ source over all parameters; buffers (SN vectors, RFF constants) are copied."""
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"tau must be in [0, 1], got {tau}")
+    tp, sp = list(target.parameters()), list(source.parameters())
+    if len(tp) != len(sp):
+        raise ValueError("target and source must have the same architecture")
+    torch._foreach_lerp_(tp, sp, tau)
+    for tb, sb in zip(target.buffers(), source.buffers()):
+        tb.copy_(sb)
+
+
+def naive_per_sample(agent: HyperAgent, x: torch.Tensor, mu_tilde: torch.Tensor, which: str = "actor"):
+    """Reference/baseline: run the hypernetwork on every sample's μ̃ and apply per-sample weights via bmm.
+
+    Materialises B × P weights — only for small batches (tests and the benchmark ratio baseline).
+    """
+    mu = mu_tilde.reshape(-1)
+    cfg = agent.config
+    hypers = [agent.actor_hyper] if which == "actor" else list(agent.critic_hypers)
+    spec = cfg.actor_layers if which == "actor" else cfg.critic_layers
+    outs = []
+    for hyp in hypers:
+        w = hyp.heads(hyp.encoder(mu))  # per-sample weights, no deduplication
+        h = x
+        for (W, b, s), (_, _, a) in zip(w, spec):
+            h = _act(a, s * torch.bmm(W, h[:, :, None])[:, :, 0] + b)
+        outs.append(h)
+    return outs[0] if which == "actor" else torch.stack(outs)

@@ -1,0 +1,333 @@
+"""Tests for hfrl.hypernet: Table 5 counts, fan-in-correct init, grouped == naive, API contracts."""
+
+import copy
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from hfrl.hypernet import (HyperConfig, GroupedWeights, SNLinear, build_agent, count_parameters, naive_per_sample,
+                           polyak_update)
+
+SMALL = dict(widths=(16, 32), blocks_per_stage=1, hidden=32, fourier_features=16, kan_basis=4)
+HYPER_ENCODERS = ["mlp", "fourier", "kan"]
+
+
+# ---------------------------------------------------------------------------------------------------- counts
+def _mlp_backbone(widths, blocks, in_features=1):
+    n = in_features * widths[0] + widths[0]
+    for i, w in enumerate(widths):
+        n += blocks * 2 * (w * w + w) + 2 * w
+        if i + 1 < len(widths):
+            n += w * widths[i + 1] + widths[i + 1]
+    return n
+
+
+def _target_sizes(obs=64, act=8, hidden=256, m=25):
+    actor = obs * hidden + 2 * hidden + hidden * act + 2 * act
+    critic = (obs + act) * hidden + 2 * hidden + hidden * m + 2 * m
+    return actor, critic
+
+
+def test_target_sizes_match_reference_facts():
+    assert _target_sizes() == (18_960, 25_394)  # reference-facts.md, Table 5 layout
+
+
+@pytest.fixture(scope="module")
+def full_agents():
+    torch.manual_seed(0)
+    return {enc: build_agent(enc) for enc in HYPER_ENCODERS}
+
+
+def test_mlp_and_fourier_counts_match_table5(full_agents):
+    assert count_parameters(full_agents["mlp"]) == {"trainable": 90_011_252, "non_trainable": 0,
+                                                    "total": 90_011_252}
+    c = count_parameters(full_agents["fourier"])
+    assert (c["trainable"], c["non_trainable"], c["total"]) == (90_404_468, 771, 90_405_239)
+    # the spec's own statement: trainable count = sum over requires_grad parameters
+    assert sum(p.numel() for p in full_agents["mlp"].parameters() if p.requires_grad) == 90_011_252
+
+
+def test_independent_layout_formula_gives_counts():
+    actor, critic = _target_sizes()
+    heads = 1025 * (actor + 2 * critic)
+    assert 3 * _mlp_backbone((256, 512, 1024), 2) + heads == 90_011_252
+    assert 3 * _mlp_backbone((256, 512, 1024), 2, in_features=513) + heads == 90_404_468
+
+
+def test_kan_count_matches_layout_formula(full_agents):
+    K, w = 8, (256, 512, 1024)
+
+    def act_layer(d, m):  # Λ, β, ω, φ, w0, W_lin, b
+        return d * m + K * m + 2 * K + 1 + d * m + m
+
+    backbone = act_layer(1, w[0])
+    for i, wi in enumerate(w):
+        backbone += 2 * (act_layer(wi, wi) + 2 * wi) + 2 * wi
+        if i + 1 < len(w):
+            backbone += act_layer(wi, w[i + 1])
+    actor, critic = _target_sizes()
+    heads = 3 * (2 * K + 1) + 1025 * (actor + 2 * critic) + 18 * 1024 * K  # shared basis + Λ,c + per-head β
+    expected = 3 * backbone + heads
+    assert count_parameters(full_agents["kan"]) == {"trainable": expected, "non_trainable": 0, "total": expected}
+
+
+def test_param_groups_partition_trainables(full_agents):
+    a = full_agents["mlp"]
+    ids_a = {id(p) for p in a.actor_parameters()}
+    ids_c = {id(p) for p in a.critic_parameters()}
+    assert not ids_a & ids_c
+    assert ids_a | ids_c == {id(p) for p in a.parameters() if p.requires_grad}
+    assert len(a.critic_hypers) == 2
+
+
+def test_concat_and_td3_counts():
+    c = count_parameters(build_agent("concat"))["trainable"]
+    assert c == (65 * 256 + 256 + 256 * 8 + 8) + 2 * (73 * 256 + 256 + 256 * 25 + 25)
+    td3 = count_parameters(build_agent("mlp", critic="td3", **SMALL))["trainable"]
+    tqc = count_parameters(build_agent("mlp", critic="tqc", **SMALL))["trainable"]
+    # only the critics' output heads shrink: (W2: 32·24, b2: 24, s2: 24 entries fewer) × (z+1) × 2 critics
+    assert tqc - td3 == 2 * (32 * 24 + 24 + 24) * (32 + 1)
+
+
+# ---------------------------------------------------------------------------------------------------- init
+MU_INIT = torch.linspace(-11.2, 11.2, 15)  # μ ∈ [-0.25, 0.25] scaled to μ̃
+
+
+def _check_init(agent):
+    with torch.no_grad():
+        nets = [agent.actor_weights(MU_INIT)] + agent.critic_weights(MU_INIT)
+    for w in nets:
+        for W, b, s in w.layers:
+            ratio = W.flatten(1).std(1) * math.sqrt(W.shape[-1])  # per μ̃: std(W) · √fan_in
+            assert ratio.min() > 0.5 and ratio.max() < 2.0, ratio
+            assert (s - 1).abs().max() < 0.1
+            assert b.abs().max() < 0.1
+    return nets
+
+
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+def test_init_fan_in_correct_full_size(full_agents, enc):
+    nets = _check_init(full_agents[enc])
+    # and the hypernetwork is not degenerate: the weights depend on μ̃
+    W = nets[0].layers[0][0]
+    assert (W[0] - W[-1]).std() > 0.05 * W[0].std()
+
+
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+def test_init_fan_in_correct_small_width(enc):
+    torch.manual_seed(1)
+    _check_init(build_agent(enc, widths=(32, 64, 128)))
+
+
+def test_spectral_norm_overwrites_scale_without_gain():
+    """Without the gain the SN head output would not be fan-in-correct (the warning in reference-facts)."""
+    torch.manual_seed(0)
+    head = SNLinear(1024, 8 * 256, sn=True, init_iters=50, out_std=1 / 16, zero_bias=True)  # actor W2 head
+    z = F.layer_norm(torch.randn(64, 1024), (1024,))
+    raw = (head(z) - head.bias) / head.gain  # = (W/σ) z
+    assert raw.std() > 3 / math.sqrt(256)  # ≥ 3× too large for fan-in 256
+    assert abs(head(z).std() * math.sqrt(256) - 1) < 0.25  # gain fixes it
+
+
+def _sn_with_gap(fan_in, fan_out, seed):
+    """SNLinear whose weight has a clear spectral gap (σ1 = 3, others ≤ 1) and a converged power vector."""
+    g = torch.Generator().manual_seed(seed)
+    lin = SNLinear(fan_in, fan_out, sn=True, init_iters=1).double()
+    q1, _ = torch.linalg.qr(torch.randn(fan_out, fan_out, generator=g, dtype=torch.float64))
+    q2, _ = torch.linalg.qr(torch.randn(fan_in, fan_in, generator=g, dtype=torch.float64))
+    k = min(fan_in, fan_out)
+    sv = torch.cat([torch.tensor([3.0], dtype=torch.float64), torch.rand(k - 1, generator=g, dtype=torch.float64)])
+    with torch.no_grad():
+        lin.weight.copy_(q1[:, :k] @ torch.diag(sv) @ q2[:, :k].t())
+        for _ in range(60):
+            lin._power_step(F.normalize(lin.weight @ lin._sn_v, dim=0))
+    return lin
+
+
+def test_spectral_norm_sigma_and_power_iteration_schedule():
+    lin = _sn_with_gap(40, 30, 0)
+    x = torch.randn(5, 40, dtype=torch.float64)
+    true_sigma = torch.linalg.matrix_norm(lin.weight, 2)
+    torch.testing.assert_close(true_sigma, torch.tensor(3.0, dtype=torch.float64))
+    torch.testing.assert_close(lin(x), x @ lin.weight.t() / true_sigma + lin.bias, rtol=1e-9, atol=1e-12)
+    v0 = lin._sn_v.clone()
+    with torch.no_grad():
+        lin.weight.add_(0.3 * torch.randn_like(lin.weight))
+        lin(x)
+    assert torch.equal(lin._sn_v, v0)  # no update under no_grad
+    lin(x).sum().backward()
+    assert not torch.equal(lin._sn_v, v0)  # exactly one power step per training forward
+    u = F.normalize(lin.weight.detach() @ v0, dim=0)
+    torch.testing.assert_close(lin._sn_v, F.normalize(lin.weight.detach().t() @ u, dim=0))
+
+
+def test_spectral_norm_gradient_matches_autograd_reference():
+    lin = _sn_with_gap(12, 9, 1).eval()
+    x = torch.randn(4, 12, dtype=torch.float64)
+    lin(x).pow(2).sum().backward()
+    W = lin.weight.detach().clone().requires_grad_(True)
+    (x @ (W / torch.linalg.matrix_norm(W, 2)).t() + lin.bias.detach()).pow(2).sum().backward()
+    torch.testing.assert_close(lin.weight.grad, W.grad, rtol=1e-7, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------------------- grouped
+def _per_sample_reference(hyper, spec, x, mu):
+    """Independent: hypernet on each sample's μ̃ alone, then the eq. (target_fwd) loop per sample."""
+    outs = []
+    for i in range(x.shape[0]):
+        w = hyper(mu[i:i + 1])
+        h = x[i]
+        for (W, b, s), (_, _, a) in zip(w.layers, spec):
+            pre = s[0] * (W[0] @ h) + b[0]
+            h = torch.relu(pre) if a == "relu" else (pre / (1 + pre.abs()) if a == "softsign" else pre)
+        outs.append(h)
+    return torch.stack(outs)
+
+
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+@pytest.mark.parametrize("critic", ["tqc", "td3"])
+def test_grouped_equals_per_sample_float64(enc, critic):
+    torch.manual_seed(2)
+    # eval(): a training-mode forward with grad takes one SN power step, which would change later calls
+    agent = build_agent(enc, critic=critic, dtype=torch.float64, **SMALL).eval()
+    B = 23
+    grid = torch.linspace(-10, 10, 5, dtype=torch.float64)
+    mu = torch.cat([grid[torch.randint(0, 5, (B - 3,))], torch.tensor([0.123, -7.77, 0.123], dtype=torch.float64)])
+    obs = torch.randn(B, 64, dtype=torch.float64)
+    act = torch.rand(B, 8, dtype=torch.float64) * 2 - 1
+    a = agent.act(obs, mu)
+    q = agent.q_values(obs, act, mu)
+    M = 25 if critic == "tqc" else 1
+    assert a.shape == (B, 8) and q.shape == (2, B, M)
+    with torch.no_grad():
+        ref_a = _per_sample_reference(agent.actor_hyper, agent.config.actor_layers, obs, mu)
+        x = torch.cat([obs, act], 1)
+        ref_q = torch.stack([_per_sample_reference(h, agent.config.critic_layers, x, mu) for h in agent.critic_hypers])
+    torch.testing.assert_close(a, ref_a, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(q, ref_q, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(agent.q1(obs, act, mu), ref_q[0], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+def test_grouped_gradients_equal_naive(enc):
+    torch.manual_seed(3)
+    agent = build_agent(enc, dtype=torch.float64, **SMALL).eval()  # eval: SN vector fixed for both passes
+    B = 17
+    mu = torch.tensor([1.0, -2.0, 1.0, 5.5] * 4 + [-2.0], dtype=torch.float64)
+    obs = torch.randn(B, 64, dtype=torch.float64)
+    act = torch.rand(B, 8, dtype=torch.float64) * 2 - 1
+
+    def grads(fn):
+        agent.zero_grad()
+        fn().backward()
+        return [p.grad.clone() for p in agent.parameters() if p.grad is not None]
+
+    g1 = grads(lambda: agent.act(obs, mu).pow(2).sum() + agent.q_values(obs, act, mu).sum())
+    g2 = grads(lambda: naive_per_sample(agent, obs, mu, "actor").pow(2).sum()
+               + naive_per_sample(agent, torch.cat([obs, act], 1), mu, "critic").sum())
+    assert len(g1) == len(g2) > 0
+    for a, b in zip(g1, g2):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10)
+
+
+def test_weights_reuse_and_validation():
+    torch.manual_seed(4)
+    agent = build_agent("mlp", **SMALL).eval()
+    mu = torch.tensor([0.0, 1.0, 0.0, 2.0])
+    obs = torch.randn(4, 64)
+    aw = agent.actor_weights(torch.tensor([2.0, 0.0, 1.0, 3.0]))  # superset, unsorted input
+    assert isinstance(aw, GroupedWeights) and aw.mu.tolist() == [0.0, 1.0, 2.0, 3.0]
+    torch.testing.assert_close(agent.act(obs, mu, aw), agent.act(obs, mu))
+    torch.testing.assert_close(agent.act(obs, mu, (aw.mu, aw)), agent.act(obs, mu))
+    cw = agent.critic_weights(torch.unique(mu))
+    assert len(cw) == 2
+    actions = agent.act(obs, mu)
+    torch.testing.assert_close(agent.q_values(obs, actions, mu, cw), agent.q_values(obs, actions, mu))
+    with pytest.raises(ValueError, match="mu_tilde"):
+        agent.act(obs, torch.tensor([0.0, 1.0, 0.0, 5.0]), aw)
+    with pytest.raises(ValueError, match="obs"):
+        agent.act(torch.randn(4, 63), mu)
+    with pytest.raises(ValueError, match="mu_tilde"):
+        agent.act(obs, mu[:3])
+    with pytest.raises(ValueError, match="actions"):
+        agent.q_values(obs, torch.randn(4, 7), mu)
+
+
+def test_policy_for_caches_weights():
+    torch.manual_seed(5)
+    agent = build_agent("fourier", **SMALL).eval()
+    mu_env = torch.tensor([-10.0, 0.0, 10.0, 0.0, -10.0])
+    pol = agent.policy_for(mu_env)
+    calls = []
+    agent.actor_hyper.register_forward_hook(lambda *a: calls.append(1))
+    obs = torch.randn(5, 64) * 5
+    out = pol(obs)
+    assert calls == []  # cached: no hypernetwork pass per step
+    torch.testing.assert_close(out, agent.act(obs, mu_env).detach())
+    assert out.abs().max() < 1  # softsign bound
+    with torch.no_grad():  # after a parameter change refresh() regenerates
+        for p in agent.actor_hyper.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    torch.testing.assert_close(pol.refresh()(obs), agent.act(obs, mu_env).detach())
+
+
+def test_concat_agent_api():
+    torch.manual_seed(6)
+    agent = build_agent("concat")
+    obs, mu = torch.randn(6, 64), torch.tensor([0.0, 1.0, 1.0, 2.0, 0.0, 3.0])
+    a = agent.act(obs, mu)
+    assert a.shape == (6, 8) and a.abs().max() <= 1
+    q = agent.q_values(obs, a, mu, agent.critic_weights(mu))
+    assert q.shape == (2, 6, 25)
+    # μ̃ really enters: the first actor layer sees [obs, μ̃]
+    lin = agent.actor_net[0]
+    x = torch.cat([obs, mu[:, None]], 1)
+    torch.testing.assert_close(a, F.softsign(agent.actor_net[2](torch.relu(x @ lin.weight.t() + lin.bias))))
+    torch.testing.assert_close(agent.policy_for(mu)(obs), a.detach())
+    torch.testing.assert_close(agent.q1(obs, a, mu), q[0])
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="widthz"):
+        build_agent("mlp", widthz=(1, 2))
+    with pytest.raises(ValueError, match="encoder"):
+        build_agent("transformer")
+    with pytest.raises(ValueError, match="critic"):
+        build_agent("mlp", critic="sac")
+    with pytest.raises(ValueError, match="widths"):
+        build_agent("mlp", widths=(0, 4))
+    with pytest.raises(ValueError, match="n_quantiles"):
+        build_agent("mlp", n_quantiles=0)
+    with pytest.raises(ValueError, match="fourier_sigma"):
+        build_agent("fourier", fourier_sigma=-1.0)
+    cfg = build_agent("kan", **SMALL).config
+    assert isinstance(cfg, HyperConfig) and cfg.z_dim == 32 and cfg.kan_basis == 4
+    with pytest.raises(Exception):
+        cfg.widths = (1,)  # frozen
+
+
+def test_polyak_update():
+    torch.manual_seed(7)
+    a = build_agent("mlp", **SMALL)
+    t = copy.deepcopy(a)
+    with torch.no_grad():
+        for p in a.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in t.parameters()]
+    polyak_update(t, a, 0.01)
+    for p0, pt, ps in zip(before, t.parameters(), a.parameters()):
+        torch.testing.assert_close(pt, 0.99 * p0 + 0.01 * ps)
+    for bt, bs in zip(t.buffers(), a.buffers()):
+        assert torch.equal(bt, bs)
+    with pytest.raises(ValueError, match="tau"):
+        polyak_update(t, a, 1.5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_runs_on_cuda():
+    agent = build_agent("kan", device="cuda", **SMALL)
+    mu = torch.tensor([0.0, 1.0, 0.0], device="cuda")
+    obs = torch.randn(3, 64, device="cuda")
+    assert agent.q_values(obs, agent.act(obs, mu), mu).shape == (2, 3, 25)
