@@ -1,0 +1,141 @@
+"""Critic targets and losses of *hyperFastRL* (paper §2.2 "RL to DRL" and §2.4 TQC, Algorithm 1).
+
+* n-step returns R⁽ⁿ⁾ = Σ_{i<n} γ^i r_{t+i} and bootstrap discount γ^{n_eff}(1 − terminated) (§2.4).
+* TQC (Kuznetsov et al. 2020): both target critics' M atoms are pooled (2M), sorted, the top d dropped, and
+  Y_j = R⁽ⁿ⁾ + γⁿ(1 − done) Z₍ⱼ₎, j = 1..2M−d (§2.4).
+* Quantile Huber loss L = (1/B) Σ_i Σ_m Σ_j ρ_{τ̂_m}(Y_j − q_m(s_i, u_i)), τ̂_m = (m − ½)/M,
+  ρ_τ(δ) = |τ − 1[δ < 0]| · Huber_κ(δ) (§2.2 and §2.4). Normalisation (default ``reduction="paper"``):
+  sum over m and j, mean over the batch, summed over the two critics (each critic has its own loss; their
+  sum has the same gradients because the critics share no parameters). ``reduction="mean"`` divides by M·K
+  as the original TQC code does.
+* TD3 baseline: smoothed target action, y = r + γ min_i Q_i⁻(s′, ũ′), MSE per critic (§2.2).
+* Actor objective: maximise the mean of critic 1's quantiles at (s, π(s)) (Algorithm 1), so the loss is its
+  negative; for TD3 the mean of Q1.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+
+
+def _check(name: str, cond: bool, want: str, got):
+    if not cond:
+        raise ValueError(f"{name} must be {want}, got {got}")
+
+
+def nstep_returns(rewards: torch.Tensor, terminated: torch.Tensor, gamma: float,
+                  truncated: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """n-step return, bootstrap discount and effective horizon from per-step rewards.
+
+    rewards, terminated, truncated: (B, n) for steps t..t+n−1. Accumulation stops after the first step that
+    terminates or truncates. Returns ``(R (B,), discount (B,), n_eff (B,))`` with
+    discount = γ^{n_eff}·(1 − terminated): zero after a true termination, γ^{n_eff} after a time-limit
+    truncation (the caller bootstraps from the observation after step n_eff).
+    """
+    _check("rewards", rewards.dim() == 2, "a (B, n) tensor", tuple(rewards.shape))
+    _check("terminated", terminated.shape == rewards.shape, f"shape {tuple(rewards.shape)}", tuple(terminated.shape))
+    _check("gamma", 0.0 <= gamma <= 1.0, "in [0, 1]", gamma)
+    B, n = rewards.shape
+    stop = terminated.bool()
+    if truncated is not None:
+        _check("truncated", truncated.shape == rewards.shape, f"shape {tuple(rewards.shape)}", tuple(truncated.shape))
+        stop = stop | truncated.bool()
+    # alive[i] = no stop strictly before step i
+    stopped_before = torch.cumsum(stop.to(torch.int64), 1) - stop.to(torch.int64)
+    alive = (stopped_before == 0).to(rewards.dtype)
+    powers = gamma ** torch.arange(n, dtype=rewards.dtype, device=rewards.device)
+    R = (rewards * alive * powers).sum(1)
+    n_eff = alive.sum(1)
+    last = (n_eff.long() - 1).clamp(min=0)
+    term_at_end = terminated.bool().gather(1, last[:, None])[:, 0] & (alive.gather(1, last[:, None])[:, 0] > 0)
+    discount = gamma ** n_eff * (1.0 - term_at_end.to(rewards.dtype))
+    return R, discount, n_eff
+
+
+def tqc_target(next_quantiles: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor,
+               top_drop: int = 5) -> torch.Tensor:
+    """(B, 2M − d) sorted truncated targets Y = R⁽ⁿ⁾ + discount · sort(pool(Z⁻))[:2M−d] (no gradient)."""
+    _check("next_quantiles", next_quantiles.dim() == 3 and next_quantiles.shape[0] == 2,
+           "a (2, B, M) tensor", tuple(next_quantiles.shape))
+    _, B, M = next_quantiles.shape
+    _check("rewards_n", rewards_n.shape == (B,), f"shape ({B},)", tuple(rewards_n.shape))
+    _check("discount_n", discount_n.shape == (B,), f"shape ({B},)", tuple(discount_n.shape))
+    _check("top_drop", isinstance(top_drop, int) and 0 <= top_drop < 2 * M, f"an int in [0, {2 * M})", top_drop)
+    with torch.no_grad():
+        pooled = next_quantiles.permute(1, 0, 2).reshape(B, 2 * M)
+        kept = torch.sort(pooled, dim=1).values[:, : 2 * M - top_drop]
+        return rewards_n[:, None] + discount_n[:, None] * kept
+
+
+def huber(delta: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
+    """½δ² for |δ| ≤ κ, κ(|δ| − ½κ) otherwise (the paper's L_δ at κ = 1)."""
+    a = delta.abs()
+    return torch.where(a <= kappa, 0.5 * delta * delta, kappa * (a - 0.5 * kappa))
+
+
+def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, kappa: float = 1.0,
+                        reduction: str = "paper") -> torch.Tensor:
+    """Quantile Huber loss of predicted quantiles pred (2, B, M) or (B, M) against targets (B, K).
+
+    δ_{i,m,j} = Y_{i,j} − q_{i,m}; weight |τ̂_m − 1[δ < 0]|, τ̂_m = (m − ½)/M. ``reduction="paper"``:
+    Σ_m Σ_j, mean over i, summed over critics; ``"mean"``: mean over m and j instead of the sum.
+    """
+    _check("kappa", kappa > 0, "> 0", kappa)
+    _check("reduction", reduction in ("paper", "mean"), "'paper' or 'mean'", reduction)
+    _check("target", target.dim() == 2, "a (B, K) tensor", tuple(target.shape))
+    p = pred if pred.dim() == 3 else pred[None]
+    _check("pred", p.dim() == 3 and p.shape[1] == target.shape[0], f"(2, {target.shape[0]}, M) or "
+           f"({target.shape[0]}, M)", tuple(pred.shape))
+    M = p.shape[-1]
+    tau = (torch.arange(M, dtype=p.dtype, device=p.device) + 0.5) / M
+    delta = target.detach()[None, :, None, :] - p[..., None]  # (C, B, M, K)
+    weight = (tau[:, None] - (delta.detach() < 0).to(p.dtype)).abs()
+    per = weight * huber(delta, kappa)
+    per_sample = per.sum((-1, -2))  # (C, B)
+    if reduction == "mean":
+        per_sample = per_sample / (M * target.shape[1])
+    return per_sample.mean(1).sum()
+
+
+def smoothed_target_action(action: torch.Tensor, noise_std: float = 0.2, noise_clip: float = 0.5,
+                           generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    """ũ = clip(π⁻(s′) + clip(N(0, σ²), −c, c), −1, 1) (§2.2 target policy smoothing)."""
+    _check("noise_std", noise_std >= 0, ">= 0", noise_std)
+    _check("noise_clip", noise_clip >= 0, ">= 0", noise_clip)
+    noise = torch.randn(action.shape, generator=generator, dtype=action.dtype, device=action.device) * noise_std
+    return (action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+
+
+def _scalar_q(q: torch.Tensor, name: str) -> torch.Tensor:
+    if q.dim() == 3 and q.shape[-1] == 1:
+        q = q[..., 0]
+    _check(name, q.dim() == 2 and q.shape[0] == 2, "a (2, B) or (2, B, 1) tensor", tuple(q.shape))
+    return q
+
+
+def td3_target(next_q: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor) -> torch.Tensor:
+    """y = R⁽ⁿ⁾ + discount · min(Q1⁻, Q2⁻), shape (B,), no gradient."""
+    q = _scalar_q(next_q, "next_q")
+    B = q.shape[1]
+    _check("rewards_n", rewards_n.shape == (B,), f"shape ({B},)", tuple(rewards_n.shape))
+    _check("discount_n", discount_n.shape == (B,), f"shape ({B},)", tuple(discount_n.shape))
+    with torch.no_grad():
+        return rewards_n + discount_n * q.min(0).values
+
+
+def td3_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Σ_i E[(Q_i(s, u) − y)²] over the twin critics."""
+    q = _scalar_q(q, "q")
+    _check("target", target.shape == (q.shape[1],), f"shape ({q.shape[1]},)", tuple(target.shape))
+    return ((q - target.detach()[None]) ** 2).mean(1).sum()
+
+
+def actor_loss(q: torch.Tensor) -> torch.Tensor:
+    """−mean of critic 1's quantiles (or Q1 for TD3); q is (2, B, M) — critic 1 used — or (B, M) / (B,)."""
+    _check("q", q.dim() in (1, 2, 3), "a (2, B, M), (B, M) or (B,) tensor", tuple(q.shape))
+    if q.dim() == 3:
+        _check("q", q.shape[0] == 2, "a (2, B, M) tensor when 3-D", tuple(q.shape))
+        q = q[0]
+    return -q.mean()
