@@ -1,0 +1,325 @@
+"""Batched Kuramoto–Sivashinsky solver (paper §2.1 "CFD Process", Appendix A).
+
+PDE, periodic on [0, L):
+
+    y_t + y y_x + y_xx + y_xxxx = f(x, t)
+
+Discretisation
+--------------
+* Fourier–Galerkin in space with N grid points. The state is kept in a **real spectral layout** of
+  shape (B, N): ``[a_0 … a_{N/2−1}, b_0 … b_{N/2−1}]`` with ŷ_n = a_n + i b_n the ``norm="forward"``
+  rFFT coefficients (so y(x) = a_0 + 2 Σ_{n≥1} (a_n cos k_n x − b_n sin k_n x), k_n = 2πn/L).
+  The Nyquist mode n = N/2 is held at zero (its linear decay over one step, e^{−h k⁴} with
+  k⁴ ≈ 6.9e3 at L = 22, N = 64, is below float64 resolution anyway, and its derivative is ambiguous).
+  b_0 is identically zero.
+* Linear part L_k = k² − k⁴, treated exactly by ETDRK4 (Cox–Matthews) with Kassam–Trefethen
+  contour coefficients (:mod:`hfrl.etdrk4`), 32 points, float64 → working dtype.
+* Nonlinear part −½ ∂_x(y²) + f, with y² de-aliased by the 3/2 rule: the coefficients are synthesised
+  on a 3N/2 grid (zero padding), squared there, analysed and truncated back to |n| < N/2. The forcing
+  is part of the nonlinear term of every ETDRK4 stage, which keeps the scheme fourth order (adding
+  ``dt·f`` outside the stages would make it first order, see reference-facts).
+* The k = 0 coefficient (spatial mean) is controlled: ``mean=None`` leaves it free, a number or a (B,)
+  tensor pins it after every step (paper: zeroed for cases 1–2, pinned to the offset in case 3).
+
+Two interchangeable transform back-ends give the same result to rounding:
+``"fft"`` (``torch.fft.rfft/irfft``, the reference) and ``"matmul"`` (the same truncated DFTs as
+dense (N × 3N/2) matrices, with −½∂_x and the ETDRK4 weights folded in; for N = 64 this is a few
+small GEMMs per step and is the fast path on CPU). ``"auto"`` picks ``matmul`` for N ≤ 256.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .etdrk4 import etdrk4_coefficients
+
+_DTYPES = (torch.float32, torch.float64)
+
+
+def _check_dtype(dtype: torch.dtype) -> torch.dtype:
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+    return dtype
+
+
+class KuramotoSivashinsky:
+    """ETDRK4 stepper for the (forced) KS equation on a batch of periodic fields.
+
+    Parameters
+    ----------
+    L, N : domain length and number of grid points (N even, ≥ 8).
+    dt : solver time step (paper default 0.05; the env holds each action for 4 steps → 0.2).
+    dtype : torch.float32 or torch.float64 (coefficients are always computed in float64 first).
+    device : any torch device.
+    backend : "auto" | "fft" | "matmul" (see module docstring).
+    n_contour : contour points for the ETDRK4 coefficients (paper: 32).
+    """
+
+    def __init__(
+        self,
+        L: float = 22.0,
+        N: int = 64,
+        dt: float = 0.05,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
+        backend: str = "auto",
+        n_contour: int = 32,
+    ):
+        if not (isinstance(L, (int, float)) and math.isfinite(L) and L > 0):
+            raise ValueError(f"L must be a positive finite domain length, got {L!r}")
+        if not (isinstance(N, int) and N >= 8 and N % 2 == 0):
+            raise ValueError(f"N must be an even integer >= 8, got {N!r}")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite time step, got {dt!r}")
+        if backend not in ("auto", "fft", "matmul"):
+            raise ValueError(f"backend must be 'auto', 'fft' or 'matmul', got {backend!r}")
+        self.L, self.N, self.dt = float(L), N, float(dt)
+        self.dtype = _check_dtype(dtype)
+        self.device = torch.device(device)
+        self.backend = ("matmul" if N <= 256 else "fft") if backend == "auto" else backend
+        self.nk = N // 2  # retained modes n = 0 … N/2−1
+        self.M = 3 * N // 2  # 3/2-rule padded grid
+
+        n = np.arange(self.nk)
+        k = 2.0 * np.pi * n / self.L
+        self._k64 = k
+        Lk = k**2 - k**4
+        self.Lk_modes = torch.from_numpy(Lk)  # float64, per mode (for LQR / analysis)
+        lin = np.concatenate([Lk, Lk])  # same for real and imaginary parts
+        co = etdrk4_coefficients(lin, self.dt, n_contour).to(self.dtype, self.device)
+        self.coef = co
+
+        opts = dict(dtype=self.dtype, device=self.device)
+        self.x = torch.arange(N, dtype=torch.float64) * (self.L / N)
+        self.k = torch.from_numpy(np.concatenate([k, k])).to(**opts)
+        # Dense transforms (float64 built, cast once).
+        self._S_N = self._synthesis(N).to(**opts)  # (N, N): spectral layout → grid N
+        self._A_N = self._analysis(N).to(**opts)  # (N, N): grid N → spectral layout
+        S_M = self._synthesis(self.M)  # (N, M)
+        D = self._half_dx()  # (N, N): layout → layout of −½∂_x
+        nl = self._analysis(self.M) @ D  # (M, N): y² on padded grid → −½∂_x(y²) coefficients
+        self._S_M = S_M.to(**opts)
+        self._NL = nl.to(**opts)
+        c64 = etdrk4_coefficients(lin, self.dt, n_contour)
+        # ETDRK4 weights folded into the nonlinear matrix (columns scale per output mode).
+        self._NL_Q = (nl * c64.Q).to(**opts)
+        self._NL_Q2 = (nl * (2 * c64.Q)).to(**opts)
+        self._NL_f1 = (nl * c64.f1).to(**opts)
+        self._NL_2f2 = (nl * (2 * c64.f2)).to(**opts)
+        self._NL_f3 = (nl * c64.f3).to(**opts)
+        self._f_total = (c64.f1 + 4 * c64.f2 + c64.f3).to(**opts)  # weight of a constant forcing
+        self._half_k = (0.5 * torch.from_numpy(k)).to(**opts)
+
+    # ------------------------------------------------------------------ transforms
+    def _synthesis(self, M: int) -> torch.Tensor:
+        """(N, M) matrix: real spectral layout → values on an M-point grid of [0, L)."""
+        n = np.arange(self.nk)[:, None]
+        j = np.arange(M)[None, :]
+        ang = 2.0 * np.pi * n * j / M
+        c = np.where(n == 0, 1.0, 2.0)
+        return torch.from_numpy(np.concatenate([c * np.cos(ang), -c * np.sin(ang)], axis=0))
+
+    def _analysis(self, M: int) -> torch.Tensor:
+        """(M, N) matrix: values on an M-point grid → real spectral layout (modes |n| < N/2)."""
+        n = np.arange(self.nk)[None, :]
+        j = np.arange(M)[:, None]
+        ang = 2.0 * np.pi * n * j / M
+        return torch.from_numpy(np.concatenate([np.cos(ang), -np.sin(ang)], axis=1) / M)
+
+    def _half_dx(self) -> torch.Tensor:
+        """(N, N) matrix applying −½∂_x in the real layout: (a + ib)·(−½ik) = ½k b − ½ik a."""
+        nk = self.nk
+        D = np.zeros((2 * nk, 2 * nk))
+        hk = 0.5 * self._k64
+        D[nk + np.arange(nk), np.arange(nk)] = hk  # Re_out += ½k · Im_in
+        D[np.arange(nk), nk + np.arange(nk)] = -hk  # Im_out += −½k · Re_in
+        return torch.from_numpy(D)
+
+    def _check_field(self, y: torch.Tensor, name: str) -> torch.Tensor:
+        if not isinstance(y, torch.Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor of shape (B, {self.N}), got {type(y).__name__}")
+        if y.shape[-1] != self.N:
+            raise ValueError(f"{name} must have last dimension N={self.N}, got shape {tuple(y.shape)}")
+        return y.to(dtype=self.dtype, device=self.device)
+
+    def to_spectral(self, y: torch.Tensor) -> torch.Tensor:
+        """Physical grid values (…, N) → real spectral layout (…, N) (Nyquist content dropped)."""
+        y = self._check_field(y, "y")
+        if self.backend == "matmul":
+            return y @ self._A_N
+        c = torch.fft.rfft(y, norm="forward")[..., : self.nk]
+        return torch.cat([c.real, c.imag], dim=-1)
+
+    def to_physical(self, v: torch.Tensor) -> torch.Tensor:
+        """Real spectral layout (…, N) → physical grid values (…, N)."""
+        if self.backend == "matmul":
+            return v @ self._S_N
+        return self._synth_fft(v, self.N)
+
+    def _synth_fft(self, v: torch.Tensor, M: int) -> torch.Tensor:
+        nk = self.nk
+        c = torch.complex(v[..., :nk], v[..., nk:])
+        c = torch.nn.functional.pad(c, (0, M // 2 + 1 - nk))
+        return torch.fft.irfft(c, n=M, norm="forward")
+
+    def nonlinear(self, v: torch.Tensor) -> torch.Tensor:
+        """−½∂_x(y²) in the spectral layout, de-aliased by the 3/2 rule (forcing excluded)."""
+        if self.backend == "matmul":
+            w = v @ self._S_M
+            return (w * w) @ self._NL
+        w = self._synth_fft(v, self.M)
+        c = torch.fft.rfft(w * w, norm="forward")[..., : self.nk]
+        hk = self._half_k
+        return torch.cat([hk * c.imag, -hk * c.real], dim=-1)
+
+    # ------------------------------------------------------------------ time stepping
+    def forcing_to_spectral(self, forcing) -> torch.Tensor | None:
+        """Physical forcing (broadcastable to (B, N)) → spectral layout; None/0 → None."""
+        if forcing is None:
+            return None
+        if not isinstance(forcing, torch.Tensor):
+            forcing = torch.as_tensor(forcing, dtype=self.dtype, device=self.device)
+        if forcing.ndim == 0:
+            forcing = forcing.expand(self.N)
+        return self.to_spectral(self._check_field(forcing, "forcing"))
+
+    def _pin(self, v: torch.Tensor, mean) -> torch.Tensor:
+        """Pin the k = 0 coefficient in place (``v`` is always a tensor this class created)."""
+        if mean is None:
+            return v
+        if isinstance(mean, torch.Tensor):
+            v[..., 0] = mean.to(dtype=v.dtype, device=v.device)
+        else:
+            v[..., 0] = float(mean)
+        return v
+
+    def step_spectral(self, v: torch.Tensor, f_hat: torch.Tensor | None = None, n_steps: int = 1, mean=None) -> torch.Tensor:
+        """Advance spectral state ``v`` (B, N) by ``n_steps`` ETDRK4 steps with constant forcing ``f_hat``.
+
+        ``mean``: None (free k = 0 mode) or a value / (B,) tensor the k = 0 mode is pinned to.
+        Returns a new tensor; ``v`` is not modified.
+        """
+        co = self.coef
+        v = self._pin(v.clone(), mean)
+        if mean is not None and f_hat is not None:
+            # A pinned mean must not feel the forcing's mean either, not even inside the stages:
+            # an O(h) mean in the stage values would advect the field (−m y_x) and make the scheme
+            # first order.
+            f_hat = f_hat.clone()
+            f_hat[..., 0] = 0.0
+        if self.backend == "matmul":
+            return self._step_matmul(v, f_hat, n_steps, mean)
+        for _ in range(n_steps):
+            Nv = self.nonlinear(v) if f_hat is None else self.nonlinear(v) + f_hat
+            a = co.E2 * v + co.Q * Nv
+            Na = self.nonlinear(a) if f_hat is None else self.nonlinear(a) + f_hat
+            b = co.E2 * v + co.Q * Na
+            Nb = self.nonlinear(b) if f_hat is None else self.nonlinear(b) + f_hat
+            c = co.E2 * a + co.Q * (2.0 * Nb - Nv)
+            Nc = self.nonlinear(c) if f_hat is None else self.nonlinear(c) + f_hat
+            v = co.E * v + co.f1 * Nv + 2.0 * co.f2 * (Na + Nb) + co.f3 * Nc
+            v = self._pin(v, mean)
+        return v
+
+    def _step_matmul(self, v: torch.Tensor, f_hat, n_steps: int, mean) -> torch.Tensor:
+        """The same ETDRK4 step with the −½∂_x/3⁄2-rule/ETDRK4 weights folded into dense matrices, so a
+        step is 12 small GEMMs (fused with the adds via addmm) and 7 element-wise ops."""
+        co = self.coef
+        shape = v.shape
+        v = v.reshape(-1, self.N)
+        if f_hat is None:
+            Qf = torch.zeros((), dtype=self.dtype, device=self.device)
+            Ff = Qf
+        else:
+            f_hat = f_hat.reshape(-1, self.N) if f_hat.ndim > 1 else f_hat
+            Qf, Ff = co.Q * f_hat, self._f_total * f_hat
+        S, NQ, NQ2, F1, F2, F3 = self._S_M, self._NL_Q, self._NL_Q2, self._NL_f1, self._NL_2f2, self._NL_f3
+        for _ in range(n_steps):
+            sv = torch.square(v @ S)
+            base = torch.addcmul(Qf, co.E2, v).expand_as(v)
+            a = torch.addmm(base, sv, NQ)
+            sa = torch.square(a @ S)
+            b = torch.addmm(base, sa, NQ)
+            sb = torch.square(b @ S)
+            c = torch.addmm(torch.addmm(torch.addcmul(Qf, co.E2, a).expand_as(v), sb, NQ2), sv, NQ, alpha=-1.0)
+            sc = torch.square(c @ S)
+            w = torch.addcmul(Ff, co.E, v).expand_as(v)
+            w = torch.addmm(torch.addmm(w, sv, F1), sa, F2)
+            v = torch.addmm(torch.addmm(w, sb, F2), sc, F3)
+            v = self._pin(v, mean)
+        return v.reshape(shape)
+
+    def step(self, y: torch.Tensor, forcing=None, n_steps: int = 1, mean=None) -> torch.Tensor:
+        """Advance physical fields ``y`` (B, N) by ``n_steps`` solver steps; returns physical fields.
+
+        ``forcing``: None or a field broadcastable to (B, N), held constant over the call.
+        """
+        v = self.to_spectral(y)
+        return self.to_physical(self.step_spectral(v, self.forcing_to_spectral(forcing), n_steps, mean))
+
+    def simulate(self, y0: torch.Tensor, n_steps: int, forcing=None, record_every: int = 1, mean=None) -> torch.Tensor:
+        """Trajectory (T+1, B, N) sampled every ``record_every`` steps, starting with ``y0``."""
+        if record_every < 1 or n_steps < 0:
+            raise ValueError("record_every must be >= 1 and n_steps >= 0")
+        f_hat = self.forcing_to_spectral(forcing)
+        v = self.to_spectral(y0)
+        out = [self.to_physical(v)]
+        for _ in range(n_steps // record_every):
+            v = self.step_spectral(v, f_hat, record_every, mean)
+            out.append(self.to_physical(v))
+        return torch.stack(out)
+
+    def energy(self, v: torch.Tensor) -> torch.Tensor:
+        """Spatial mean of y² from the spectral layout (Parseval): a_0² + 2 Σ_{n≥1}(a_n² + b_n²)."""
+        w = torch.full((self.N,), 2.0, dtype=v.dtype, device=v.device)
+        w[0] = 1.0
+        return (v * v) @ w
+
+
+def random_fields(ks: KuramotoSivashinsky, batch: int, n_modes: int = 8, mean_square: float = 1.0,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random superpositions Σ_{m=1}^{n_modes} A_m sin(2πm x/L + φ_m), A ~ U(0,1), φ ~ U(0,2π),
+    rescaled to a spatial mean of y² equal to ``mean_square`` (paper §2.1 "CFD Process": 8 modes,
+    fixed energy). Returns physical fields (batch, N) on ``ks``'s device and dtype."""
+    gen_dev = generator.device if generator is not None else torch.device("cpu")
+    amp = torch.rand(batch, n_modes, 1, generator=generator, device=gen_dev, dtype=torch.float64)
+    phase = 2 * math.pi * torch.rand(batch, n_modes, 1, generator=generator, device=gen_dev, dtype=torch.float64)
+    m = torch.arange(1, n_modes + 1, dtype=torch.float64, device=gen_dev)[None, :, None]
+    x = ks.x.to(gen_dev)[None, None, :]
+    y = (amp * torch.sin(2 * math.pi * m * x / ks.L + phase)).sum(1)
+    y = y * torch.sqrt(mean_square / (y * y).mean(-1, keepdim=True))
+    return y.to(dtype=ks.dtype, device=ks.device)
+
+
+def leading_lyapunov_exponent(ks: KuramotoSivashinsky, y0: torch.Tensor, t_transient: float = 100.0,
+                              t_total: float = 1000.0, renorm_time: float = 1.0, eps: float = 1e-7,
+                              forcing=None, seed: int = 0, progress: Callable | None = None) -> torch.Tensor:
+    """Benettin estimate of the leading Lyapunov exponent, one value per trajectory in ``y0`` (B, N).
+
+    A twin trajectory starts ``eps`` away along a random mean-free direction; every ``renorm_time`` the
+    separation (Euclidean norm of the spectral layout) is measured, its log growth accumulated, and the
+    twin pulled back to distance ``eps``. Use float64 (``eps`` below float32 resolution is meaningless).
+    """
+    steps_r = max(1, round(renorm_time / ks.dt))
+    f_hat = ks.forcing_to_spectral(forcing)
+    v = ks.step_spectral(ks.to_spectral(y0), f_hat, round(t_transient / ks.dt), mean=0.0)
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    d = torch.randn(v.shape, generator=g, dtype=torch.float64).to(v)
+    d[..., 0] = 0.0
+    d[..., ks.nk] = 0.0
+    d = eps * d / d.norm(dim=-1, keepdim=True)
+    w = v + d
+    n_r = max(1, round(t_total / (steps_r * ks.dt)))
+    log_sum = torch.zeros(v.shape[0], dtype=torch.float64, device=v.device)
+    it = range(n_r) if progress is None else progress(range(n_r))
+    for _ in it:
+        vw = ks.step_spectral(torch.cat([v, w]), None if f_hat is None else f_hat, steps_r, mean=0.0)
+        v, w = vw[: v.shape[0]], vw[v.shape[0]:]
+        sep = (w - v).norm(dim=-1, keepdim=True)
+        log_sum += torch.log(sep[:, 0] / eps).to(torch.float64)
+        w = v + (w - v) * (eps / sep)
+    return log_sum / (n_r * steps_r * ks.dt)

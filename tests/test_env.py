@@ -1,0 +1,152 @@
+"""Control-environment checks (hfrl.env): reward by hand, actuators, termination/reset, soak, seeding."""
+
+import math
+
+import pytest
+import torch
+
+from hfrl.env import MU_TRAIN, KSControlEnv, periodic_gaussian_actuators
+
+
+def test_reward_matches_hand_computation():
+    env = KSControlEnv(num_envs=2, case=1, seed=0)
+    x = env.ks.x.float()
+    y = torch.stack([torch.sin(2 * math.pi * x / 22.0), torch.zeros(64)])
+    u = torch.tensor([[0.5] * 8, [1.0, 0, 0, 0, 0, 0, 0, -1.0]])
+    # Δx Σ sin² = L/2 = 11; α Δx Σ u² = 0.1 · 22/64 · (8 · 0.25) and 0.1 · 22/64 · 2; divided by −2·250
+    expected = -torch.tensor([11.0 + 0.1 * 22 / 64 * 2.0, 0.1 * 22 / 64 * 2.0]) / 500.0
+    assert torch.allclose(env.reward(y, u), expected, atol=1e-6)
+
+
+def test_step_reward_is_reward_of_next_state_and_clipped_action():
+    env = KSControlEnv(num_envs=8, case=2, seed=1)
+    env.reset()
+    a = torch.linspace(-3, 3, 64).reshape(8, 8)
+    obs, r, term, trunc, info = env.step(a)
+    assert torch.allclose(r, env.reward(info["final_obs"], a.clamp(-1, 1)), atol=1e-7)
+    # case 2: reward uses y − y_ref
+    e = info["final_obs"] - env.reference
+    assert torch.allclose(r, -(env.dx * (e * e).sum(-1) + 0.1 * env.dx * (a.clamp(-1, 1) ** 2).sum(-1)) / 500, atol=1e-7)
+
+
+def test_out_of_range_actions_are_clipped():
+    e1, e2 = KSControlEnv(num_envs=4, seed=3), KSControlEnv(num_envs=4, seed=3)
+    e1.reset(), e2.reset()
+    o1, r1, *_ = e1.step(torch.full((4, 8), 7.0))
+    o2, r2, *_ = e2.step(torch.ones(4, 8))
+    assert torch.equal(o1, o2) and torch.equal(r1, r2)
+
+
+def test_actuator_profiles():
+    x = torch.arange(64, dtype=torch.float64) * 22.0 / 64
+    G = periodic_gaussian_actuators(x, 22.0)
+    assert G.shape == (8, 64)
+    # centres (i + ½)·L/8 fall on grid points 4, 12, …, 60: peak value exactly A = 1 there
+    assert torch.allclose(G.max(1).values, torch.ones(8, dtype=torch.float64))
+    assert torch.equal(G.argmax(1), torch.arange(4, 64, 8))
+    # periodic distance: actuator 0 (centre 1.375) seen across the boundary equals the direct side
+    d = 1.375 + 22.0 - x[60]  # distance from x[60] to centre through the wrap
+    assert torch.isclose(G[0, 60], torch.exp(-((d / 0.8) ** 2)))
+    # independent formula: the minimum over periodic images
+    c = 1.375
+    imgs = torch.stack([torch.exp(-(((x - c - s) / 0.8) ** 2)) for s in (-22.0, 0.0, 22.0)]).max(0).values
+    assert torch.allclose(G[0], imgs, atol=1e-12)
+
+
+def test_mu_assignment_and_mu_tilde():
+    env = KSControlEnv(num_envs=100, seed=0)
+    env.reset()
+    counts = torch.stack([(env.mu.double() - m).abs().lt(1e-6).sum() for m in MU_TRAIN])
+    assert counts.sum() == 100 and counts.max() - counts.min() <= 1
+    assert torch.allclose(env.mu_tilde.abs().max(), torch.tensor(10.0), atol=1e-4)
+    env.reset(mu=0.1125)
+    assert torch.allclose(env.mu, torch.full((100,), 0.1125))
+
+
+def test_staggered_clocks_and_truncation():
+    env = KSControlEnv(num_envs=256, seed=0, episode_steps=50)
+    env.reset()
+    t0 = env.t.clone()
+    assert t0.min() >= 0 and t0.max() < 50 and t0.unique().numel() > 30
+    trunc_steps = []
+    for k in range(50):
+        _, _, term, trunc, info = env.step(torch.zeros(256, 8))
+        assert not term.any()
+        trunc_steps.append(trunc)
+    first = torch.stack(trunc_steps).float().argmax(0)  # each env truncates once, after 50 − t0 steps
+    assert torch.equal(first + 1, 50 - t0)
+
+
+def test_termination_and_auto_reset_on_blow_up():
+    env = KSControlEnv(num_envs=4, seed=0)
+    env.reset()
+    env.v[1] = env.ks.to_spectral(100.0 * torch.sin(2 * math.pi * env.ks.x.float() / 22.0))
+    env.v[2, 5] = float("nan")
+    t_before = env.t.clone()
+    obs, r, term, trunc, info = env.step(torch.zeros(4, 8))
+    assert term.tolist() == [False, True, True, False]
+    for tensor in (obs, r, info["final_obs"], info["episode_return"]):
+        assert torch.isfinite(tensor).all()
+    assert (info["final_obs"].abs() <= env.max_abs_y).all()
+    assert (r[1:3] < r[[0, 3]].min()).all()  # blow-up is penalised, not rewarded
+    assert env.t[1] == 0 and env.t[2] == 0 and env.t[0] == t_before[0] + 1
+    assert obs[1:3].abs().max() < 5.0  # a fresh, burned-in field
+    assert info["burn_in"][1] >= env.burn_in
+
+
+@pytest.mark.slow
+def test_soak_1024_envs_2000_steps_random_actions():
+    env = KSControlEnv(num_envs=1024, seed=0, case=3)
+    obs, _ = env.reset()
+    g = torch.Generator().manual_seed(0)
+    bad = torch.zeros((), dtype=torch.bool)
+    for _ in range(2000):
+        a = torch.rand(1024, 8, generator=g) * 2 - 1
+        obs, r, term, trunc, info = env.step(a)
+        bad |= ~torch.isfinite(obs).all() | ~torch.isfinite(r).all()
+    assert not bad
+    assert torch.allclose(obs.mean(-1), torch.full((1024,), 0.5), atol=1e-5)  # case 3 mean stays pinned
+
+
+def test_determinism():
+    def roll(seed):
+        env = KSControlEnv(num_envs=16, seed=seed, episode_steps=20)
+        obs, _ = env.reset()
+        out = [obs]
+        for k in range(30):
+            obs, *_ = env.step(torch.full((16, 8), 0.3 * math.sin(k)))
+            out.append(obs)
+        return torch.stack(out)
+
+    a, b, c = roll(7), roll(7), roll(8)
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_bad_inputs_raise_value_errors():
+    env = KSControlEnv(num_envs=4)
+    env.reset()
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(4, 7))
+    with pytest.raises(ValueError, match="floating"):
+        env.step(torch.zeros(4, 8, dtype=torch.long))
+    with pytest.raises(ValueError, match="device"):
+        env.step(torch.zeros(4, 8, device="meta"))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(torch.full((4, 8), float("nan")))
+    with pytest.raises(ValueError, match="torch.Tensor"):
+        env.step([[0.0] * 8] * 4)
+    with pytest.raises(ValueError, match="case"):
+        KSControlEnv(case=4)
+    with pytest.raises(ValueError, match="mu"):
+        KSControlEnv(num_envs=2, mu=[0.1, float("inf")]).reset()
+    with pytest.raises(ValueError, match="mu"):
+        env.reset(mu=[0.1, 0.2])
+
+
+def test_nan_action_does_not_corrupt_state():
+    env = KSControlEnv(num_envs=2, seed=0)
+    env.reset()
+    with pytest.raises(ValueError):
+        env.step(torch.tensor([[float("nan")] * 8, [0.0] * 8]))
+    assert torch.isfinite(env.v).all()
