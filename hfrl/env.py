@@ -320,3 +320,23 @@ class KSControlEnv:
         self._step_count = int(sd["step_count"])
         self.generator.set_state(sd["generator"])
         self._needs_reset = False
+
+
+def measure_throughput(num_envs: int, n_steps: int = 50, device="cpu", warmup: int = 5, **env_kwargs) -> float:
+    """Control steps per second (summed over envs; 4 solver steps each) for random actions."""
+    import time
+
+    env = KSControlEnv(num_envs=num_envs, device=device, seed=0, **env_kwargs)
+    env.reset()
+    g = torch.Generator(device=env.device).manual_seed(0)
+    a = torch.rand(num_envs, env.n_actuators, generator=g, device=env.device) * 2 - 1
+    for _ in range(warmup):
+        env.step(a)
+    if env.device.type == "cuda":
+        torch.cuda.synchronize(env.device)
+    t = time.perf_counter()
+    for _ in range(n_steps):
+        env.step(a)
+    if env.device.type == "cuda":
+        torch.cuda.synchronize(env.device)
+    return n_steps * num_envs / (time.perf_counter() - t)

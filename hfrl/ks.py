@@ -323,3 +323,36 @@ def leading_lyapunov_exponent(ks: KuramotoSivashinsky, y0: torch.Tensor, t_trans
         log_sum += torch.log(sep[:, 0] / eps).to(torch.float64)
         w = v + (w - v) * (eps / sep)
     return log_sum / (n_r * steps_r * ks.dt)
+
+
+def attractor_statistics(ks: KuramotoSivashinsky, batch: int = 16, t_transient: float = 100.0,
+                         t_total: float = 500.0, sample_every: float = 1.0, forcing=None, seed: int = 0) -> dict:
+    """Space–time statistics of the (forced) attractor from ``batch`` random initial fields.
+
+    Returns mean of y², y_rms, max|y| and the per-trajectory means of y² (their spread is a
+    finite-time error bar)."""
+    f_hat = ks.forcing_to_spectral(forcing)
+    g = torch.Generator().manual_seed(seed)
+    v = ks.step_spectral(ks.to_spectral(random_fields(ks, batch, generator=g)), f_hat, round(t_transient / ks.dt), mean=0.0)
+    k = max(1, round(sample_every / ks.dt))
+    e, mx = [], torch.zeros((), dtype=torch.float64)
+    for _ in range(max(1, round(t_total / (k * ks.dt)))):
+        v = ks.step_spectral(v, f_hat, k, mean=0.0)
+        e.append(ks.energy(v).double())
+        mx = torch.maximum(mx, ks.to_physical(v).abs().max().double().cpu())
+    per = torch.stack(e).mean(0).cpu()
+    return {"mean_sq": per.mean().item(), "rms": per.mean().sqrt().item(), "max_abs": mx.item(),
+            "per_trajectory_mean_sq": per.tolist()}
+
+
+def self_convergence(y0: torch.Tensor, forcing, T: float, dts, L: float = 22.0, N: int = 64, refine: int = 16,
+                     mean=0.0) -> list[float]:
+    """Max spectral error at time T for each dt against the same scheme run at min(dts)/``refine``.
+
+    (The test suite checks against an independent DOP853 solution instead; this self-convergence
+    study is what notebook 01 plots.)"""
+    def run(h):
+        ks = KuramotoSivashinsky(L=L, N=N, dt=h, dtype=torch.float64)
+        return ks.step_spectral(ks.to_spectral(y0.double()), ks.forcing_to_spectral(forcing), round(T / h), mean=mean)
+    ref = run(min(dts) / refine)
+    return [(run(h) - ref).abs().max().item() for h in dts]

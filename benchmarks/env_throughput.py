@@ -1,0 +1,85 @@
+"""Env throughput: control steps/s (4 ETDRK4 solver steps each, float32, 3/2 de-aliasing).
+
+Prints hfrl's batched env for B = 1, 64, 1024, 16384 on the chosen device and, measured in the same run,
+a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline.
+
+    .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+import torch
+
+from hfrl.env import MU_TRAIN, measure_throughput, periodic_gaussian_actuators
+
+
+def numpy_loop_throughput(n_envs: int = 8, n_ctrl: int = 50, N: int = 64, L: float = 22.0, h: float = 0.05) -> float:
+    """Baseline: the textbook Kassam–Trefethen ETDRK4 in numpy, stepping envs one after another."""
+    x = L * np.arange(N) / N
+    k = 2 * np.pi * np.fft.rfftfreq(N, d=L / N)
+    Lk = k**2 - k**4
+    E, E2 = np.exp(h * Lk), np.exp(h * Lk / 2)
+    r = np.exp(1j * np.pi * (np.arange(1, 33) - 0.5) / 16)
+    LR = h * Lk[:, None] + r[None, :]
+    Q = h * np.real(np.mean((np.exp(LR / 2) - 1) / LR, axis=1))
+    f1 = h * np.real(np.mean((-4 - LR + np.exp(LR) * (4 - 3 * LR + LR**2)) / LR**3, axis=1))
+    f2 = h * np.real(np.mean((2 + LR + np.exp(LR) * (-2 + LR)) / LR**3, axis=1))
+    f3 = h * np.real(np.mean((-4 - 3 * LR - LR**2 + np.exp(LR) * (4 - LR)) / LR**3, axis=1))
+    g = -0.5j * k
+    g[-1] = 0
+    M = 3 * N // 2
+    G = periodic_gaussian_actuators(torch.tensor(x), L).numpy()
+
+    def nl(v):
+        vp = np.zeros(M // 2 + 1, complex)
+        vp[: N // 2 + 1] = v
+        u = np.fft.irfft(vp, n=M) * (M / N)
+        return g * np.fft.rfft(u * u)[: N // 2 + 1] * (N / M)
+
+    rng = np.random.default_rng(0)
+    states = [np.fft.rfft(np.sin(2 * np.pi * x / L + rng.random())) for _ in range(n_envs)]
+    t = time.perf_counter()
+    for _ in range(n_ctrl):
+        for i in range(n_envs):
+            u = rng.uniform(-1, 1, 8)
+            fh = np.fft.rfft(MU_TRAIN[i % 19] * np.cos(4 * np.pi * x / L) + u @ G)
+            v = states[i]
+            for _ in range(4):
+                Nv = nl(v) + fh
+                a = E2 * v + Q * Nv
+                Na = nl(a) + fh
+                b = E2 * v + Q * Na
+                Nb = nl(b) + fh
+                c = E2 * a + Q * (2 * Nb - Nv)
+                Nc = nl(c) + fh
+                v = E * v + Nv * f1 + 2 * (Na + Nb) * f2 + Nc * f3
+                v[0] = 0
+            u_phys = np.fft.irfft(v, n=N)
+            _ = -(L / N) * (u_phys @ u_phys)
+            states[i] = v
+    return n_envs * n_ctrl / (time.perf_counter() - t)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
+    p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384], help="batch sizes B")
+    p.add_argument("--steps", type=int, default=40, help="control steps timed per size")
+    a = p.parse_args()
+    name = torch.cuda.get_device_name(a.device) if a.device.startswith("cuda") else platform.processor() or platform.machine()
+    print(f"device: {a.device} ({name}); torch {torch.__version__}; threads {torch.get_num_threads()}")
+    base = numpy_loop_throughput()
+    print(f"numpy per-env loop (baseline): {base:,.0f} control-steps/s")
+    for B in a.sizes:
+        steps = a.steps if B <= 4096 else max(5, a.steps // 4)
+        r = measure_throughput(B, steps, a.device)
+        print(f"hfrl KSControlEnv B={B:>6}: {r:>12,.0f} control-steps/s   ({r / base:,.0f}x baseline)")
+
+
+if __name__ == "__main__":
+    main()
