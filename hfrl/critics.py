@@ -88,15 +88,58 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, kappa: float =
     p = pred if pred.dim() == 3 else pred[None]
     _check("pred", p.dim() == 3 and p.shape[1] == target.shape[0], f"(2, {target.shape[0]}, M) or "
            f"({target.shape[0]}, M)", tuple(pred.shape))
-    M = p.shape[-1]
-    tau = (torch.arange(M, dtype=p.dtype, device=p.device) + 0.5) / M
-    delta = target.detach()[None, :, None, :] - p[..., None]  # (C, B, M, K)
-    weight = (tau[:, None] - (delta.detach() < 0).to(p.dtype)).abs()
-    per = weight * huber(delta, kappa)
-    per_sample = per.sum((-1, -2))  # (C, B)
-    if reduction == "mean":
-        per_sample = per_sample / (M * target.shape[1])
-    return per_sample.mean(1).sum()
+    return _QuantileHuber.apply(p, target.detach(), float(kappa), reduction == "mean")
+
+
+class _QuantileHuber(torch.autograd.Function):
+    """Exact quantile Huber loss in O(B·M·log K) instead of O(B·M·K) elementwise work.
+
+    For fixed (i, m), δ_j = Y_j − q is monotone in the sorted targets, so the four pieces of ρ_τ
+    (δ < −κ, −κ ≤ δ < 0, 0 ≤ δ ≤ κ, δ > κ) are contiguous index ranges found by ``searchsorted``; each piece
+    is a polynomial in q with coefficients given by prefix sums of Y and Y² over its range. At paper scale
+    this replaces a 2×32768×25×45 (≈ 300 MB) difference tensor with a few (2, B, M) tensors. Prefix sums
+    are taken around the per-sample target mean so the quadratic pieces lose little to cancellation. The gradient w.r.t. the predictions is computed in the same pass and saved.
+    """
+
+    @staticmethod
+    def forward(ctx, p, target, kappa, mean):
+        C, B, M = p.shape
+        K = target.shape[1]
+        wd = p.dtype  # centring keeps float32 prefix sums accurate (see test_quantile_huber_float32_*)
+        Y = torch.sort(target, dim=1).values.to(wd)
+        c = Y.mean(1, keepdim=True)
+        Y = (Y - c).contiguous()  # (B, K), centred
+        zero = Y.new_zeros(B, 1)
+        P1 = torch.cat([zero, torch.cumsum(Y, 1)], 1)  # (B, K+1)
+        P2 = torch.cat([zero, torch.cumsum(Y * Y, 1)], 1)
+        q = (p.to(wd) - c[None]).permute(1, 0, 2).reshape(B, C * M).contiguous()  # (B, C·M)
+        k = float(kappa)
+        n = C * M
+        # one search for the three break points; at an exact tie both neighbouring pieces agree in value and
+        # slope (ρ is C¹ at δ = ±κ and zero with zero slope at δ = 0), so left/right placement is immaterial
+        idx = torch.searchsorted(Y, torch.cat([q - k, q, q + k], 1))  # (B, 3n)
+        cnt = idx.to(wd)
+        A = P1.gather(1, idx)
+        Q = P2.gather(1, idx)
+        n1, n2, n3 = cnt[:, :n], cnt[:, n:2 * n], cnt[:, 2 * n:]
+        A1, A2, A3 = A[:, :n], A[:, n:2 * n], A[:, 2 * n:]
+        nb, s1b, s2b = n2 - n1, A2 - A1, Q[:, n:2 * n] - Q[:, :n]  # −κ ≤ δ < 0
+        nc, s1c, s2c = n3 - n2, A3 - A2, Q[:, 2 * n:] - Q[:, n:2 * n]  # 0 ≤ δ ≤ κ
+        nd, s1d = K - n3, P1[:, -1:] - A3  # δ > κ ;  δ < −κ: count n1, sum A1
+        tau = ((torch.arange(M, dtype=wd, device=p.device) + 0.5) / M).repeat(C)[None]  # (1, C·M)
+        loss = ((1 - tau) * (k * (n1 * q - A1 - 0.5 * k * n1) + 0.5 * (s2b - 2 * q * s1b + nb * q * q))
+                + tau * (0.5 * (s2c - 2 * q * s1c + nc * q * q) + k * (s1d - nd * q - 0.5 * k * nd)))
+        scale = 1.0 / B / (M * K if mean else 1)
+        if ctx.needs_input_grad[0]:
+            grad = (1 - tau) * (k * n1 + nb * q - s1b) + tau * (nc * q - s1c - k * nd)
+            grad = grad.reshape(B, C, M).permute(1, 0, 2) * scale
+            ctx.save_for_backward(grad)
+        return loss.sum() * scale
+
+    @staticmethod
+    def backward(ctx, g):
+        (grad,) = ctx.saved_tensors
+        return g * grad, None, None, None
 
 
 def smoothed_target_action(action: torch.Tensor, noise_std: float = 0.2, noise_clip: float = 0.5,

@@ -129,3 +129,56 @@ def test_smoothed_target_action_bounds():
     out = smoothed_target_action(a, 0.2, 0.5, generator=g)
     assert out.max() <= 1.0 and out.min() >= 0.4 - 1e-6
     assert (out - a).abs().max() <= 0.5 + 1e-6
+
+
+def _dense_reference(pred, target, kappa=1.0):
+    """Direct transcription of the paper's equation: (1/B) Σ_i Σ_m Σ_j |τ̂_m − 1[δ<0]| L_κ(δ)."""
+    M = pred.shape[-1]
+    tau = (torch.arange(M, dtype=pred.dtype) + 0.5) / M
+    total = 0.0
+    for c in range(pred.shape[0]):
+        d = target[:, None, :] - pred[c][:, :, None]
+        w = (tau[None, :, None] - (d < 0).to(pred.dtype)).abs()
+        h = torch.where(d.abs() <= kappa, 0.5 * d ** 2, kappa * (d.abs() - 0.5 * kappa))
+        total = total + (w * h).sum() / pred.shape[1]
+    return total
+
+
+@pytest.mark.parametrize("kappa", [1.0, 0.3])
+def test_quantile_huber_matches_dense_reference_with_ties(kappa):
+    torch.manual_seed(2)
+    pred = (torch.randn(2, 9, 5, dtype=torch.float64) * 2).round(decimals=1)
+    target = (torch.randn(9, 7, dtype=torch.float64) * 2).round(decimals=1)  # ties with pred and κ edges
+    target[0, :3] = pred[0, 0, 0]
+    target[1, 0] = pred[1, 1, 2] + kappa
+    target[2, 0] = pred[0, 2, 1] - kappa
+    target = target[:, torch.randperm(7)]  # unsorted input is allowed
+    p1 = pred.clone().requires_grad_(True)
+    p2 = pred.clone().requires_grad_(True)
+    l1 = quantile_huber_loss(p1, target, kappa=kappa)
+    l2 = _dense_reference(p2, target, kappa)
+    torch.testing.assert_close(l1, l2, rtol=1e-12, atol=1e-12)
+    l1.backward()
+    l2.backward()
+    torch.testing.assert_close(p1.grad, p2.grad, rtol=1e-12, atol=1e-12)
+
+
+def test_quantile_huber_float32_large_offsets():
+    torch.manual_seed(3)
+    pred = (torch.randn(2, 64, 25) - 300.0)  # return-scale offsets: no cancellation error in float32
+    target = torch.randn(64, 45) - 300.0
+    torch.testing.assert_close(quantile_huber_loss(pred, target), _dense_reference(pred.double(), target.double()).float(),
+                               rtol=1e-5, atol=1e-4)
+
+
+def test_quantile_huber_float32_wide_targets():
+    torch.manual_seed(4)
+    pred = torch.randn(2, 64, 25) * 30 - 100
+    target = torch.randn(64, 45) * 30 - 100  # spread 30 around −100
+    ref = _dense_reference(pred.double(), target.double())
+    torch.testing.assert_close(quantile_huber_loss(pred, target).double(), ref, rtol=1e-5, atol=1e-3)
+    p = pred.clone().requires_grad_(True)
+    quantile_huber_loss(p, target).backward()
+    p2 = pred.double().requires_grad_(True)
+    _dense_reference(p2, target.double()).backward()
+    torch.testing.assert_close(p.grad.double(), p2.grad, rtol=1e-4, atol=1e-5)
