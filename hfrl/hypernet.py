@@ -91,7 +91,8 @@ class HyperConfig:
     kan_basis: int = 8  # K sinusoidal basis functions per ActNet layer
     kan_eps: float = 1e-5  # eps in the basis normalisation sqrt(Var + eps)
     spectral_norm: bool = True
-    sn_init_iters: int = 10  # power iterations at construction (then one per training forward)
+    sn_init_iters: int = 3  # power iterations at construction (then one per training forward; σ estimate
+    # reaches ≈0.91 of the true σ after 3, 0.97 after 10, 0.99 after 30 — slow MP-spectrum convergence)
     s_init_std: float = 0.01  # std of s_ℓ - 1 at init
     b_init_std: float = 0.01  # std of b_ℓ at init
 
