@@ -24,10 +24,16 @@ was started; nbmake in CI: the build folder), so they locate files with :func:`r
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Dict, Optional, Tuple
 
-__all__ = ["PROFILES", "PROFILE_ENV_VAR", "resolve_profile", "repo_root", "figures_dir"]
+__all__ = ["PROFILES", "PROFILE_ENV_VAR", "resolve_profile", "repo_root", "figures_dir", "TrainConfig",
+           "make_config", "ENCODERS", "CRITICS", "CASES", "MU_TRAIN", "MU_TEST"]
 
 #: The concrete profiles, smallest first.
 PROFILES = ("smoke", "cpu", "paper")
@@ -86,3 +92,259 @@ def figures_dir() -> Path:
     path = repo_root() / "figures"
     path.mkdir(exist_ok=True)
     return path
+
+
+# ============================================================================================================
+# Training configuration (issue 4 §4; paper §2.4–2.5, Algorithm 1, Appendix A Table 4)
+# ============================================================================================================
+#: Values duplicated from hfrl.env / hfrl.hypernet so that importing the config costs no torch import.
+ENCODERS = ("mlp", "fourier", "kan", "concat")
+CRITICS = ("tqc", "td3")
+CASES = (1, 2, 3)
+MU_TRAIN: Tuple[float, ...] = tuple(round(-0.225 + 0.025 * k, 4) for k in range(19))
+MU_TEST: Tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.1125, -0.25)
+DTYPES = ("float32", "float64")
+REWARD_SCALES = ("return", "reward", "none")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run depends on (environment, networks, algorithm, budget, evaluation).
+
+    Counts of "env steps" are *transitions* summed over the parallel environments, as the paper counts its
+    7.5·10⁶ budget (Table 2); one vectorised step of ``num_envs`` envs is ``num_envs`` env steps.
+    Defaults are the paper's Table 4; :func:`make_config` gives the ``paper``/``cpu``/``smoke`` profiles.
+    Call :meth:`validate` (``make_config`` does) — bad values raise ValueError naming the field.
+    """
+
+    # ---- environment (§2.1, §2.4)
+    case: int = 1
+    num_envs: int = 1024
+    mu_grid: Tuple[float, ...] = MU_TRAIN
+    episode_steps: int = 250
+    burn_in: int = 100
+    staggered: bool = True
+    env_kwargs: Dict[str, Any] = field(default_factory=dict)  # further KSControlEnv keyword arguments
+    # ---- networks (§2.3, Appendix B): build_agent(encoder, critic, n_quantiles=..., **agent_kwargs)
+    encoder: str = "mlp"
+    critic: str = "tqc"
+    agent_kwargs: Dict[str, Any] = field(default_factory=dict)  # HyperConfig overrides (widths, hidden, ...)
+    # ---- algorithm (Algorithm 1, Table 4)
+    gs: int = 2  # gradient steps per vectorised env step
+    batch_size: int = 32768
+    buffer_size: int = 4_000_000  # transitions in total (per env: buffer_size // num_envs)
+    n_step: int = 3
+    gamma: float = 0.99
+    tau: float = 0.01
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    weight_decay: float = 0.01  # AdamW (torch default; the paper does not give it)
+    lr_final_fraction: float = 0.0  # cosine annealing ends at lr · this (eta_min)
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    explore_noise: float = 0.05
+    random_fraction: float = 0.05  # share of total_env_steps taken with uniform random actions
+    learning_starts: Optional[int] = None  # env steps before the first update; None → batch_size (at least)
+    policy_delay: int = 2
+    n_quantiles: int = 25
+    top_drop: int = 5
+    max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
+    obs_norm: bool = True  # Welford z-score of observations (§2.4)
+    reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
+    # ---- budget and evaluation (§2.5)
+    total_env_steps: int = 7_500_000
+    eval_every: int = 250_000  # env steps between periodic evaluations
+    eval_episodes: int = 10
+    test_episodes: int = 10
+    final_test: bool = True
+    # ---- execution
+    device: str = "cpu"
+    dtype: str = "float32"
+    seed: int = 0
+    num_threads: int = 0  # torch.set_num_threads for the run; 0 → leave torch's setting
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def vector_steps(self) -> int:
+        """Vectorised env steps of the run (⌈total_env_steps / num_envs⌉)."""
+        return -(-self.total_env_steps // self.num_envs)
+
+    @property
+    def random_steps(self) -> int:
+        """Vectorised steps with uniform random actions."""
+        return int(math.ceil(self.random_fraction * self.vector_steps))
+
+    @property
+    def capacity_per_env(self) -> int:
+        return max(self.buffer_size // self.num_envs, 1)
+
+    @property
+    def learning_starts_steps(self) -> int:
+        """Vectorised steps collected before the first gradient step: enough complete n-step windows to
+        sample ``batch_size`` from (``learning_starts`` env steps if larger)."""
+        want = max(self.batch_size, self.learning_starts or 0)
+        return -(-want // self.num_envs) + self.n_step - 1
+
+    @property
+    def eval_every_steps(self) -> int:
+        return max(1, -(-self.eval_every // self.num_envs))
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> "TrainConfig":
+        """Raise ValueError naming the first invalid field and its allowed range; return self."""
+
+        def bad(name, allowed):
+            raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
+
+        def is_int(v):
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def is_num(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        if self.case not in CASES:
+            bad("case", f"one of {CASES}")
+        if self.encoder not in ENCODERS:
+            bad("encoder", f"one of {ENCODERS}")
+        if self.critic not in CRITICS:
+            bad("critic", f"one of {CRITICS}")
+        if self.dtype not in DTYPES:
+            bad("dtype", f"one of {DTYPES}")
+        if self.reward_scale not in REWARD_SCALES:
+            bad("reward_scale", f"one of {REWARD_SCALES}")
+        if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
+            bad("mu_grid", "a non-empty tuple of finite numbers")
+        for name in ("num_envs", "episode_steps", "gs", "batch_size", "buffer_size", "n_step", "policy_delay",
+                     "n_quantiles", "total_env_steps", "eval_every", "eval_episodes", "test_episodes"):
+            if not is_int(getattr(self, name)) or getattr(self, name) < 1:
+                bad(name, "an int >= 1")
+        for name in ("burn_in", "top_drop", "num_threads", "seed"):
+            if not is_int(getattr(self, name)) or getattr(self, name) < 0:
+                bad(name, "an int >= 0")
+        if self.learning_starts is not None and (not is_int(self.learning_starts) or self.learning_starts < 0):
+            bad("learning_starts", "None or an int >= 0")
+        for name in ("staggered", "obs_norm", "final_test"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "True or False")
+        for name in ("gamma", "tau", "random_fraction", "lr_final_fraction"):
+            v = getattr(self, name)
+            if not is_num(v) or not 0.0 <= v <= 1.0:
+                bad(name, "a number in [0, 1]")
+        for name in ("actor_lr", "critic_lr"):
+            v = getattr(self, name)
+            if not is_num(v) or v <= 0:
+                bad(name, "a finite number > 0")
+        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
+            v = getattr(self, name)
+            if not is_num(v) or v < 0:
+                bad(name, "a finite number >= 0")
+        if self.critic == "tqc" and self.top_drop >= 2 * self.n_quantiles:
+            bad("top_drop", f"an int in [0, 2·n_quantiles) = [0, {2 * self.n_quantiles})")
+        if not isinstance(self.env_kwargs, dict) or not isinstance(self.agent_kwargs, dict):
+            bad("env_kwargs" if not isinstance(self.env_kwargs, dict) else "agent_kwargs", "a dict")
+        if "n_quantiles" in self.agent_kwargs:
+            bad("agent_kwargs", "HyperConfig overrides other than n_quantiles (set TrainConfig.n_quantiles)")
+        if not isinstance(self.device, str) or not self.device:
+            bad("device", "a torch device string such as 'cpu' or 'cuda'")
+        # buffer and batch consistency
+        if self.capacity_per_env < self.n_step + 1:
+            bad("buffer_size", f"at least num_envs·(n_step+1) = {self.num_envs * (self.n_step + 1)} transitions")
+        if self.batch_size > self.buffer_size:
+            bad("batch_size", f"an int in [1, buffer_size={self.buffer_size}]")
+        if self.learning_starts_steps >= self.vector_steps:
+            bad("batch_size", f"small enough that updates start before the budget ends: the buffer must hold "
+                              f"batch_size (and learning_starts) transitions after "
+                              f"{self.learning_starts_steps} vector steps, but the run has only {self.vector_steps} "
+                              f"(total_env_steps={self.total_env_steps}, num_envs={self.num_envs})")
+        start_content = (min(self.learning_starts_steps, self.capacity_per_env) - self.n_step + 1) * self.num_envs
+        if self.batch_size > start_content:
+            bad("batch_size", f"at most the buffer content when updates start ({start_content} sampleable "
+                              f"transitions with capacity {self.capacity_per_env} per env)")
+        return self
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-serialisable dict (tuples become lists)."""
+        d = dataclasses.asdict(self)
+        d["mu_grid"] = list(self.mu_grid)
+        return json.loads(json.dumps(d))  # deep copy, JSON-clean
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
+        """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig field(s) {unknown}; allowed: {sorted(names)}")
+        d = dict(d)
+        if "mu_grid" in d:
+            d["mu_grid"] = tuple(float(m) for m in d["mu_grid"])
+        for key in ("env_kwargs", "agent_kwargs"):
+            if key in d:
+                d[key] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(d[key]).items()}
+        return cls(**d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TrainConfig":
+        return cls.from_dict(json.loads(text))
+
+    def replace(self, **changes) -> "TrainConfig":
+        return dataclasses.replace(self, **changes).validate()
+
+
+#: Profile overrides of the TrainConfig defaults (the defaults are the paper's Table 4).
+PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
+    # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
+    "paper": dict(),
+    # Two CPU cores, ≤ 15 min. Small hypernetworks (z of 64 entries, target hidden width 128).
+    "cpu": dict(num_envs=64, batch_size=1024, buffer_size=200_000, total_env_steps=192_000, eval_every=16_000,
+                eval_episodes=2, test_episodes=4, agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
+                                                                    fourier_features=32, kan_basis=4)),
+    # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
+    "smoke": dict(num_envs=8, batch_size=32, buffer_size=4096, total_env_steps=8 * 40, eval_every=8 * 20,
+                  random_fraction=0.25, episode_steps=16, burn_in=8, eval_episodes=1, test_episodes=1,
+                  agent_kwargs=dict(widths=(8, 16), blocks_per_stage=1, hidden=16, fourier_features=8, kan_basis=2,
+                                    sn_init_iters=1)),
+}
+
+
+def _coerce(name: str, value: str):
+    """Parse a ``--set field=value`` string into the field's type (JSON first, then plain string)."""
+    try:
+        v = json.loads(value)
+    except json.JSONDecodeError:
+        v = value
+    if name == "mu_grid" and isinstance(v, list):
+        v = tuple(float(m) for m in v)
+    if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm") and isinstance(v, int) \
+            and not isinstance(v, bool):
+        v = float(v)
+    if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():
+        v = int(v)
+    return v
+
+
+def make_config(profile: str = "auto", **overrides) -> TrainConfig:
+    """The validated TrainConfig of ``profile`` (``"auto"`` resolves as :func:`resolve_profile`) with field
+    ``overrides``. ``agent_kwargs``/``env_kwargs`` overrides are merged into the profile's dicts. String values
+    (from ``--set field=value``) are parsed as JSON where possible. Unknown fields raise ValueError."""
+    profile = resolve_profile(profile)
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"unknown TrainConfig field(s) {unknown}; allowed: {sorted(names)}")
+    kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
+    for k, v in overrides.items():
+        if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale"):
+            v = _coerce(k, v)
+        if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
+            kw[k] = {**kw.get(k, {}), **v}
+        else:
+            kw[k] = v
+    if isinstance(kw.get("mu_grid"), list):
+        kw["mu_grid"] = tuple(kw["mu_grid"])
+    return TrainConfig(**kw).validate()
