@@ -123,18 +123,25 @@ class _QuantileHuber(torch.autograd.Function):
         Q = P2.gather(1, idx)
         n1, n2, n3 = cnt[:, :n], cnt[:, n:2 * n], cnt[:, 2 * n:]
         A1, A2, A3 = A[:, :n], A[:, n:2 * n], A[:, 2 * n:]
-        nb, s1b, s2b = n2 - n1, A2 - A1, Q[:, n:2 * n] - Q[:, :n]  # −κ ≤ δ < 0
+        nb, s1b, s2b = n2 - n1, A2 - A1, Q[:, n:2 * n] - Q[:, :n]  # −κ ≤ δ < 0 (count, ΣY, ΣY²)
         nc, s1c, s2c = n3 - n2, A3 - A2, Q[:, 2 * n:] - Q[:, n:2 * n]  # 0 ≤ δ ≤ κ
-        nd, s1d = K - n3, P1[:, -1:] - A3  # δ > κ ;  δ < −κ: count n1, sum A1
+        # δ < −κ: count n1, ΣY = A1;  δ > κ: count K − n3, ΣY = ΣY_total − A3
         tau = ((torch.arange(M, dtype=wd, device=p.device) + 0.5) / M).repeat(C)[None]  # (1, C·M)
-        loss = ((1 - tau) * (k * (n1 * q - A1 - 0.5 * k * n1) + 0.5 * (s2b - 2 * q * s1b + nb * q * q))
-                + tau * (0.5 * (s2c - 2 * q * s1c + nc * q * q) + k * (s1d - nd * q - 0.5 * k * nd)))
+        # d/dq of the δ < 0 pieces and of the δ ≥ 0 pieces; ρ weights them by (1 − τ) and τ (lerp)
+        gneg = torch.addcmul(n1 * k - s1b, nb, q)  # κ n1 + nb q − ΣY_b
+        gpos = torch.addcmul(n3 * k - s1c - k * K, nc, q)  # nc q − ΣY_c − κ (K − n3)
+        # values: Lneg = q (gneg − ½ nb q) − κ A1 − ½κ² n1 + ½ ΣY²_b
+        #         Lpos = q (gpos − ½ nc q) + ½ ΣY²_c + κ (ΣY − A3) + ½κ² n3 − ½κ² K
+        lneg = torch.addcmul(gneg, nb, q, value=-0.5).mul_(q).add_(s2b, alpha=0.5).sub_(A1, alpha=k)
+        lneg.sub_(n1, alpha=0.5 * k * k)
+        lpos = torch.addcmul(gpos, nc, q, value=-0.5).mul_(q).add_(s2c, alpha=0.5).add_(P1[:, -1:] - A3, alpha=k)
+        lpos.add_(n3, alpha=0.5 * k * k)
+        loss = torch.lerp(lneg, lpos, tau).sum() - 0.5 * k * k * K * B * tau.sum()
         scale = 1.0 / B / (M * K if mean else 1)
         if ctx.needs_input_grad[0]:
-            grad = (1 - tau) * (k * n1 + nb * q - s1b) + tau * (nc * q - s1c - k * nd)
-            grad = grad.reshape(B, C, M).permute(1, 0, 2) * scale
-            ctx.save_for_backward(grad)
-        return loss.sum() * scale
+            grad = torch.lerp(gneg, gpos, tau).mul_(scale)
+            ctx.save_for_backward(grad.reshape(B, C, M).permute(1, 0, 2))
+        return loss * scale
 
     @staticmethod
     def backward(ctx, g):

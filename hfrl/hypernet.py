@@ -190,6 +190,12 @@ class SNLinear(nn.Module):
                 for _ in range(init_iters):
                     self._power_step(F.normalize(self.weight @ self._sn_v, dim=0))
 
+    def __getstate__(self):
+        # the reusable gradient buffer is scratch memory: deepcopy (target networks) and pickling skip it
+        state = self.__dict__.copy()
+        state.pop("_grad_buf", None)
+        return state
+
     @torch.no_grad()
     def _power_step(self, u: torch.Tensor) -> None:
         self._sn_v.copy_(F.normalize(self.weight.t() @ u, dim=0, eps=1e-12))
@@ -201,13 +207,55 @@ class SNLinear(nn.Module):
         if not self.sn:
             return F.linear(x, self.weight * self.gain if self.gain != 1.0 else self.weight, self.bias)
         v = self._sn_v.to(x.dtype)
-        y = torch.cat([x, v[None]], 0) @ self.weight.t()  # (U+1, m): last row is W v
+        xa = torch.cat([x, v[None]], 0)
+        if self.weight.numel() >= _BIG_HEAD and self.weight.requires_grad and torch.is_grad_enabled():
+            y = _MatmulIntoGrad.apply(xa, self.weight, self)  # (U+1, m): last row is W v
+        else:
+            y = xa @ self.weight.t()
         wv = y[-1]
         u = F.normalize(wv.detach(), dim=0, eps=1e-12)
         sigma = torch.dot(u, wv)
         if self.training and torch.is_grad_enabled():
             self._power_step(u)  # one power iteration per training forward (= per generate call)
         return torch.addcmul(self.bias, y[:-1], (self.gain / sigma).expand(1))
+
+
+#: weights at least this large get their gradient written into a persistent per-module buffer (see below)
+_BIG_HEAD = 1 << 20
+
+
+class _MatmulIntoGrad(torch.autograd.Function):
+    """y = x Wᵀ whose backward writes dL/dW = gᵀ x straight into W.grad.
+
+    On CPU a fresh 70–75 MB gradient per big head and step is page-faulted in on every write, which made the
+    thin (K = U + 1) gradient GEMMs 4–5× slower than the same GEMM into warm memory. The module keeps one
+    buffer per head and reuses it whenever ``W.grad`` is None (``zero_grad(set_to_none=True)``, the
+    default); if ``W.grad`` already exists the gradient is accumulated in place, as autograd would do. The
+    gradient is delivered through ``.grad`` only (``loss.backward()``), not as a return value of
+    ``torch.autograd.grad`` — the trainer uses ``backward()``.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, module):
+        ctx.save_for_backward(x, weight)
+        ctx.module = module
+        return x @ weight.t()
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight = ctx.saved_tensors
+        gx = g @ weight if ctx.needs_input_grad[0] else None
+        param = ctx.module.weight
+        if param.grad is None:
+            buf = getattr(ctx.module, "_grad_buf", None)
+            if buf is None or buf.shape != param.shape or buf.dtype != param.dtype or buf.device != param.device:
+                buf = torch.empty_like(param)
+                ctx.module._grad_buf = buf
+            torch.mm(g.t(), x, out=buf)
+            param.grad = buf
+        else:
+            param.grad.addmm_(g.t(), x)
+        return gx, None, None
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -462,26 +510,47 @@ class _Groups:
 
 
 def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
-    # fold the per-neuron scale into the rows of W once per group (U·P work instead of B·width)
-    folded = [(W * s[:, :, None], b) for W, b, s in weights.layers]
+    # fold the per-neuron scale into the rows of W once per call (U·P work instead of B·width), and unbind
+    # per group once: indexing W[g] per group would make autograd zero-fill a full (U, out, in) gradient
+    # per group (O(U²·P)); unbind's backward stacks the U slices once.
+    folded = [(list((W * s[:, :, None]).unbind(0)), list(b.unbind(0))) for W, b, s in weights.layers]
 
     def fn(x, g):
         h = x
-        for (W, b), a in zip(folded, acts):
-            h = _act(a, torch.addmm(b[g], h, W[g].t()))
+        for (Ws, bs), a in zip(folded, acts):
+            h = _act(a, torch.addmm(bs[g], h, Ws[g].t()))
         return h
 
     return fn
 
 
+_GROUP_CACHE: dict = {}
+
+
+def _groups_for(mu_tilde: torch.Tensor, weights: GroupedWeights) -> _Groups:
+    """Grouping of a batch, cached for the most recent (μ̃ tensor, unique-μ̃ set) pair.
+
+    A training update evaluates several generated networks on the same batch μ̃ (target actor, target
+    critics, online critics, actor, critic 1): the sort is done once. The cache keeps a reference to the key
+    tensors, so identity and version checks cannot be fooled by freed-and-reused memory.
+    """
+    key = _GROUP_CACHE.get("key")
+    if (key is not None and key[0] is mu_tilde and key[1] == mu_tilde._version and key[2].shape == weights.mu.shape
+            and key[2].device == weights.mu.device and torch.equal(key[2], weights.mu)):
+        return _GROUP_CACHE["groups"]
+    groups = _Groups(weights.index_of(mu_tilde), weights.mu.numel())
+    _GROUP_CACHE["key"] = (mu_tilde, mu_tilde._version, weights.mu)
+    _GROUP_CACHE["groups"] = groups
+    return groups
+
+
 def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[GroupedWeights],
                     acts: Sequence[str]) -> List[torch.Tensor]:
     """Apply one or more generated networks (same grouping) to x (B, in); returns a list of (B, out)."""
-    idx = weights[0].index_of(mu_tilde)
-    groups = _Groups(idx, weights[0].mu.numel())
     for w in weights[1:]:
         if not torch.equal(w.mu, weights[0].mu):
             raise ValueError("all weights passed together must be generated for the same mu values")
+    groups = _groups_for(mu_tilde, weights[0])
     return groups.apply(x, [_net_fn(w, acts) for w in weights])
 
 
@@ -494,7 +563,9 @@ def _check_batch(name: str, x: torch.Tensor, width: int, batch: Optional[int] = 
 def _mu_vector(mu_tilde: torch.Tensor, batch: int) -> torch.Tensor:
     if not torch.is_tensor(mu_tilde):
         raise ValueError("mu_tilde must be a tensor of shape (B,) or (B, 1)")
-    mu = mu_tilde.reshape(-1) if (mu_tilde.dim() == 1 or (mu_tilde.dim() == 2 and mu_tilde.shape[1] == 1)) else None
+    # a (B,) tensor is passed through as is, so the grouping cache (keyed by tensor identity) hits
+    mu = mu_tilde if mu_tilde.dim() == 1 else (mu_tilde.reshape(-1) if mu_tilde.dim() == 2 and mu_tilde.shape[1] == 1
+                                               else None)
     if mu is None or mu.numel() != batch:
         raise ValueError(f"mu_tilde must have shape ({batch},) or ({batch}, 1), got {tuple(mu_tilde.shape)}")
     return mu

@@ -331,3 +331,42 @@ def test_runs_on_cuda():
     mu = torch.tensor([0.0, 1.0, 0.0], device="cuda")
     obs = torch.randn(3, 64, device="cuda")
     assert agent.q_values(obs, agent.act(obs, mu), mu).shape == (2, 3, 25)
+
+
+def test_grouping_cache_sees_in_place_changes():
+    torch.manual_seed(8)
+    agent = build_agent("mlp", **SMALL).eval()
+    obs = torch.randn(6, 64)
+    mu = torch.tensor([0.0, 1.0, 0.0, 2.0, 1.0, 2.0])
+    w = agent.actor_weights(torch.tensor([0.0, 1.0, 2.0]))
+    first = agent.act(obs, mu, w)
+    mu[0] = 2.0  # same tensor object, new contents: the cached grouping must not be reused
+    again = agent.act(obs, mu, w)
+    torch.testing.assert_close(again, agent.act(obs, mu.clone(), w))
+    torch.testing.assert_close(again[1:], first[1:])
+    assert not torch.allclose(again[0], first[0])
+
+
+def test_big_head_gradient_buffer_matches_autograd():
+    """Heads ≥ 2^20 weights write dW into a reused buffer; values, accumulation and deepcopy must be right."""
+    torch.manual_seed(9)
+    lin = SNLinear(1024, 1024, sn=True, init_iters=3, out_std=0.1, zero_bias=True).eval()
+    x = torch.randn(5, 1024)
+    ref_w = lin.weight.detach().clone().requires_grad_(True)
+    sigma = torch.linalg.vector_norm(ref_w @ lin._sn_v)  # same σ estimate (eval: no power step)
+
+    def ref_loss(w):
+        return ((x @ w.t()) * (lin.gain / torch.linalg.vector_norm(w @ lin._sn_v)) + lin.bias.detach()).pow(2).sum()
+
+    ref_loss(ref_w).backward()
+    lin(x).pow(2).sum().backward()
+    torch.testing.assert_close(lin.weight.grad, ref_w.grad, rtol=1e-4, atol=1e-6)
+    buf = lin.weight.grad
+    lin(x).pow(2).sum().backward()  # accumulates in place
+    torch.testing.assert_close(lin.weight.grad, 2 * ref_w.grad, rtol=1e-4, atol=1e-6)
+    lin.weight.grad = None  # zero_grad(set_to_none=True): the buffer is reused, not accumulated into
+    lin(x).pow(2).sum().backward()
+    assert lin.weight.grad.data_ptr() == buf.data_ptr()
+    torch.testing.assert_close(lin.weight.grad, ref_w.grad, rtol=1e-4, atol=1e-6)
+    assert "_grad_buf" not in copy.deepcopy(lin).__dict__
+    assert sigma > 0
