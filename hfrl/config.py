@@ -157,6 +157,9 @@ class TrainConfig:
     eval_episodes: int = 10
     test_episodes: int = 10
     final_test: bool = True
+    rollout_mu: Tuple[float, ...] = (-0.225, 0.0, 0.225)  # heatmap rollouts saved after the final test
+    rollout_steps: int = 1000  # T_heat (§2.4)
+    rollout_control_from: int = 500
     # ---- execution
     device: str = "cpu"
     dtype: str = "float32"
@@ -221,6 +224,12 @@ class TrainConfig:
         for name in ("burn_in", "top_drop", "num_threads", "seed"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, "an int >= 0")
+        if not isinstance(self.rollout_mu, tuple) or not all(is_num(m) for m in self.rollout_mu):
+            bad("rollout_mu", "a tuple of finite numbers (may be empty)")
+        if not is_int(self.rollout_steps) or self.rollout_steps < 1:
+            bad("rollout_steps", "an int >= 1")
+        if not is_int(self.rollout_control_from) or not 0 <= self.rollout_control_from <= self.rollout_steps:
+            bad("rollout_control_from", f"an int in [0, rollout_steps={self.rollout_steps}]")
         if self.learning_starts is not None and (not is_int(self.learning_starts) or self.learning_starts < 0):
             bad("learning_starts", "None or an int >= 0")
         for name in ("staggered", "obs_norm", "final_test"):
@@ -267,6 +276,7 @@ class TrainConfig:
         """JSON-serialisable dict (tuples become lists)."""
         d = dataclasses.asdict(self)
         d["mu_grid"] = list(self.mu_grid)
+        d["rollout_mu"] = list(self.rollout_mu)
         return json.loads(json.dumps(d))  # deep copy, JSON-clean
 
     @classmethod
@@ -277,8 +287,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown TrainConfig field(s) {unknown}; allowed: {sorted(names)}")
         d = dict(d)
-        if "mu_grid" in d:
-            d["mu_grid"] = tuple(float(m) for m in d["mu_grid"])
+        for key in ("mu_grid", "rollout_mu"):
+            if key in d:
+                d[key] = tuple(float(m) for m in d[key])
         for key in ("env_kwargs", "agent_kwargs"):
             if key in d:
                 d[key] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(d[key]).items()}
@@ -301,11 +312,12 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     "paper": dict(),
     # Two CPU cores, ≤ 15 min. Small hypernetworks (z of 64 entries, target hidden width 128).
     "cpu": dict(num_envs=64, batch_size=1024, buffer_size=200_000, total_env_steps=192_000, eval_every=16_000,
-                eval_episodes=2, test_episodes=4, agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
+                eval_episodes=10, test_episodes=4, agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
                                                                     fourier_features=32, kan_basis=4)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
     "smoke": dict(num_envs=8, batch_size=32, buffer_size=4096, total_env_steps=8 * 40, eval_every=8 * 20,
-                  random_fraction=0.25, episode_steps=16, burn_in=8, eval_episodes=1, test_episodes=1,
+                  random_fraction=0.25, episode_steps=16, burn_in=8, eval_episodes=2, test_episodes=1,
+                  rollout_mu=(0.0,), rollout_steps=12, rollout_control_from=6,
                   agent_kwargs=dict(widths=(8, 16), blocks_per_stage=1, hidden=16, fourier_features=8, kan_basis=2,
                                     sn_init_iters=1)),
 }
@@ -317,7 +329,7 @@ def _coerce(name: str, value: str):
         v = json.loads(value)
     except json.JSONDecodeError:
         v = value
-    if name == "mu_grid" and isinstance(v, list):
+    if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
                 "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm") and isinstance(v, int) \
@@ -345,6 +357,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
             kw[k] = {**kw.get(k, {}), **v}
         else:
             kw[k] = v
-    if isinstance(kw.get("mu_grid"), list):
-        kw["mu_grid"] = tuple(kw["mu_grid"])
+    for key in ("mu_grid", "rollout_mu"):
+        if isinstance(kw.get(key), list):
+            kw[key] = tuple(kw[key])
     return TrainConfig(**kw).validate()

@@ -1,0 +1,241 @@
+"""Run store (issue 4 §5): one folder per resolved training config, atomic files, safe checkpoints.
+
+Layout of ``<runs root>/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/``:
+
+* ``config.json`` — ``{"config": TrainConfig.to_dict(), "hash", "hfrl_version", "git_commit", "torch_version",
+  "device_name", "created"}``. The hash covers the config only, so the same config maps to the same folder.
+* ``metrics.csv`` — one row per periodic evaluation (:data:`METRIC_FIELDS`).
+* ``checkpoint.pt`` — everything for an exact resume (see :mod:`hfrl.trainer`), written after every eval.
+* ``test.json`` — the final test (:func:`hfrl.evaluate.final_test`); its presence marks a completed run.
+* ``rollouts/`` — heatmap rollouts (``mu_<μ>.npz``).
+
+The root is ``<repo root>/runs`` unless the environment variable ``HFRL_RUNS_DIR`` is set. Every file is
+written to a temporary file in the same folder and moved into place with :func:`os.replace`, so a killed
+process never leaves a half-written file. Checkpoints hold only tensors, dicts/lists/tuples of them and
+primitive values; they are loaded with ``torch.load(..., weights_only=True)`` and a file that needs
+arbitrary unpickling is refused with a ValueError.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import pickle
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import torch
+
+from .config import TrainConfig, repo_root
+
+__all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "config_hash", "run_name", "run_dir_for", "atomic_write",
+           "save_checkpoint", "load_checkpoint", "RunStore"]
+
+RUNS_ENV_VAR = "HFRL_RUNS_DIR"
+
+METRIC_FIELDS = ("n_eval", "env_steps", "vector_steps", "grad_steps", "wall_s", "train_return", "train_episodes",
+                 "eval_mean", "eval_min", "eval_max", "eval_std", "eval_terminated", "critic_loss", "actor_loss",
+                 "q_mean", "reward_scale", "actor_lr", "critic_lr")
+
+
+def runs_root() -> Path:
+    """``$HFRL_RUNS_DIR`` if set (relative paths are taken from the current directory), else ``<repo>/runs``."""
+    env = os.environ.get(RUNS_ENV_VAR, "")
+    return Path(env).resolve() if env else repo_root() / "runs"
+
+
+def config_hash(cfg: TrainConfig, length: int = 10) -> str:
+    """SHA-256 of the canonical JSON of the resolved config (first ``length`` hex digits)."""
+    text = json.dumps(cfg.to_dict(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+def run_name(cfg: TrainConfig) -> str:
+    return f"{cfg.encoder}-{cfg.critic}_gs{cfg.gs}_s{cfg.seed}_c{cfg.case}_{config_hash(cfg)}"
+
+
+def run_dir_for(cfg: TrainConfig) -> Path:
+    return runs_root() / run_name(cfg)
+
+
+def atomic_write(path: Path, data) -> None:
+    """Write bytes or str to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+_PRIMITIVES = (type(None), bool, int, float, str, torch.dtype, torch.device)
+
+
+def _check_safe(obj, where: str = "checkpoint") -> None:
+    if isinstance(obj, torch.Tensor) or isinstance(obj, _PRIMITIVES):
+        return
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, (str, int)):
+                raise ValueError(f"{where}: dict keys must be str or int, got {type(k).__name__}")
+            _check_safe(v, f"{where}[{k!r}]")
+        return
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_safe(v, f"{where}[{i}]")
+        return
+    raise ValueError(f"{where}: only tensors, dicts/lists/tuples and primitive values may be checkpointed, "
+                     f"got {type(obj).__name__}")
+
+
+def save_checkpoint(path: Path, obj: Dict[str, Any]) -> None:
+    """Atomically ``torch.save`` a checkpoint made of tensors / containers / primitives only."""
+    _check_safe(obj)
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write(Path(path), buf.getvalue())
+
+
+def load_checkpoint(path: Path, map_location="cpu") -> Dict[str, Any]:
+    """``torch.load(path, weights_only=True)``; a file that needs arbitrary unpickling → ValueError."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise ValueError(f"refusing to load checkpoint {path}: it contains objects other than tensors and "
+                         f"primitive values (weights_only=True load failed: {str(e).splitlines()[0]})") from e
+
+
+def _git_commit() -> Optional[str]:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo_root(), capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError, FileNotFoundError):
+        return None
+
+
+def _device_name(device: str) -> str:
+    d = torch.device(device)
+    if d.type == "cuda" and torch.cuda.is_available():
+        return torch.cuda.get_device_name(d)
+    return f"{d.type} ({os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads)"
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+class RunStore:
+    """Files of one run folder (see module docstring)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    config_path = property(lambda self: self.path / "config.json")
+    metrics_path = property(lambda self: self.path / "metrics.csv")
+    checkpoint_path = property(lambda self: self.path / "checkpoint.pt")
+    test_path = property(lambda self: self.path / "test.json")
+    rollouts_dir = property(lambda self: self.path / "rollouts")
+
+    # ---------------------------------------------------------------- config
+    def read_config(self) -> Optional[TrainConfig]:
+        if not self.config_path.is_file():
+            return None
+        return TrainConfig.from_dict(json.loads(self.config_path.read_text())["config"])
+
+    def init(self, cfg: TrainConfig) -> None:
+        """Create the folder and config.json; a folder holding a different config → ValueError."""
+        old = self.read_config()
+        if old is not None and old != cfg:
+            raise ValueError(f"run folder {self.path} belongs to a different config (hash "
+                             f"{config_hash(old)} != {config_hash(cfg)}); use another run_dir or force=True")
+        self.path.mkdir(parents=True, exist_ok=True)
+        if old is None:
+            meta = {"config": cfg.to_dict(), "hash": config_hash(cfg), "hfrl_version": _version(),
+                    "git_commit": _git_commit(), "torch_version": torch.__version__,
+                    "device_name": _device_name(cfg.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            atomic_write(self.config_path, json.dumps(meta, indent=2, sort_keys=True))
+
+    def clear(self) -> None:
+        """Remove results (for force=True); the folder itself stays."""
+        for p in (self.config_path, self.metrics_path, self.checkpoint_path, self.test_path):
+            if p.exists():
+                p.unlink()
+        if self.rollouts_dir.is_dir():
+            for f in self.rollouts_dir.iterdir():
+                f.unlink()
+
+    def is_complete(self) -> bool:
+        return self.test_path.is_file()
+
+    # ---------------------------------------------------------------- metrics
+    def write_metrics(self, rows: List[Dict[str, Any]]) -> None:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(METRIC_FIELDS), lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(r.get(k, "")) for k in METRIC_FIELDS})
+        atomic_write(self.metrics_path, buf.getvalue())
+
+    def read_metrics(self) -> List[Dict[str, Any]]:
+        if not self.metrics_path.is_file():
+            return []
+        with open(self.metrics_path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        out = []
+        for r in rows:
+            d = {}
+            for k, v in r.items():
+                try:
+                    d[k] = int(v) if k in ("n_eval", "env_steps", "vector_steps", "grad_steps", "train_episodes",
+                                           "eval_terminated") else float(v)
+                except ValueError:
+                    d[k] = v
+            out.append(d)
+        return out
+
+    # ---------------------------------------------------------------- test + rollouts
+    def write_test(self, test: Dict[str, Any]) -> None:
+        atomic_write(self.test_path, json.dumps(test, indent=2))
+
+    def read_test(self) -> Optional[Dict[str, Any]]:
+        return json.loads(self.test_path.read_text()) if self.test_path.is_file() else None
+
+    def write_rollout(self, name: str, arrays: Dict[str, Any]) -> Path:
+        import numpy as np
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        path = self.rollouts_dir / f"{name}.npz"
+        atomic_write(path, buf.getvalue())
+        return path
+
+    # ---------------------------------------------------------------- checkpoint
+    def save_checkpoint(self, obj: Dict[str, Any]) -> None:
+        save_checkpoint(self.checkpoint_path, obj)
+
+    def load_checkpoint(self, map_location="cpu") -> Optional[Dict[str, Any]]:
+        return load_checkpoint(self.checkpoint_path, map_location) if self.checkpoint_path.is_file() else None
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__

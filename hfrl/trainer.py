@@ -1,0 +1,416 @@
+"""FastTD3/TQC training loop of *hyperFastRL* — paper Algorithm 1 (§2.4), setup §2.5, Table 4.
+
+Read top to bottom, one vectorised env step of :meth:`Trainer.run`:
+
+1. act: for the first ``random_fraction`` of the budget uniform random actions in [−1, 1]^8; afterwards the
+   actor's weights are generated once from the envs' μ̃ (θ_π ← H_φ(μ̃)), u = softsign(π(ŷ; θ_π)) +
+   N(0, 0.05²), clipped to [−1, 1], where ŷ is the Welford z-scored observation;
+2. step all N_env envs (same-step auto-reset, staggered clocks); store the raw transition — with the terminal
+   observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.replay`);
+3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.normalizers`);
+4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows; generate the *target* actor and critic
+   weights once on the batch's unique μ̃; u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target
+   (pool both target critics' 25 atoms, sort, drop the top 5) or the TD3 min-target; generate the online
+   critic weights once, quantile-Huber (or MSE) loss, AdamW step, cosine LR step; every ``policy_delay``-th
+   gradient step generate the online actor weights once, maximise critic 1's mean quantile (critic weights
+   reused, detached), AdamW step, and Polyak-average (τ) all target hypernetworks;
+5. every ``eval_every`` env steps: periodic evaluation (:func:`hfrl.evaluate.periodic_eval`, deterministic
+   actor, the same obs normaliser), a ``metrics.csv`` row and a checkpoint (:mod:`hfrl.runs`).
+
+After the budget: the final test (:func:`hfrl.evaluate.final_test`) → ``test.json`` and heatmap rollouts.
+
+Reported returns are always raw env returns; the reward scale only enters the critic target
+(R⁽ⁿ⁾·scale). No host synchronisation in the hot loop except what the env/agent do internally (env action
+check, the hypernetwork's group counts); scalars (losses, returns) are accumulated on the device and read
+once per evaluation. Exact resume: the checkpoint holds agent, targets, optimisers, schedulers, normalisers,
+replay buffer, env state, every RNG state and the counters, so on CPU a resumed run reproduces an
+uninterrupted one bit for bit.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import torch
+
+from . import critics as C
+from . import runs
+from .config import TrainConfig
+from .env import KSControlEnv
+from .hypernet import build_agent, polyak_update
+from .normalizers import RewardScaler, RunningMeanStd
+from .replay import NStepReplay
+
+__all__ = ["Trainer", "RunResult", "train", "make_policy_for"]
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def make_policy_for(agent, obs_rms: Optional[RunningMeanStd]):
+    """Deterministic ``policy_for(env)`` of :mod:`hfrl.evaluate`: actor weights generated once for the env's μ̃
+    (regenerated if the env was reset with other μ), applied to the z-scored observation."""
+
+    def policy_for(env):
+        state = {"mu": env.mu, "pol": agent.policy_for(env.mu_tilde)}
+
+        def policy(obs):
+            if env.mu is not state["mu"]:
+                state["mu"], state["pol"] = env.mu, agent.policy_for(env.mu_tilde)
+            x = obs_rms.normalize(obs) if obs_rms is not None else obs
+            return state["pol"](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
+
+        return policy
+
+    return policy_for
+
+
+@dataclass
+class RunResult:
+    """What :func:`train` returns."""
+
+    run_dir: Path
+    config: TrainConfig
+    metrics: List[Dict[str, Any]]
+    test: Optional[Dict[str, Any]]
+    completed: bool
+    cached: bool = False
+    trainer: Optional["Trainer"] = field(default=None, repr=False)
+
+    @property
+    def final_eval(self) -> Optional[float]:
+        return self.metrics[-1]["eval_mean"] if self.metrics else None
+
+
+class Trainer:
+    """All state of one training run (see module docstring)."""
+
+    def __init__(self, cfg: TrainConfig, env_hook: Optional[Callable[[KSControlEnv], None]] = None):
+        self.cfg = cfg = cfg.validate()
+        self.device = dev = resolve_device(cfg.device)
+        self.dtype = _DTYPES[cfg.dtype]
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        torch.manual_seed(cfg.seed)  # agent initialisation (build_agent constructs on CPU)
+        self.env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
+        self.env = KSControlEnv(cfg.num_envs, cfg.case, mu=None, device=dev, seed=cfg.seed, mu_grid=cfg.mu_grid,
+                                episode_steps=cfg.episode_steps, staggered=cfg.staggered, dtype=self.dtype,
+                                **self.env_kwargs)
+        if env_hook is not None:
+            env_hook(self.env)
+        self.obs, _ = self.env.reset(seed=cfg.seed)
+        self.agent = build_agent(cfg.encoder, cfg.critic, device=dev, dtype=self.dtype, n_quantiles=cfg.n_quantiles,
+                                 **cfg.agent_kwargs)
+        self.target = copy.deepcopy(self.agent)
+        self.target.requires_grad_(False)
+        self.opt_actor = torch.optim.AdamW(list(self.agent.actor_parameters()), lr=cfg.actor_lr,
+                                           weight_decay=cfg.weight_decay)
+        self.opt_critic = torch.optim.AdamW(list(self.agent.critic_parameters()), lr=cfg.critic_lr,
+                                            weight_decay=cfg.weight_decay)
+        n_updates = max(1, (cfg.vector_steps - cfg.learning_starts_steps + 1) * cfg.gs)
+        self.sched_critic = torch.optim.lr_scheduler.CosineAnnealingLR(
+            self.opt_critic, T_max=n_updates, eta_min=cfg.critic_lr * cfg.lr_final_fraction)
+        self.sched_actor = torch.optim.lr_scheduler.CosineAnnealingLR(
+            self.opt_actor, T_max=max(1, n_updates // cfg.policy_delay), eta_min=cfg.actor_lr * cfg.lr_final_fraction)
+        self.rb = NStepReplay(cfg.capacity_per_env, cfg.num_envs, self.env.N, self.env.n_actuators, cfg.n_step,
+                              cfg.gamma, device=dev, dtype=self.dtype)
+        self.obs_rms = RunningMeanStd((self.env.N,), device=dev) if cfg.obs_norm else None
+        self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
+        self.gen = torch.Generator(device=dev)
+        self.gen.manual_seed(cfg.seed + 1_000_003)
+        self.policy = None  # CachedPolicy for the training envs (built when the random phase ends)
+        # counters (host ints) and device accumulators (read once per eval)
+        self.step = 0  # vectorised env steps done
+        self.grad_steps = 0
+        self.actor_steps = 0
+        self.n_evals = 0
+        self.wall_s = 0.0
+        self.metrics: List[Dict[str, Any]] = []
+        self._reset_accumulators()
+
+    # ------------------------------------------------------------------ helpers
+    def _reset_accumulators(self):
+        z = lambda: torch.zeros((), dtype=torch.float64, device=self.device)  # noqa: E731
+        self.acc = {"ret_sum": z(), "ret_n": z(), "critic_loss": z(), "critic_n": z(), "actor_loss": z(),
+                    "actor_n": z(), "q_mean": z()}
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.obs_rms.normalize(obs) if self.obs_rms is not None else obs
+
+    def policy_for(self):
+        """Deterministic evaluation policy factory (see :func:`make_policy_for`)."""
+        return make_policy_for(self.agent, self.obs_rms)
+
+    @property
+    def env_steps(self) -> int:
+        return self.step * self.cfg.num_envs
+
+    # ------------------------------------------------------------------ Algorithm 1, one env step
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        cfg, E, A = self.cfg, self.cfg.num_envs, self.env.n_actuators
+        if self.step < cfg.random_steps:
+            return torch.rand(E, A, generator=self.gen, device=self.device, dtype=self.dtype) * 2 - 1
+        if self.policy is None:
+            self.policy = self.agent.policy_for(self.env.mu_tilde)
+        else:
+            self.policy.refresh()  # θ_π ← H_φ(μ̃): the actor changed during the last updates
+        u = self.policy(self.normalize(obs))
+        noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * cfg.explore_noise
+        return (u + noise).clamp(-1.0, 1.0)
+
+    def env_step(self) -> None:
+        cfg = self.cfg
+        obs = self.obs
+        actions = self.act(obs)
+        try:
+            next_obs, reward, term, trunc, info = self.env.step(actions)
+        except ValueError as e:
+            if "finite" in str(e):
+                raise FloatingPointError(
+                    f"the policy produced non-finite actions (NaN/inf) at vector step {self.step} "
+                    f"(env step {self.env_steps}); the actor has diverged — check the losses in metrics.csv, "
+                    f"lower the learning rates or enable max_grad_norm") from e
+            raise
+        self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde)
+        if self.obs_rms is not None:
+            self.obs_rms.update(obs)
+        self.rew_scaler.update(reward, info["done"])
+        self.acc["ret_sum"] += info["episode_return"].to(torch.float64).sum()
+        self.acc["ret_n"] += info["done"].to(torch.float64).sum()
+        self.obs = next_obs
+        self.step += 1
+        if self.step >= cfg.learning_starts_steps:
+            for _ in range(cfg.gs):
+                self.update()
+
+    # ------------------------------------------------------------------ Algorithm 1, one gradient step
+    def update(self) -> None:
+        cfg, agent, target = self.cfg, self.agent, self.target
+        b = self.rb.sample(cfg.batch_size, self.gen)
+        o, o2, act, mu = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"], b["mu"]
+        r = b["reward_n"] * self.rew_scaler.scale.to(self.dtype)
+        mu_u = torch.unique(mu)
+        with torch.no_grad():  # target hypernetworks: weights generated once for the batch's unique μ̃
+            tw_a = target.actor_weights(mu_u)
+            tw_c = target.critic_weights(mu_u)
+            a2 = C.smoothed_target_action(target.act(o2, mu, tw_a), cfg.policy_noise, cfg.noise_clip, self.gen)
+            nq = target.q_values(o2, a2, mu, tw_c)
+            if cfg.critic == "tqc":
+                y = C.tqc_target(nq, r, b["discount"], cfg.top_drop)
+            else:
+                y = C.td3_target(nq, r, b["discount"])
+        cw = agent.critic_weights(mu_u)  # online critics: generated once
+        q = agent.q_values(o, act, mu, cw)
+        loss_c = C.quantile_huber_loss(q, y) if cfg.critic == "tqc" else C.td3_loss(q, y)
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss_c.backward()
+        if cfg.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(list(agent.critic_parameters()), cfg.max_grad_norm)
+        self.opt_critic.step()
+        self.sched_critic.step()
+        self.grad_steps += 1
+        self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
+        self.acc["critic_n"] += 1
+        self.acc["q_mean"] += q.detach().mean().to(torch.float64)
+        if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
+            aw = agent.actor_weights(mu_u)
+            cwd = [w.detach() if w is not None else None for w in cw]
+            loss_a = C.actor_loss(agent.q1(o, agent.act(o, mu, aw), mu, cwd))
+            self.opt_actor.zero_grad(set_to_none=True)
+            loss_a.backward()
+            if cfg.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(list(agent.actor_parameters()), cfg.max_grad_norm)
+            self.opt_actor.step()
+            self.sched_actor.step()
+            self.opt_critic.zero_grad(set_to_none=True)  # the actor loss also reached concat critics
+            polyak_update(target, agent, cfg.tau)
+            self.actor_steps += 1
+            self.acc["actor_loss"] += loss_a.detach().to(torch.float64)
+            self.acc["actor_n"] += 1
+
+    # ------------------------------------------------------------------ evaluation
+    def periodic_eval(self) -> Dict[str, Any]:
+        from . import evaluate
+
+        cfg = self.cfg
+        res = evaluate.periodic_eval(self.policy_for(), cfg.case, n_episodes=cfg.eval_episodes, device=self.device,
+                                     episode_steps=cfg.episode_steps, env_kwargs=self.env_kwargs, mu_grid=cfg.mu_grid)
+        a = {k: float(v) for k, v in self.acc.items()}  # the once-per-eval host read
+        nan = float("nan")
+        row = {"n_eval": self.n_evals + 1, "env_steps": self.env_steps, "vector_steps": self.step,
+               "grad_steps": self.grad_steps, "wall_s": round(self.wall_s, 3),
+               "train_return": a["ret_sum"] / a["ret_n"] if a["ret_n"] else nan, "train_episodes": int(a["ret_n"]),
+               "eval_mean": res["mean"], "eval_min": res["min"], "eval_max": res["max"], "eval_std": res["std"],
+               "eval_terminated": int(res["terminated"]),
+               "critic_loss": a["critic_loss"] / a["critic_n"] if a["critic_n"] else nan,
+               "actor_loss": a["actor_loss"] / a["actor_n"] if a["actor_n"] else nan,
+               "q_mean": a["q_mean"] / a["critic_n"] if a["critic_n"] else nan,
+               "reward_scale": float(self.rew_scaler.scale),
+               "actor_lr": self.opt_actor.param_groups[0]["lr"], "critic_lr": self.opt_critic.param_groups[0]["lr"]}
+        self.n_evals += 1
+        self.metrics.append(row)
+        self._reset_accumulators()
+        return row
+
+    def final_test(self) -> Dict[str, Any]:
+        from . import evaluate
+
+        cfg = self.cfg
+        return evaluate.final_test(self.policy_for(), cfg.case, episodes_per_mu=cfg.test_episodes, device=self.device,
+                                   episode_steps=cfg.episode_steps, env_kwargs=self.env_kwargs)
+
+    def rollouts(self) -> Dict[str, Dict[str, Any]]:
+        from . import evaluate
+
+        cfg, out = self.cfg, {}
+        for m in cfg.rollout_mu:
+            out[f"mu_{m:+.4f}"] = evaluate.record_rollout(
+                self.policy_for(), cfg.case, mu=m, T_heat=cfg.rollout_steps, control_from=cfg.rollout_control_from,
+                device=self.device, reward_steps=cfg.episode_steps, env_kwargs=self.env_kwargs)
+        return out
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self, with_buffer: bool = True) -> Dict[str, Any]:
+        rng = {"torch_cpu": torch.get_rng_state(), "trainer": self.gen.get_state()}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        sd = {"format": 1, "config": self.cfg.to_dict(),
+              "agent": self.agent.state_dict(), "target": self.target.state_dict(),
+              "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
+              "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
+              "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else None,
+              "rew_scaler": self.rew_scaler.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
+              "rng": rng, "acc": dict(self.acc), "policy_built": self.policy is not None,
+              "counters": {"step": self.step, "grad_steps": self.grad_steps, "actor_steps": self.actor_steps,
+                           "n_evals": self.n_evals, "wall_s": self.wall_s},
+              "buffer": self.rb.state_dict() if with_buffer else None}
+        return sd
+
+    def load_state_dict(self, sd: Dict[str, Any], weights_only: bool = False) -> None:
+        if sd.get("format") != 1:
+            raise ValueError(f"unknown checkpoint format {sd.get('format')!r}; allowed: 1")
+        if TrainConfig.from_dict(sd["config"]) != self.cfg:
+            raise ValueError("checkpoint was written for a different TrainConfig")
+        self.agent.load_state_dict(sd["agent"])
+        self.target.load_state_dict(sd["target"])
+        if self.obs_rms is not None and sd["obs_rms"] is not None:
+            self.obs_rms.load_state_dict(sd["obs_rms"])
+        if weights_only:
+            return
+        if sd["buffer"] is None:
+            raise ValueError("checkpoint has no replay buffer (a final checkpoint); it cannot be resumed")
+        self.opt_actor.load_state_dict(sd["opt_actor"])
+        self.opt_critic.load_state_dict(sd["opt_critic"])
+        self.sched_actor.load_state_dict(sd["sched_actor"])
+        self.sched_critic.load_state_dict(sd["sched_critic"])
+        self.rew_scaler.load_state_dict(sd["rew_scaler"])
+        self.env.load_state_dict(sd["env"])
+        self.obs = sd["obs"].to(self.device)
+        self.rb.load_state_dict(sd["buffer"])
+        torch.set_rng_state(sd["rng"]["torch_cpu"])
+        self.gen.set_state(sd["rng"]["trainer"])
+        if "cuda" in sd["rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state(sd["rng"]["cuda"], self.device)
+        self.acc = {k: v.to(self.device) for k, v in sd["acc"].items()}
+        c = sd["counters"]
+        self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
+        self.n_evals, self.wall_s = int(c["n_evals"]), float(c["wall_s"])
+        self.policy = self.agent.policy_for(self.env.mu_tilde) if sd["policy_built"] else None
+
+
+def _progress_bar(cfg: TrainConfig, enabled: bool, initial: int):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=cfg.vector_steps * cfg.num_envs, initial=initial, unit="env-step", unit_scale=True,
+                dynamic_ncols=True, desc=f"{cfg.encoder}/{cfg.critic} gs{cfg.gs} s{cfg.seed} c{cfg.case}")
+
+
+def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_evals: Optional[int] = None,
+          force: bool = False, callback: Optional[Callable[["Trainer", Dict[str, Any]], None]] = None,
+          env_hook: Optional[Callable[[KSControlEnv], None]] = None) -> RunResult:
+    """Train ``cfg`` (Algorithm 1) with results in ``run_dir`` (default :func:`hfrl.runs.run_dir_for`).
+
+    * A completed run (``test.json`` present, same config) is returned from disk (``cached=True``) unless
+      ``force=True``, which deletes the folder's results and retrains.
+    * A folder with a checkpoint resumes from it (the metrics rows after the checkpoint are dropped).
+    * ``stop_after_evals=k`` returns after k periodic evaluations in this call (``completed=False``) — the
+      checkpoint lets a later call resume. ``callback(trainer, row)`` runs after every evaluation's checkpoint
+      (tests raise from it to simulate a kill). ``env_hook(env)`` may modify the training env (tests).
+    """
+    cfg = cfg.validate()
+    store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
+    if force:
+        store.clear()
+    if store.is_complete() and store.read_config() == cfg:
+        return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+    store.init(cfg)
+    tr = Trainer(cfg, env_hook=env_hook)
+    ck = store.load_checkpoint(map_location=tr.device)
+    if ck is not None and ck.get("buffer") is not None:
+        tr.load_state_dict(ck)
+        tr.metrics = store.read_metrics()[: tr.n_evals]
+    bar = _progress_bar(cfg, progress, tr.env_steps)
+    evals_here, t0, wall0 = 0, time.perf_counter(), tr.wall_s
+    last_eval = "n/a"
+    try:
+        while tr.step < cfg.vector_steps:
+            tr.env_step()
+            tr.wall_s = wall0 + time.perf_counter() - t0
+            if bar is not None:
+                bar.update(cfg.num_envs)
+                if tr.step % 25 == 0 or tr.step == cfg.vector_steps:
+                    el = max(time.perf_counter() - t0, 1e-9)
+                    bar.set_postfix_str(f"env/s={tr.env_steps / max(tr.wall_s, 1e-9):.0f} "
+                                        f"grad/s={tr.grad_steps / max(tr.wall_s, 1e-9):.1f} eval={last_eval}",
+                                        refresh=False)
+                    del el
+            if tr.step % cfg.eval_every_steps == 0 or tr.step == cfg.vector_steps:
+                row = tr.periodic_eval()
+                last_eval = f"{row['eval_mean']:.3f}"
+                store.write_metrics(tr.metrics)
+                store.save_checkpoint(tr.state_dict())
+                evals_here += 1
+                if callback is not None:
+                    callback(tr, row)
+                if stop_after_evals is not None and evals_here >= stop_after_evals and tr.step < cfg.vector_steps:
+                    return RunResult(store.path, cfg, list(tr.metrics), None, completed=False, trainer=tr)
+    finally:
+        if bar is not None:
+            bar.close()
+    test = tr.final_test() if cfg.final_test else {"final_test": False}
+    test["train_wall_s"] = tr.wall_s
+    for name, arrays in (tr.rollouts().items() if cfg.final_test else ()):
+        store.write_rollout(name, arrays)
+    store.save_checkpoint(tr.state_dict(with_buffer=False))
+    store.write_test(test)
+    return RunResult(store.path, cfg, list(tr.metrics), test, completed=True, trainer=tr)
+
+
+def load_trained(run_dir, device: Optional[str] = None) -> Trainer:
+    """A Trainer holding a run's final (or latest) agent and obs normaliser, for re-evaluation."""
+    store = runs.RunStore(run_dir)
+    cfg = store.read_config()
+    if cfg is None:
+        raise FileNotFoundError(f"{run_dir} has no config.json (not a run folder)")
+    if device is not None:
+        cfg = cfg.replace(device=device)
+    tr = Trainer(cfg)
+    ck = store.load_checkpoint(map_location=tr.device)
+    if ck is None:
+        raise FileNotFoundError(f"{run_dir} has no checkpoint.pt")
+    ck["config"] = cfg.to_dict()
+    tr.load_state_dict(ck, weights_only=True)
+    return tr

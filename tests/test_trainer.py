@@ -1,0 +1,195 @@
+"""Training loop (issue 4 §1, §5, §7; paper Algorithm 1): smoke runs of every encoder × critic × case through
+the real ``train`` entry point, exact resume, cache reuse, checkpoint safety, diverging envs, NaN actions."""
+
+import csv
+import json
+import math
+import pickle
+
+import pytest
+import torch
+
+from hfrl import runs
+from hfrl.config import make_config
+from hfrl.trainer import Trainer, load_trained, train
+
+SMALLEST = dict(widths=(4, 8), hidden=8, fourier_features=4, kan_basis=2)
+
+
+def _cfg(**kw):
+    kw.setdefault("agent_kwargs", SMALLEST)
+    return make_config("smoke", **kw)
+
+
+@pytest.fixture(autouse=True)
+def _runs_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv(runs.RUNS_ENV_VAR, str(tmp_path / "runs"))
+    torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("case", [1, 2, 3])
+@pytest.mark.parametrize("critic", ["tqc", "td3"])
+@pytest.mark.parametrize("encoder", ["mlp", "fourier", "kan", "concat"])
+def test_smoke_training_every_encoder_critic_case(encoder, critic, case):
+    cfg = _cfg(encoder=encoder, critic=critic, case=case, final_test=(case == 1), rollout_mu=())
+    res = train(cfg, progress=False)
+    assert res.completed and not res.cached
+    assert res.run_dir.parent == runs.runs_root() and res.run_dir.name.startswith(f"{encoder}-{critic}_gs2_s0_c{case}_")
+    assert len(res.metrics) == 2  # evals at 20 and 40 vector steps
+    last = res.metrics[-1]
+    assert last["env_steps"] == cfg.total_env_steps
+    # every update ran: GS per vector step after learning starts; actor every 2nd
+    n_upd = (cfg.vector_steps - cfg.learning_starts_steps + 1) * cfg.gs
+    assert last["grad_steps"] == n_upd == res.trainer.grad_steps and res.trainer.actor_steps == n_upd // 2
+    for k in ("eval_mean", "eval_min", "eval_max", "critic_loss", "actor_loss", "train_return"):
+        assert math.isfinite(last[k]), k
+    assert last["eval_min"] <= last["eval_mean"] <= last["eval_max"] < 0
+    assert torch.isfinite(res.trainer.rb.obs).all()
+    # the target networks moved towards the online ones (Polyak) but are not equal to them
+    pa = torch.cat([p.flatten() for p in res.trainer.agent.parameters()])
+    pt = torch.cat([p.flatten() for p in res.trainer.target.parameters()])
+    assert not torch.equal(pa, pt)
+    store = runs.RunStore(res.run_dir)
+    assert store.read_config() == cfg and store.is_complete()
+    meta = json.loads(store.config_path.read_text())
+    assert {"hfrl_version", "git_commit", "torch_version", "device_name", "hash"} <= set(meta)
+    if case == 1:
+        assert len(res.test["per_mu_mean"]) == 9 and res.test["dense"] is not None
+
+
+def test_smoke_profile_writes_rollouts_and_random_phase():
+    cfg = make_config("smoke")
+    res = train(cfg, progress=False)
+    files = sorted(p.name for p in runs.RunStore(res.run_dir).rollouts_dir.iterdir())
+    assert files == ["mu_+0.0000.npz"]
+    tr = res.trainer
+    # the first random_steps actions are uniform in [-1, 1] (not the softsign policy): spread ≈ 1/√3
+    first = tr.rb.action[: cfg.random_steps]
+    assert first.abs().max() <= 1 and 0.4 < float(first.std()) < 0.75
+
+
+def _metrics_without_wall(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r.pop("wall_s")
+    return rows
+
+
+class _Kill(Exception):
+    pass
+
+
+def test_resume_after_kill_equals_uninterrupted(tmp_path):
+    cfg = _cfg(total_env_steps=8 * 60, eval_every=8 * 15, encoder="mlp")  # 4 evals
+    full = train(cfg, run_dir=tmp_path / "full", progress=False)
+
+    def kill_after_two(tr, row):
+        if row["n_eval"] == 2:
+            raise _Kill
+
+    with pytest.raises(_Kill):
+        train(cfg, run_dir=tmp_path / "killed", progress=False, callback=kill_after_two)
+    assert not runs.RunStore(tmp_path / "killed").is_complete()
+    assert len(_metrics_without_wall(tmp_path / "killed" / "metrics.csv")) == 2
+    resumed = train(cfg, run_dir=tmp_path / "killed", progress=False)
+    assert resumed.completed and not resumed.cached
+    assert _metrics_without_wall(tmp_path / "full" / "metrics.csv") == \
+        _metrics_without_wall(tmp_path / "killed" / "metrics.csv")
+    a, b = full.trainer.agent.state_dict(), resumed.trainer.agent.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ta, tb = json.loads((tmp_path / "full" / "test.json").read_text()), json.loads((tmp_path / "killed" / "test.json").read_text())
+    ta.pop("train_wall_s"), tb.pop("train_wall_s")
+    assert ta == tb
+
+
+def test_stop_after_evals_then_resume(tmp_path):
+    cfg = _cfg(encoder="concat")
+    part = train(cfg, run_dir=tmp_path / "r", progress=False, stop_after_evals=1)
+    assert not part.completed and len(part.metrics) == 1
+    rest = train(cfg, run_dir=tmp_path / "r", progress=False)
+    assert rest.completed and [m["n_eval"] for m in rest.metrics] == [1, 2]
+
+
+def test_completed_run_is_reused_unless_forced(tmp_path):
+    cfg = _cfg(encoder="concat")
+    first = train(cfg, run_dir=tmp_path / "r", progress=False)
+    again = train(cfg, run_dir=tmp_path / "r", progress=False)
+    assert again.cached and again.trainer is None and again.test == first.test
+    assert [m["eval_mean"] for m in again.metrics] == [m["eval_mean"] for m in first.metrics]
+    forced = train(cfg, run_dir=tmp_path / "r", progress=False, force=True)
+    assert not forced.cached and forced.completed
+    other = _cfg(encoder="concat", seed=1)
+    with pytest.raises(ValueError, match="different config"):
+        train(other, run_dir=tmp_path / "r", progress=False)
+    assert runs.run_dir_for(cfg) != runs.run_dir_for(other)
+
+
+def test_crafted_checkpoint_is_refused(tmp_path):
+    cfg = _cfg(encoder="concat")
+    store = runs.RunStore(tmp_path / "r")
+    store.init(cfg)
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    with open(store.checkpoint_path, "wb") as f:
+        pickle.dump({"format": 1, "payload": Evil()}, f)
+    with pytest.raises(ValueError, match="refusing to load checkpoint"):
+        train(cfg, run_dir=tmp_path / "r", progress=False)
+    torch.save({"x": Evil()}, store.checkpoint_path)  # a torch.save file with a non-tensor object
+    with pytest.raises(ValueError, match="refusing to load checkpoint"):
+        runs.load_checkpoint(store.checkpoint_path)
+    with pytest.raises(ValueError, match="only tensors"):
+        runs.save_checkpoint(tmp_path / "c.pt", {"obj": Evil()})
+
+
+def test_diverging_envs_are_terminated_reset_and_training_continues(tmp_path):
+    """A huge forcing in envs 0 and 1 (every controlled step) blows their fields up: they terminate, are
+    reset in the same step, the buffer stays finite and holds the terminations, training finishes."""
+    def inject(env):
+        orig = env.forcing_spectral
+
+        def forcing(mu, u=None):
+            f = orig(mu, u)
+            if u is not None:
+                f = f.clone()
+                f[:2] = f[:2] + 1e4 * env._c_hat
+            return f
+
+        env.forcing_spectral = forcing
+
+    cfg = _cfg(encoder="mlp")
+    res = train(cfg, run_dir=tmp_path / "d", progress=False, env_hook=inject)
+    rb = res.trainer.rb
+    assert res.completed
+    for name in ("obs", "action", "reward", "next_obs", "mu"):
+        assert torch.isfinite(getattr(rb, name)).all(), name
+    n = rb.size
+    assert n == cfg.vector_steps
+    assert rb.terminated[:n, :2].all()  # the diverging envs terminate every step
+    assert not rb.terminated[:n, 2:].any()
+    assert (rb.reward[:n, :2] < rb.reward[:n, 2:].min()).all()  # a large, finite penalty
+    assert all(math.isfinite(m["critic_loss"]) for m in res.metrics)
+
+
+def test_nan_actions_from_a_broken_policy_raise_a_clear_error(tmp_path):
+    def break_actor(tr, row):
+        with torch.no_grad():
+            for p in tr.agent.actor_parameters():
+                p.fill_(float("nan"))
+
+    cfg = _cfg(encoder="mlp")
+    with pytest.raises(FloatingPointError, match="non-finite actions"):
+        train(cfg, run_dir=tmp_path / "n", progress=False, callback=break_actor)
+
+
+def test_load_trained_reproduces_final_policy(tmp_path):
+    cfg = _cfg(encoder="kan")
+    res = train(cfg, run_dir=tmp_path / "k", progress=False)
+    tr = load_trained(tmp_path / "k")
+    assert isinstance(tr, Trainer)
+    t1 = res.trainer.final_test()
+    t2 = tr.final_test()
+    assert t1["per_mu_mean"] == t2["per_mu_mean"]
