@@ -312,7 +312,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     "paper": dict(),
     # Two CPU cores, ≤ 15 min. Small hypernetworks (z of 64 entries, target hidden width 128).
     "cpu": dict(num_envs=64, batch_size=1024, buffer_size=200_000, total_env_steps=192_000, eval_every=16_000,
-                eval_episodes=10, test_episodes=4, agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
+                eval_episodes=10, test_episodes=4, num_threads=1,
+                agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
                                                                     fourier_features=32, kan_basis=4)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
     "smoke": dict(num_envs=8, batch_size=32, buffer_size=4096, total_env_steps=8 * 40, eval_every=8 * 20,

@@ -1,0 +1,170 @@
+"""Command line of hfrl (issue 4 §6).
+
+    python -m hfrl train --profile cpu --encoder kan --gs 2 --seed 0 --case 1 [--set field=value ...] [--force]
+    python -m hfrl evaluate RUN_DIR
+    python -m hfrl baselines --case 1
+
+``train`` resolves a :class:`hfrl.config.TrainConfig` (profile + options), trains it with
+:func:`hfrl.trainer.train` (resuming a killed run, reusing a completed one) and prints the run folder.
+``evaluate`` re-runs the final test protocol (:func:`hfrl.evaluate.final_test`) on a run's checkpoint and
+rewrites its ``test.json``. ``baselines`` evaluates the classical baselines of :mod:`hfrl.baselines` on the same
+protocol and prints a table of per-μ mean returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _parse_sets(items):
+    out = {}
+    for it in items or ():
+        if "=" not in it:
+            raise SystemExit(f"--set expects field=value, got {it!r}")
+        k, v = it.split("=", 1)
+        k = k.strip()
+        if k in ("agent_kwargs", "env_kwargs"):
+            out[k] = json.loads(v)
+        elif "." in k and k.split(".", 1)[0] in ("agent_kwargs", "env_kwargs"):
+            head, sub = k.split(".", 1)
+            try:
+                val = json.loads(v)
+            except json.JSONDecodeError:
+                val = v
+            if isinstance(val, list):
+                val = tuple(val)
+            out.setdefault(head, {})[sub] = val
+        else:
+            out[k] = v
+    return out
+
+
+def _table(rows, mus):
+    head = f"{'policy':<14}" + "".join(f"{m:>9.4f}" for m in mus) + f"{'mean':>9}"
+    lines = [head, "-" * len(head)]
+    for name, vals, mean in rows:
+        lines.append(f"{name:<14}" + "".join(f"{v:>9.3f}" for v in vals) + f"{mean:>9.3f}")
+    return "\n".join(lines)
+
+
+def cmd_train(args) -> int:
+    from .config import make_config
+    from .trainer import train
+
+    kw = _parse_sets(args.set)
+    for name in ("encoder", "critic", "gs", "seed", "case", "device"):
+        v = getattr(args, name)
+        if v is not None:
+            kw[name] = v
+    try:
+        cfg = make_config(args.profile, **kw)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
+    if res.cached:
+        print("completed run with identical config found; reused (use --force to retrain)", file=sys.stderr)
+    if res.metrics:
+        m = res.metrics[-1]
+        print(f"final periodic eval: mean {m['eval_mean']:.3f} [min {m['eval_min']:.3f}, max {m['eval_max']:.3f}]"
+              f" after {m['env_steps']} env steps, {m['wall_s']:.0f} s", file=sys.stderr)
+    if res.test and "per_mu_mean" in res.test:
+        print(_table([("test", res.test["per_mu_mean"], res.test["mean"])], res.test["test_mu"]), file=sys.stderr)
+    print(res.run_dir)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .runs import RunStore
+    from .trainer import load_trained
+
+    tr = load_trained(args.run_dir, device=args.device)
+    test = tr.final_test()
+    store = RunStore(args.run_dir)
+    old = store.read_test() or {}
+    if "train_wall_s" in old:
+        test["train_wall_s"] = old["train_wall_s"]
+    store.write_test(test)
+    print(_table([(f"{tr.cfg.encoder}/{tr.cfg.critic}", test["per_mu_mean"], test["mean"])], test["test_mu"]))
+    print(store.test_path)
+    return 0
+
+
+def cmd_baselines(args) -> int:
+    from . import baselines, evaluate
+
+    names = args.only or list(baselines.BASELINES)
+    rows, results, mus = [], {}, None
+    for name in names:
+        if name not in baselines.BASELINES:
+            print(f"error: unknown baseline {name!r}; allowed: {sorted(baselines.BASELINES)}", file=sys.stderr)
+            return 2
+        b = baselines.BASELINES[name]()
+        res = evaluate.final_test(b.policy_for, args.case, episodes_per_mu=args.episodes, device=args.device,
+                                  dense_mu=None)
+        mus = res["test_mu"]
+        rows.append((name, res["per_mu_mean"], res["mean"]))
+        results[name] = res
+    print(_table(rows, mus))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m hfrl", description="hyperFastRL reimplementation: train, evaluate, "
+                                "baselines (paper Algorithm 1; protocol of §2.5).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train one configuration (resumes a killed run, reuses a completed one)",
+                       description="Train one configuration and print its run folder. Results go to "
+                                   "$HFRL_RUNS_DIR (default <repo>/runs)/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/.")
+    t.add_argument("--profile", default="auto", choices=["auto", "smoke", "cpu", "paper"],
+                   help="size preset: smoke (<1 min, mechanics only), cpu (<=15 min on 2 cores), paper (Table 4); "
+                        "auto = $HFRL_PROFILE, else paper with CUDA and cpu without (default: auto)")
+    t.add_argument("--encoder", choices=["mlp", "fourier", "kan", "concat"], default=None,
+                   help="hypernetwork encoder (concat = plain MLPs with mu concatenated; default: mlp)")
+    t.add_argument("--critic", choices=["tqc", "td3"], default=None,
+                   help="distributional TQC critic or the TD3 twin-critic baseline (default: tqc)")
+    t.add_argument("--gs", type=int, default=None, help="gradient steps per vectorised env step (default: 2)")
+    t.add_argument("--seed", type=int, default=None, help="random seed of env, networks and sampling (default: 0)")
+    t.add_argument("--case", type=int, choices=[1, 2, 3], default=None,
+                   help="control case: 1 zero reference, 2 cosine reference, 3 reference with mean (default: 1)")
+    t.add_argument("--device", default=None, help="torch device, e.g. cpu, cuda, cuda:1 or auto (default: cpu)")
+    t.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="override any TrainConfig field (repeatable), e.g. --set batch_size=2048 "
+                        "--set total_env_steps=1e6 --set agent_kwargs.hidden=64; values are parsed as JSON "
+                        "when possible")
+    t.add_argument("--run-dir", default=None, help="explicit run folder instead of the hashed default")
+    t.add_argument("--force", action="store_true", help="delete an existing result for this config and retrain")
+    t.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="re-run the final test protocol on a run folder's checkpoint",
+                       description="Load RUN_DIR/checkpoint.pt, run hfrl.evaluate.final_test and rewrite test.json.")
+    e.add_argument("run_dir", metavar="RUN_DIR", help="a run folder written by `train`")
+    e.add_argument("--device", default=None, help="evaluate on this device instead of the run's")
+    e.set_defaults(func=cmd_evaluate)
+
+    b = sub.add_parser("baselines", help="evaluate uncontrolled / random / LQR baselines on the test protocol",
+                       description="Evaluate the classical baselines of hfrl.baselines with hfrl.evaluate.final_test "
+                                   "(the 9 test mu values, fixed seeds) and print per-mu mean returns.")
+    b.add_argument("--case", type=int, choices=[1, 2, 3], default=1, help="control case (default: 1)")
+    b.add_argument("--episodes", type=int, default=5, help="episodes per test mu (default: 5)")
+    b.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    b.add_argument("--only", nargs="+", metavar="NAME", help="subset of baselines: uncontrolled random lqr")
+    b.add_argument("--json", metavar="FILE", help="also write the full results as JSON to FILE")
+    b.set_defaults(func=cmd_baselines)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

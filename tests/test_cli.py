@@ -1,0 +1,57 @@
+"""Command line (issue 4 §6): help texts, smoke training, evaluate, baselines."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args, tmp_path, timeout=300):
+    env = dict(os.environ, HFRL_RUNS_DIR=str(tmp_path / "runs"), OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "hfrl", *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.parametrize("sub", [[], ["train"], ["evaluate"], ["baselines"]])
+def test_help_explains_options(sub, tmp_path):
+    r = _run([*sub, "--help"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    if sub == ["train"]:
+        for opt in ("--profile", "--encoder", "--gs", "--seed", "--case", "--set", "--force", "--critic"):
+            assert opt in r.stdout
+        assert "smoke" in r.stdout and "Table 4" in r.stdout
+
+
+def test_train_smoke_prints_run_folder_then_reuses_and_evaluates(tmp_path):
+    args = ["train", "--profile", "smoke", "--encoder", "kan", "--gs", "1", "--seed", "3", "--case", "1",
+            "--set", "agent_kwargs.hidden=8", "--set", "rollout_mu=[]", "--no-progress"]
+    r = _run(args, tmp_path)
+    assert r.returncode == 0, r.stderr
+    run_dir = Path(r.stdout.strip().splitlines()[-1])
+    assert run_dir.parent == tmp_path / "runs" and run_dir.name.startswith("kan-tqc_gs1_s3_c1_")
+    for f in ("config.json", "metrics.csv", "checkpoint.pt", "test.json"):
+        assert (run_dir / f).is_file(), f
+    again = _run(args, tmp_path)
+    assert again.returncode == 0 and "reused" in again.stderr and again.stdout.strip() == r.stdout.strip()
+    ev = _run(["evaluate", str(run_dir)], tmp_path)
+    assert ev.returncode == 0, ev.stderr
+    assert "test.json" in ev.stdout
+
+
+def test_bad_set_value_is_a_clear_error(tmp_path):
+    r = _run(["train", "--profile", "smoke", "--set", "gs=0"], tmp_path)
+    assert r.returncode == 2 and "TrainConfig.gs=0" in r.stderr
+
+
+def test_baselines_table(tmp_path):
+    r = _run(["baselines", "--case", "1", "--episodes", "1", "--only", "uncontrolled", "lqr"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("policy") and any(l.startswith("lqr") for l in lines)
+    unc = [float(x) for x in next(l for l in lines if l.startswith("uncontrolled")).split()[1:]]
+    lqr = [float(x) for x in next(l for l in lines if l.startswith("lqr")).split()[1:]]
+    assert all(b > a for a, b in zip(unc, lqr))  # LQR beats doing nothing at every test mu
