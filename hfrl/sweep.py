@@ -1,0 +1,277 @@
+"""Cached multi-run sweeps (paper §3: the GS ablation of Table 2, the 5-seed encoder comparison of Table 3,
+the three cases of §3.3) — locally or on SLURM through submitit.
+
+    configs = expand_grid("cpu", {"encoder": ["mlp", "fourier", "kan"], "gs": [2], "seed": [0]}, case=1)
+    table = run_sweep(configs, executor="local")          # trains what is not complete yet, then tabulates
+    table = run_sweep(configs, executor="slurm", slurm=dict(partition="gpu", gpus_per_node=1, timeout_min=240))
+
+* Every config maps to one run folder (:func:`hfrl.runs.run_dir_for`, a hash of the full config); a run whose
+  ``test.json`` exists with an identical config is reused, a run with a checkpoint resumes from it. So
+  re-running a notebook is free, and a preempted/timed-out SLURM job that is requeued continues where it was.
+* Executors: ``"local"`` (in this process, sequential), ``"process"`` (a process pool of ``workers``),
+  ``"submitit-local"`` (submitit's LocalExecutor: the SLURM code path without SLURM — what CI tests) and
+  ``"slurm"`` (submitit's AutoExecutor with ``slurm`` parameters: partition, gpus_per_node, timeout_min,
+  array_parallelism, cpus_per_task, mem_gb, …).
+* A failing run is reported with its folder and the path of its log/traceback; the other runs' results are
+  kept and tabulated (``status`` column).
+* :func:`baseline_table` evaluates (and caches) the uncontrolled / random / LQR baselines on the same test
+  protocol, so every results table can carry them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import traceback
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from . import runs
+from .config import TrainConfig, make_config
+
+EXECUTORS = ("local", "process", "submitit-local", "slurm")
+_SLURM_KEYS = {"partition", "gpus_per_node", "timeout_min", "array_parallelism", "cpus_per_task", "mem_gb",
+               "nodes", "account", "qos", "constraint", "additional_parameters", "setup"}
+
+
+def expand_grid(profile: str = "auto", grid: Optional[Mapping[str, Sequence[Any]]] = None, **fixed) -> List[TrainConfig]:
+    """All combinations of ``grid`` (field → list of values) on top of the profile and ``fixed`` overrides.
+
+    Field names are TrainConfig fields; an unknown name raises ValueError (from :func:`make_config`)."""
+    grid = dict(grid or {})
+    for k, vals in grid.items():
+        if isinstance(vals, (str, bytes)) or not isinstance(vals, Iterable):
+            raise ValueError(f"grid[{k!r}] must be a list of values, got {vals!r}")
+    keys = list(grid)
+    combos = itertools.product(*(list(grid[k]) for k in keys)) if keys else [()]
+    return [make_config(profile, **fixed, **dict(zip(keys, c))) for c in combos]
+
+
+# ---------------------------------------------------------------------------------------------- one run
+def _run_one(cfg_dict: Dict[str, Any], force: bool = False, progress: bool = False) -> Dict[str, Any]:
+    """Train one config (resuming / reusing its folder). Never raises: failures come back as a record."""
+    from .trainer import train
+
+    cfg = TrainConfig.from_dict(cfg_dict)
+    run_dir = runs.run_dir_for(cfg)
+    try:
+        res = train(cfg, run_dir=run_dir, progress=progress, force=force)
+        return {"run_dir": str(res.run_dir), "status": "cached" if res.cached else "trained", "error": None}
+    except Exception as exc:  # one failed run must not lose the others
+        run_dir.mkdir(parents=True, exist_ok=True)
+        log = run_dir / "error.log"
+        runs.atomic_write(log, traceback.format_exc())
+        return {"run_dir": str(run_dir), "status": "failed", "error": f"{type(exc).__name__}: {exc}", "log": str(log)}
+
+
+class _CheckpointableRun:
+    """submitit job: on preemption/timeout submitit calls :meth:`checkpoint`, which requeues the same call —
+    the run folder's checkpoint makes the requeued job resume instead of restart."""
+
+    def __call__(self, cfg_dict, force=False):
+        return _run_one(cfg_dict, force=force)
+
+    def checkpoint(self, cfg_dict, force=False):
+        import submitit
+
+        return submitit.helpers.DelayedSubmission(self, cfg_dict, False)
+
+
+def _submitit_executor(kind: str, slurm: Mapping[str, Any], n_jobs: int):
+    import submitit
+
+    folder = runs.runs_root() / "_submitit"
+    unknown = set(slurm) - _SLURM_KEYS
+    if unknown:
+        raise ValueError(f"slurm has unknown keys {sorted(unknown)}; allowed: {sorted(_SLURM_KEYS)}")
+    if kind == "submitit-local":
+        ex = submitit.AutoExecutor(folder=folder, cluster="local")
+        ex.update_parameters(timeout_min=int(slurm.get("timeout_min", 60)))
+        return ex
+    ex = submitit.AutoExecutor(folder=folder, cluster="slurm")
+    params = {"timeout_min": int(slurm.get("timeout_min", 240)), "gpus_per_node": int(slurm.get("gpus_per_node", 1))}
+    for k in ("cpus_per_task", "mem_gb", "nodes"):
+        if k in slurm:
+            params[k] = slurm[k]
+    for k in ("partition", "account", "qos", "constraint", "additional_parameters", "setup"):
+        if k in slurm:
+            params[f"slurm_{k}"] = slurm[k]
+    params["slurm_array_parallelism"] = int(slurm.get("array_parallelism", n_jobs))
+    ex.update_parameters(**params)
+    return ex
+
+
+def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: int = 1,
+              slurm: Optional[Mapping[str, Any]] = None, force: bool = False, progress: bool = True):
+    """Run every config not complete yet, then return :func:`results_table` of all of them.
+
+    Failed runs appear with ``status == "failed"`` and ``error``/``log`` columns; a summary is printed."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {EXECUTORS}, got {executor!r}")
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    configs = [c.validate() for c in configs]
+    if not configs:
+        raise ValueError("configs is empty: nothing to run")
+    todo = [c for c in configs if force or not _is_complete(c)]
+    records: Dict[str, Dict[str, Any]] = {}
+    bar = _bar(len(configs), progress, initial=len(configs) - len(todo))
+    dicts = [c.to_dict() for c in todo]
+    if executor == "local" or (executor == "process" and workers == 1):
+        for d in dicts:
+            r = _run_one(d, force=force, progress=progress and len(todo) == 1)
+            records[r["run_dir"]] = r
+            _tick(bar, r)
+    elif executor == "process":
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            for fut in cf.as_completed([pool.submit(_run_one, d, force) for d in dicts]):
+                r = fut.result()
+                records[r["run_dir"]] = r
+                _tick(bar, r)
+    elif dicts:
+        ex = _submitit_executor(executor, dict(slurm or {}), len(dicts))
+        jobs = ex.map_array(_CheckpointableRun(), dicts, [force] * len(dicts))
+        for job, d in zip(jobs, dicts):
+            try:
+                r = job.result()
+            except Exception as exc:  # the job itself died (e.g. out of memory); its log is submitit's
+                rd = str(runs.run_dir_for(TrainConfig.from_dict(d)))
+                r = {"run_dir": rd, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                     "log": str(job.paths.stderr)}
+            records[r["run_dir"]] = r
+            _tick(bar, r)
+    if bar is not None:
+        bar.close()
+    failed = [r for r in records.values() if r["status"] == "failed"]
+    for r in failed:
+        print(f"run failed: {r['run_dir']}\n  {r['error']}\n  log: {r.get('log')}")
+    return results_table(configs, records)
+
+
+def _is_complete(cfg: TrainConfig) -> bool:
+    store = runs.RunStore(runs.run_dir_for(cfg))
+    return store.is_complete() and store.read_config() == cfg
+
+
+def _bar(total: int, enabled: bool, initial: int):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc="runs", unit="run")
+
+
+def _tick(bar, record):
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix_str(f"last: {Path(record['run_dir']).name} {record['status']}", refresh=False)
+
+
+# ---------------------------------------------------------------------------------------------- tables
+def run_summary(cfg: TrainConfig) -> Dict[str, Any]:
+    """One tidy row for a run: config columns, status, final train/eval returns, test statistics."""
+    store = runs.RunStore(runs.run_dir_for(cfg))
+    row: Dict[str, Any] = {"encoder": cfg.encoder, "critic": cfg.critic, "gs": cfg.gs, "seed": cfg.seed,
+                           "case": cfg.case, "run_dir": str(store.path)}
+    metrics = store.read_metrics() if store.path.exists() else []
+    test = store.read_test() if store.is_complete() else None
+    row["status"] = "complete" if test is not None else ("partial" if metrics else "missing")
+    if metrics:
+        last = metrics[-1]
+        row.update(env_steps=last["env_steps"], wall_s=last["wall_s"], final_train=last["train_return"],
+                   final_eval=last["eval_mean"], final_eval_min=last["eval_min"], final_eval_max=last["eval_max"])
+    if test is not None:
+        row.update(test_mean=test["mean"], test_min=test["min"], test_max=test["max"], test_std=test["std"],
+                   train_wall_s=test.get("train_wall_s"))
+        for m, v in zip(test["test_mu"], test["per_mu_mean"]):
+            row[f"test_mu_{m:+.4f}"] = v
+    return row
+
+
+def results_table(configs: Sequence[TrainConfig], records: Optional[Mapping[str, Mapping[str, Any]]] = None):
+    """pandas DataFrame, one row per config (see :func:`run_summary`), plus failure info from ``records``."""
+    import pandas as pd
+
+    rows = []
+    for cfg in configs:
+        row = run_summary(cfg)
+        rec = (records or {}).get(row["run_dir"])
+        if rec is not None and rec["status"] == "failed":
+            row.update(status="failed", error=rec["error"], log=rec.get("log"))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def load_metrics(cfg: TrainConfig):
+    """The run's metrics.csv as a DataFrame (empty if the run has not evaluated yet)."""
+    import pandas as pd
+
+    return pd.DataFrame(runs.RunStore(runs.run_dir_for(cfg)).read_metrics())
+
+
+def load_test(cfg: TrainConfig) -> Optional[Dict[str, Any]]:
+    return runs.RunStore(runs.run_dir_for(cfg)).read_test()
+
+
+# ---------------------------------------------------------------------------------------------- baselines
+def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "random", "lqr"),
+                     force: bool = False) -> Dict[str, Dict[str, Any]]:
+    """``final_test`` results of the classical baselines on exactly the protocol a run of ``cfg`` is tested
+    with (case, episodes per μ, episode length, env settings, seeds, dense sweep), cached as JSON under
+    ``runs/baselines/``."""
+    from .baselines import BASELINES
+    from .evaluate import final_test
+
+    env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
+    proto = {"case": cfg.case, "episodes": cfg.test_episodes, "T": cfg.episode_steps, "env": env_kwargs}
+    key = hashlib.sha1(json.dumps(proto, sort_keys=True).encode()).hexdigest()[:10]
+    out = {}
+    for name in names:
+        if name not in BASELINES:
+            raise ValueError(f"unknown baseline {name!r}; allowed: {sorted(BASELINES)}")
+        path = runs.runs_root() / "baselines" / f"{name}_case{cfg.case}_{key}.json"
+        if path.exists() and not force:
+            out[name] = json.loads(path.read_text())
+            continue
+        res = final_test(BASELINES[name]().policy_for, cfg.case, episodes_per_mu=cfg.test_episodes,
+                         episode_steps=cfg.episode_steps, env_kwargs=env_kwargs, device="cpu")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        runs.atomic_write(path, json.dumps(res, indent=1))
+        out[name] = res
+    return out
+
+
+def baseline_rows(results: Mapping[str, Mapping[str, Any]]) -> List[Dict[str, Any]]:
+    """Rows in the shape of :func:`run_summary` for the baselines (test columns only)."""
+    rows = []
+    for name, t in results.items():
+        row = {"encoder": name, "test_mean": t["mean"], "test_min": t["min"], "test_max": t["max"], "test_std": t["std"]}
+        for m, v in zip(t["test_mu"], t["per_mu_mean"]):
+            row[f"test_mu_{m:+.4f}"] = v
+        rows.append(row)
+    return rows
+
+
+def mean_ci(values, confidence: float = 0.95):
+    """Mean and half-width of a Student-t confidence interval over seeds (0 for a single value)."""
+    v = np.asarray(values, dtype=float)
+    if v.size < 2:
+        return float(v.mean()) if v.size else float("nan"), 0.0
+    from math import sqrt
+
+    # t quantiles for small samples (two-sided 95 %), avoiding a scipy dependency
+    t95 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365, 9: 2.306, 10: 2.262}
+    if confidence != 0.95:
+        raise ValueError("confidence: only 0.95 is supported")
+    t = t95.get(v.size, 1.96)
+    return float(v.mean()), float(t * v.std(ddof=1) / sqrt(v.size))
+
+
+__all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
+           "baseline_results", "baseline_rows", "mean_ci"]

@@ -1,0 +1,66 @@
+"""Sweeps (hfrl.sweep): grid expansion, cached execution, failure isolation, submitit's local executor."""
+
+import os
+
+import pytest
+
+from hfrl import sweep
+from hfrl.config import make_config
+
+TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
+
+
+@pytest.fixture
+def runs_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("HFRL_RUNS_DIR", str(tmp_path / "runs"))
+    return tmp_path / "runs"
+
+
+def test_expand_grid_products_and_validates():
+    cfgs = sweep.expand_grid("smoke", {"encoder": ["mlp", "concat"], "gs": [1, 2, 3]}, case=2)
+    assert len(cfgs) == 6
+    assert {(c.encoder, c.gs) for c in cfgs} == {(e, g) for e in ("mlp", "concat") for g in (1, 2, 3)}
+    assert all(c.case == 2 for c in cfgs)
+    with pytest.raises(ValueError, match="unknown TrainConfig field"):
+        sweep.expand_grid("smoke", {"bogus": [1]})
+    with pytest.raises(ValueError, match="list of values"):
+        sweep.expand_grid("smoke", {"encoder": "mlp"})
+
+
+def test_local_sweep_trains_then_reuses_cache_and_isolates_failures(runs_dir):
+    good = sweep.expand_grid("smoke", {"seed": [0, 1]}, encoder="concat", **TINY)
+    bad = make_config("smoke", encoder="concat", env_kwargs={"no_such_env_option": 1}, **TINY)  # fails at run time
+    table = sweep.run_sweep(good + [bad], executor="local", progress=False)
+    assert list(table["status"]) == ["complete", "complete", "failed"]
+    assert "no_such_env_option" in table["error"].iloc[2]
+    assert os.path.exists(table["log"].iloc[2])
+    assert table["test_mean"].iloc[:2].notna().all()
+    # second call: nothing is retrained (checkpoints untouched) and the table is the same
+    ck = [os.path.getmtime(os.path.join(d, "checkpoint.pt")) for d in table["run_dir"].iloc[:2]]
+    again = sweep.run_sweep(good, executor="local", progress=False)
+    assert [os.path.getmtime(os.path.join(d, "checkpoint.pt")) for d in again["run_dir"]] == ck
+    assert list(again["test_mean"]) == list(table["test_mean"].iloc[:2])
+
+
+def test_submitit_local_executor_runs_the_same_code_path(runs_dir):
+    cfgs = sweep.expand_grid("smoke", {"seed": [3]}, encoder="concat", **TINY)
+    table = sweep.run_sweep(cfgs, executor="submitit-local", progress=False, slurm={"timeout_min": 5})
+    assert list(table["status"]) == ["complete"], table.to_dict("records")
+    # and the result is the one a local run would have produced (same config → same folder, reused)
+    assert sweep.run_sweep(cfgs, executor="local", progress=False)["test_mean"].iloc[0] == table["test_mean"].iloc[0]
+
+
+def test_bad_arguments():
+    cfgs = sweep.expand_grid("smoke", {"seed": [0]})
+    with pytest.raises(ValueError, match="executor"):
+        sweep.run_sweep(cfgs, executor="kubernetes")
+    with pytest.raises(ValueError, match="workers"):
+        sweep.run_sweep(cfgs, executor="process", workers=0)
+    with pytest.raises(ValueError, match="configs is empty"):
+        sweep.run_sweep([])
+
+
+def test_mean_ci_matches_t_distribution():
+    m, h = sweep.mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert m == 3.0 and abs(h - 2.776 * (2.5 ** 0.5) / 5 ** 0.5) < 1e-9
+    assert sweep.mean_ci([2.0]) == (2.0, 0.0)
