@@ -88,9 +88,12 @@ def repo_root() -> Path:
 
 
 def figures_dir() -> Path:
-    """``<repo root>/figures``, created if missing; notebooks save their figures here under stable names."""
-    path = repo_root() / "figures"
-    path.mkdir(exist_ok=True)
+    """``<repo root>/figures`` (or ``$HFRL_FIGURES_DIR``), created if missing; notebooks save their figures here
+    under stable names. The notebook smoke tests point HFRL_FIGURES_DIR at the build folder so that CI and
+    ``make test`` never overwrite the committed figures."""
+    override = os.environ.get("HFRL_FIGURES_DIR")
+    path = Path(override) if override else repo_root() / "figures"
+    path.mkdir(parents=True, exist_ok=True)
     return path
 
 

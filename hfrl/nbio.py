@@ -210,6 +210,9 @@ def execute_notebook_smoke(
     nbformat.write(nb, str(ipynb))
 
     env = dict(os.environ, HFRL_PROFILE=profile)
+    # Smoke runs must not overwrite the committed figures/ nor reuse a researcher's runs/.
+    env.setdefault("HFRL_FIGURES_DIR", str(Path(build_dir).resolve() / "figures"))
+    env.setdefault("HFRL_RUNS_DIR", str(Path(build_dir).resolve() / "runs"))
     # nbmake's per-cell limit sits a little below the overall one, so a hanging cell is usually reported
     # by nbmake (with the cell) before the process-group kill below has to step in.
     cell_timeout = max(1, int(timeout - min(30.0, timeout / 4)))

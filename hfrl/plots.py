@@ -48,3 +48,112 @@ def convergence(ax, dts, errors, order: int = 4, label: str = "ETDRK4"):
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     return ax
+
+
+def curves_by_group(ax, frames: dict, y: str = "eval_mean", x: str = "env_steps", band: str = "ci",
+                    ylabel: str | None = None, title: str = ""):
+    """Mean curve per group over its seeds, with a 95 % CI band (``band="ci"``) or min–max (``"range"``).
+
+    ``frames``: {label: [metrics DataFrame per seed]} (as returned by :func:`hfrl.sweep.load_metrics`).
+    Seeds are aligned on the shared evaluation points (every run of a group has the same schedule)."""
+    from .sweep import mean_ci
+
+    for label, dfs in frames.items():
+        dfs = [d for d in dfs if len(d)]
+        if not dfs:
+            continue
+        n = min(len(d) for d in dfs)
+        xs = dfs[0][x].to_numpy()[:n]
+        vals = np.stack([d[y].to_numpy()[:n] for d in dfs])
+        if band == "range":
+            m, lo, hi = vals.mean(0), vals.min(0), vals.max(0)
+        else:
+            stats = [mean_ci(vals[:, i]) for i in range(n)]
+            m = np.array([s[0] for s in stats])
+            lo, hi = m - np.array([s[1] for s in stats]), m + np.array([s[1] for s in stats])
+        (line,) = ax.plot(xs, m, marker="o", ms=3, label=f"{label} (n={len(dfs)})")
+        ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(ylabel or y)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def hlines_baselines(ax, baselines: dict, key: str = "mean", names=("uncontrolled", "lqr")):
+    """Horizontal reference lines for baseline results (``hfrl.sweep.baseline_results``)."""
+    styles = {"uncontrolled": ("k", ":"), "random": ("grey", ":"), "lqr": ("k", "--")}
+    for n in names:
+        if n in baselines:
+            c, ls = styles.get(n, ("k", "-."))
+            ax.axhline(baselines[n][key], color=c, ls=ls, lw=1.2, label=f"{n} (test mean)")
+    return ax
+
+
+def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = False, title: str = ""):
+    """Return vs μ: per-μ test means (or the dense sweep) for policies and baselines on the same axes.
+
+    ``tests``: {label: [test.json dict per seed]}; seeds are averaged, the band is min–max over seeds."""
+    styles = {"uncontrolled": dict(color="k", ls=":"), "random": dict(color="grey", ls=":"),
+              "lqr": dict(color="k", ls="--")}
+
+    def xy(t):
+        if dense:
+            return np.asarray(t["dense"]["mu"]), np.asarray(t["dense"]["mean"])
+        order = np.argsort(t["test_mu"])
+        return np.asarray(t["test_mu"])[order], np.asarray(t["per_mu_mean"])[order]
+
+    for label, ts in tests.items():
+        ts = [t for t in ts if t is not None and (not dense or t.get("dense"))]
+        if not ts:
+            continue
+        mu = xy(ts[0])[0]
+        vals = np.stack([xy(t)[1] for t in ts])
+        (line,) = ax.plot(mu, vals.mean(0), marker="o", ms=3, label=label)
+        if len(ts) > 1:
+            ax.fill_between(mu, vals.min(0), vals.max(0), color=line.get_color(), alpha=0.2)
+    for name, t in (baselines or {}).items():
+        if dense and not t.get("dense"):
+            continue
+        mu, v = xy(t)
+        ax.plot(mu, v, label=name, **styles.get(name, {}))
+    for m, txt in ((0.1125, "interp."), (-0.25, "extrap.")):
+        ax.axvline(m, color="0.7", lw=0.8)
+    ax.axvspan(-0.225, 0.225, color="0.9", zorder=-1, label="training range")
+    ax.set_xlabel("μ")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
+    """A DataFrame as a GitHub markdown table (no tabulate dependency)."""
+    cols = list(df.columns)
+    out = ["| " + " | ".join(str(c) for c in cols) + " |", "|" + "---|" * len(cols)]
+    for _, row in df.iterrows():
+        cells = []
+        for c in cols:
+            v = row[c]
+            if isinstance(v, (float, np.floating)):
+                v = float(v)
+                if not np.isfinite(v):
+                    cells.append("")
+                elif c in ("gs", "seeds", "seed", "case"):
+                    cells.append(str(int(v)))
+                else:
+                    cells.append(floatfmt.format(v))
+            else:
+                cells.append("" if v is None else str(v))
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def save_table(df, name: str) -> str:
+    """Write figures/<name>.csv and figures/<name>.md (atomically) and return the markdown."""
+    from .runs import atomic_write
+
+    md = table_markdown(df)
+    atomic_write(figures_dir() / f"{name}.csv", df.to_csv(index=False))
+    atomic_write(figures_dir() / f"{name}.md", md + "\n")
+    return md

@@ -258,6 +258,71 @@ def baseline_rows(results: Mapping[str, Mapping[str, Any]]) -> List[Dict[str, An
     return rows
 
 
+def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,
+                  paper: Optional[Mapping[Any, tuple]] = None):
+    """Paper-style summary (Tables 2/3): per group — seeds, training time (summed over seeds, like Table 3),
+    final train / eval return (mean ± σ over seeds), test range [min, max] over seeds and μ, test σ (σ over the
+    per-μ test means, averaged over seeds); baseline rows (test columns only); paper values in adjacent columns
+    when ``paper`` maps the group key to a TABLE2/TABLE3 tuple."""
+    import pandas as pd
+
+    mu_cols = [c for c in table.columns if c.startswith("test_mu_")]
+    rows = []
+    done = table[table["status"] == "complete"] if "status" in table else table
+    for key, g in done.groupby(list(group_by), sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        r = dict(zip(group_by, key))
+        r["seeds"] = len(g)
+        r["time_s"] = float(g["train_wall_s"].sum())
+        r["final_train"] = float(g["final_train"].mean())
+        r["final_train_sd"] = float(g["final_train"].std(ddof=0))
+        r["final_eval"] = float(g["final_eval"].mean())
+        r["final_eval_sd"] = float(g["final_eval"].std(ddof=0))
+        per_mu = g[mu_cols].to_numpy(dtype=float)
+        r["test_min"], r["test_max"] = float(per_mu.min()), float(per_mu.max())
+        r["test_mean"] = float(per_mu.mean())
+        r["test_sd"] = float(per_mu.std(axis=1).mean())
+        pk = key if len(key) > 1 else key[0]
+        if paper is not None and pk in paper:
+            p = paper[pk]
+            r.update(paper_time=p[0], paper_final_train=p[1], paper_final_eval=p[3], paper_test_min=p[5],
+                     paper_test_max=p[6], paper_test_sd=p[7])
+        rows.append(r)
+    for name, t in (baselines or {}).items():
+        per_mu = np.asarray(t["per_mu_mean"], dtype=float)
+        rows.append({group_by[0]: name, "seeds": 0, "test_min": float(per_mu.min()), "test_max": float(per_mu.max()),
+                     "test_mean": float(per_mu.mean()), "test_sd": float(per_mu.std())})
+    return pd.DataFrame(rows)
+
+
+def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder") -> str:
+    """Plain-language comparison of every trained group with LQR (per test μ) and of the hypernetwork
+    encoders with the ``concat`` (no-hypernetwork) policy, from the numbers in ``table``."""
+    mu_cols = [c for c in table.columns if c.startswith("test_mu_")]
+    done = table[table["status"] == "complete"] if "status" in table else table
+    if done.empty or "lqr" not in baselines:
+        return "No completed runs (or no LQR baseline) to compare yet."
+    lqr = dict(zip([f"test_mu_{m:+.4f}" for m in baselines["lqr"]["test_mu"]], baselines["lqr"]["per_mu_mean"]))
+    unc = float(np.mean(baselines["uncontrolled"]["per_mu_mean"])) if "uncontrolled" in baselines else None
+    lines = []
+    means = {}
+    for name, g in done.groupby(policy_col, sort=False):
+        per_mu = g[mu_cols].mean()
+        means[name] = float(per_mu.mean())
+        wins = sum(per_mu[c] >= lqr[c] for c in mu_cols)
+        gap = float((per_mu - np.array([lqr[c] for c in mu_cols])).mean())
+        lines.append(f"- {name}: mean test return {means[name]:.3f} vs LQR {np.mean(list(lqr.values())):.3f}"
+                     f"{'' if unc is None else f' (uncontrolled {unc:.3f})'}; at least as good as LQR at {wins}/{len(mu_cols)}"
+                     f" test μ (mean gap {gap:+.3f}).")
+    beat = [n for n in means if n != "concat" and means[n] >= np.mean(list(lqr.values()))]
+    lines.append(f"- Encoders that match or beat LQR on the mean test return: {', '.join(beat) if beat else 'none'}.")
+    if "concat" in means:
+        better = [n for n in means if n != "concat" and means[n] > means["concat"]]
+        lines.append(f"- Hypernetwork encoders better than `concat` (no hypernetwork, {means['concat']:.3f}): "
+                     f"{', '.join(better) if better else 'none'}.")
+    return "\n".join(lines)
+
+
 def mean_ci(values, confidence: float = 0.95):
     """Mean and half-width of a Student-t confidence interval over seeds (0 for a single value)."""
     v = np.asarray(values, dtype=float)
@@ -274,4 +339,4 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "baseline_rows", "mean_ci"]
+           "baseline_results", "baseline_rows", "mean_ci", "summary_table", "verdict"]

@@ -8,6 +8,7 @@ is checked on throw-away notebooks in ``tmp_path``: one that passes, one with a 
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,8 @@ REPO = repo_root()
 BUILD_DIR = REPO / "build" / "nb"
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.py"))
 TIMEOUT_S = 300
+# Runs cached by an earlier `make test` could hide a regression (the cache key is the config, not the code).
+shutil.rmtree(BUILD_DIR / "runs", ignore_errors=True)
 
 _params = [pytest.param(p, id=p.stem) for p in NOTEBOOKS] or [
     pytest.param(None, id="none", marks=pytest.mark.skip(reason="no notebooks/*.py yet"))
@@ -44,7 +47,10 @@ from hfrl.config import figures_dir, repo_root, resolve_profile
 assert os.environ["HFRL_PROFILE"] == "smoke"
 assert resolve_profile(profile) == "smoke"
 assert repo_root() == Path({repo!r})
-assert figures_dir() == Path({repo!r}) / "figures" and figures_dir().is_dir()
+# smoke runs write figures and runs into the build folder, never into the committed figures/ or runs/
+assert figures_dir() == Path(os.environ["HFRL_FIGURES_DIR"]) and figures_dir().is_dir()
+assert Path({repo!r}) / "figures" != figures_dir()
+assert os.environ["HFRL_RUNS_DIR"].startswith(str(Path(os.environ["HFRL_FIGURES_DIR"]).parent))
 print("harness-ok")
 '''
 
@@ -136,7 +142,13 @@ def test_profiles_constant():
 
 def test_repo_root_and_figures_dir_do_not_depend_on_cwd(tmp_path: Path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # outside the checkout: found from hfrl's install location
+    monkeypatch.delenv("HFRL_FIGURES_DIR", raising=False)
     root = repo_root()
     assert (root / "pyproject.toml").is_file() and (root / "hfrl" / "config.py").is_file()
     assert root == Path(__file__).resolve().parent.parent
     assert figures_dir() == root / "figures" and (root / "figures").is_dir()
+
+
+def test_figures_dir_override(tmp_path: Path, monkeypatch):
+    monkeypatch.setenv("HFRL_FIGURES_DIR", str(tmp_path / "figs"))
+    assert figures_dir() == tmp_path / "figs" and (tmp_path / "figs").is_dir()

@@ -1,0 +1,131 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3 (hfrl)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 03 — Encoder comparison: MLP vs Fourier vs ActNet-KAN hypernetworks (paper §3.2, Table 3)
+#
+# The paper trains one hypernetwork policy per encoder, 5 seeds each, at GS = 2 and GS = 4, and reports
+# (Table 3) that all three stabilise the flow, that **KAN is the most consistent** (tightest test range),
+# and that **Fourier has the worst extrapolation tails**. It compares the encoders only with each other.
+# Here every table and plot also carries the **uncontrolled** flow, a **model-based LQR** (strong on
+# this task) and a **`concat`** policy — the same actor/critic sizes as plain MLPs that see μ̃ appended
+# to their input, i.e. no hypernetwork — trained by the same loop. That is the ablation that says
+# whether the hypernetwork earns its parameters here.
+#
+# Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
+# completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
+# GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
+# `executor = "slurm"`); `cpu` = 1 seed, GS = 2, small hypernetworks (what `make run` shows); `smoke` = CI.
+
+# %% tags=["parameters"]
+profile = "auto"
+case = 1
+critic = "tqc"
+encoders = None  # None → ["mlp", "fourier", "kan"]
+include_concat = True
+gs_list = None  # None → profile default
+seeds = None  # None → profile default
+total_env_steps = None  # None → profile default
+executor = "local"  # "local" | "process" | "submitit-local" | "slurm"
+workers = 1
+slurm_partition = None
+slurm_gpus_per_node = 1
+slurm_timeout_min = 600
+force = False
+
+# %%
+import matplotlib.pyplot as plt
+
+from hfrl import plots, sweep
+from hfrl.config import resolve_profile
+from hfrl.paper import TABLE3
+
+profile = resolve_profile(profile)
+defaults = {"smoke": dict(gs=[2], seeds=[0]), "cpu": dict(gs=[2], seeds=[0]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
+encoders = list(encoders or ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
+gs_list = list(gs_list or defaults["gs"])
+seeds = list(seeds or defaults["seeds"])
+fixed = dict(case=case, critic=critic)
+if total_env_steps is not None:
+    fixed["total_env_steps"] = int(total_env_steps)
+configs = sweep.expand_grid(profile, {"encoder": encoders, "gs": gs_list, "seed": seeds}, **fixed)
+print(f"profile {profile}: {len(configs)} runs ({encoders} × GS {gs_list} × seeds {seeds}), "
+      f"{configs[0].total_env_steps:,} env steps each, {configs[0].num_envs} envs, batch {configs[0].batch_size}")
+
+# %% [markdown]
+# ## Train (or load) every run, and evaluate the baselines on the same test protocol
+
+# %%
+slurm = {"partition": slurm_partition, "gpus_per_node": slurm_gpus_per_node, "timeout_min": slurm_timeout_min}
+slurm = {k: v for k, v in slurm.items() if v is not None}
+table = sweep.run_sweep(configs, executor=executor, workers=workers, slurm=slurm, force=force)
+baselines = sweep.baseline_results(configs[0])
+table[["encoder", "gs", "seed", "status", "wall_s", "final_eval", "test_mean", "test_min", "test_max"]]
+
+# %% [markdown]
+# ## Learning curves (mean and 95 % CI over seeds), and the per-μ test profile
+# Left: rolling training return (episodes finished since the previous evaluation). Middle: periodic
+# evaluation (10 episodes over the training grid, deterministic policy). Right: the final test on the 7
+# seen μ, the interpolation point 0.1125 and the extrapolation point −0.25, against the baselines.
+
+# %%
+fig, axes = plt.subplots(len(gs_list), 3, figsize=(16, 4.2 * len(gs_list)), squeeze=False)
+for row, gs in zip(axes, gs_list):
+    frames = {e: [sweep.load_metrics(c) for c in configs if c.encoder == e and c.gs == gs] for e in encoders}
+    tests = {e: [sweep.load_test(c) for c in configs if c.encoder == e and c.gs == gs] for e in encoders}
+    plots.curves_by_group(row[0], frames, y="train_return", ylabel="training return", title=f"training, GS = {gs}")
+    plots.curves_by_group(row[1], frames, y="eval_mean", ylabel="evaluation return", title=f"evaluation, GS = {gs}")
+    plots.hlines_baselines(row[1], baselines)
+    plots.test_profile(row[2], tests, baselines, title=f"test, GS = {gs}")
+    for ax in row:
+        ax.legend(fontsize=7)
+fig.suptitle(f"Encoder comparison, case {case}, {critic.upper()}, profile {profile}")
+plots.save(fig, f"03_arch_comparison_case{case}_{profile}")
+
+# %% [markdown]
+# ## Generalisation over μ (dense sweep, μ ∈ [−0.3, 0.3])
+# Training covers [−0.225, 0.225] (shaded). The paper's claim: KAN keeps the tightest lower bound out of
+# distribution; Fourier degrades most.
+
+# %%
+fig, ax = plt.subplots(figsize=(8, 4.5))
+gs0 = gs_list[0]
+plots.test_profile(ax, {e: [sweep.load_test(c) for c in configs if c.encoder == e and c.gs == gs0] for e in encoders},
+                   baselines, dense=True, title=f"dense μ sweep, GS = {gs0}, case {case}")
+ax.legend(fontsize=8)
+plots.save(fig, f"03_dense_mu_case{case}_{profile}")
+
+# %% [markdown]
+# ## Table 3 — ours beside the paper's
+# `time_s` is training wall-clock summed over seeds (the paper's Table 3 convention; theirs on H100s, ours
+# on the hardware in `config.json` of each run). Test range = [min, max] of the per-μ test means over
+# seeds; test σ = spread over μ. Baseline rows have test columns only. The paper did not report LQR,
+# uncontrolled or `concat`.
+
+# %%
+summary = sweep.summary_table(table, ("encoder", "gs"), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE3)
+md = plots.save_table(summary, f"03_table3_case{case}_{profile}")
+print(md)
+
+# %% [markdown]
+# ## Verdict
+# Computed from the table above (not written by hand): does any encoder match or beat LQR, and does the
+# hypernetwork beat `concat`? On this task LQR is a hard bar — it knows the linear model exactly and the
+# flow is only weakly unstable (growth rates ≤ 0.22), so a saturated linear feedback suppresses the chaos.
+
+# %%
+text = sweep.verdict(table, baselines)
+from hfrl.runs import atomic_write
+from hfrl.config import figures_dir
+atomic_write(figures_dir() / f"03_verdict_case{case}_{profile}.md", text + "\n")
+print(text)
