@@ -109,6 +109,7 @@ class Trainer:
         if env_hook is not None:
             env_hook(self.env)
         self.obs, _ = self.env.reset(seed=cfg.seed)
+        self.mu_all = torch.unique(self.env.mu_tilde)  # the envs' μ̃ never change (hfrl.env keeps μ per env)
         self.agent = build_agent(cfg.encoder, cfg.critic, device=dev, dtype=self.dtype, n_quantiles=cfg.n_quantiles,
                                  **cfg.agent_kwargs)
         self.target = copy.deepcopy(self.agent)
@@ -200,7 +201,7 @@ class Trainer:
         b = self.rb.sample(cfg.batch_size, self.gen)
         o, o2, act, mu = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"], b["mu"]
         r = b["reward_n"] * self.rew_scaler.scale.to(self.dtype)
-        mu_u = torch.unique(mu)
+        mu_u = self.mu_all  # superset of the batch's unique μ̃ (fixed per env): no torch.unique host sync
         with torch.no_grad():  # target hypernetworks: weights generated once for the batch's unique μ̃
             tw_a = target.actor_weights(mu_u)
             tw_c = target.critic_weights(mu_u)
@@ -372,11 +373,9 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
             if bar is not None:
                 bar.update(cfg.num_envs)
                 if tr.step % 25 == 0 or tr.step == cfg.vector_steps:
-                    el = max(time.perf_counter() - t0, 1e-9)
                     bar.set_postfix_str(f"env/s={tr.env_steps / max(tr.wall_s, 1e-9):.0f} "
                                         f"grad/s={tr.grad_steps / max(tr.wall_s, 1e-9):.1f} eval={last_eval}",
                                         refresh=False)
-                    del el
             if tr.step % cfg.eval_every_steps == 0 or tr.step == cfg.vector_steps:
                 row = tr.periodic_eval()
                 last_eval = f"{row['eval_mean']:.3f}"
@@ -394,8 +393,8 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
     test["train_wall_s"] = tr.wall_s
     for name, arrays in (tr.rollouts().items() if cfg.final_test else ()):
         store.write_rollout(name, arrays)
+    store.write_test(test)  # marks the run complete; then drop the buffer from the checkpoint (disk space)
     store.save_checkpoint(tr.state_dict(with_buffer=False))
-    store.write_test(test)
     return RunResult(store.path, cfg, list(tr.metrics), test, completed=True, trainer=tr)
 
 
