@@ -474,7 +474,8 @@ class HyperNetwork(nn.Module):
         self.heads = KANHeads(layers, cfg) if cfg.encoder == "kan" else AffineHeads(layers, cfg)
 
     def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
-        mu = mu_unique.reshape(-1)
+        ref = next(self.parameters())
+        mu = mu_unique.reshape(-1).to(device=ref.device, dtype=ref.dtype)  # μ̃ may come as float32 / other device
         return GroupedWeights(mu, self.heads(self.encoder(mu)))
 
 

@@ -370,3 +370,14 @@ def test_big_head_gradient_buffer_matches_autograd():
     torch.testing.assert_close(lin.weight.grad, ref_w.grad, rtol=1e-4, atol=1e-6)
     assert "_grad_buf" not in copy.deepcopy(lin).__dict__
     assert sigma > 0
+
+
+def test_float64_agent_accepts_float32_mu():
+    torch.manual_seed(10)
+    agent = build_agent("fourier", dtype=torch.float64, **SMALL).eval()
+    obs = torch.randn(4, 64, dtype=torch.float64)
+    mu32 = torch.tensor([0.5, -3.0, 0.5, 9.0])
+    a = agent.act(obs, mu32)
+    assert a.dtype == torch.float64
+    torch.testing.assert_close(a, agent.act(obs, mu32.double()))
+    assert agent.actor_weights(mu32).mu.dtype == torch.float64

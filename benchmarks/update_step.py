@@ -1,0 +1,203 @@
+"""Seconds per gradient step and peak memory of one full TQC update (paper §2.4, Algorithm 1).
+
+One update = target weights for the next state (no grad) → smoothed target action → pooled/truncated TQC
+target; critic weights generated once → quantile Huber loss → AdamW step on the two critic hypernetworks;
+actor weights generated once, critic-1 weights reused (detached) → actor loss → AdamW step; Polyak update
+of all three target hypernetworks. Each configuration runs in its own subprocess so peak RSS is its own.
+
+    python benchmarks/update_step.py --scale both --steps 3
+    python benchmarks/update_step.py --scale cpu --device cuda
+
+Scales: ``paper`` = Table 5 hypernetworks (3 × ~30M, widths 256/512/1024), B = 32768, 19 unique μ̃;
+``cpu`` = the small-width CPU profile (widths 64/128/256). Each scale also runs the naive per-sample variant
+(hypernetworks on every sample's μ̃, per-sample weights via bmm) on a small batch, with the grouped variant
+on the same small batch beside it, as the ratio baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from hfrl.critics import actor_loss, quantile_huber_loss, smoothed_target_action, tqc_target  # noqa: E402
+from hfrl.hypernet import build_agent, count_parameters, polyak_update  # noqa: E402
+
+SCALES = {"paper": dict(), "cpu": dict(widths=(64, 128, 256))}
+N_UNIQUE = 19
+TOP_DROP = 5
+
+
+def make_batch(B, cfg, device, gen):
+    mu_grid = torch.linspace(-10, 10, N_UNIQUE)
+    mu = mu_grid[torch.arange(B) % N_UNIQUE][torch.randperm(B, generator=gen)]
+    f = lambda *s: torch.randn(*s, generator=gen).to(device)  # noqa: E731
+    return dict(obs=f(B, cfg.obs_dim), act=f(B, cfg.act_dim).clamp(-1, 1), r=f(B), disc=torch.full((B,), 0.97).to(device),
+                next_obs=f(B, cfg.obs_dim), mu=mu.to(device))
+
+
+def grouped_update(agent, target, opt_a, opt_c, b, tau=0.01):
+    mu_u = torch.unique(b["mu"])
+    with torch.no_grad():
+        tw_a = target.actor_weights(mu_u)
+        tw_c = target.critic_weights(mu_u)
+        a2 = smoothed_target_action(target.act(b["next_obs"], b["mu"], tw_a))
+        y = tqc_target(target.q_values(b["next_obs"], a2, b["mu"], tw_c), b["r"], b["disc"], TOP_DROP)
+    cw = agent.critic_weights(mu_u)
+    loss_c = quantile_huber_loss(agent.q_values(b["obs"], b["act"], b["mu"], cw), y)
+    opt_c.zero_grad(set_to_none=True)
+    loss_c.backward()
+    opt_c.step()
+    aw = agent.actor_weights(mu_u)
+    loss_a = actor_loss(agent.q1(b["obs"], agent.act(b["obs"], b["mu"], aw), b["mu"], [w.detach() for w in cw]))
+    opt_a.zero_grad(set_to_none=True)
+    loss_a.backward()
+    opt_a.step()
+    polyak_update(target, agent, tau)
+
+
+def _per_sample_weights(hyper, mu):
+    return hyper.heads(hyper.encoder(mu))  # B copies of every generated tensor
+
+
+def _apply_per_sample(x, layers, spec):
+    h = x
+    for (W, b, s), (_, _, act) in zip(layers, spec):
+        h = s * torch.bmm(W, h[:, :, None])[:, :, 0] + b
+        h = torch.relu(h) if act == "relu" else (torch.nn.functional.softsign(h) if act == "softsign" else h)
+    return h
+
+
+def naive_update(agent, target, opt_a, opt_c, b, tau=0.01):
+    cfg, mu = agent.config, b["mu"]
+    A, Cs = cfg.actor_layers, cfg.critic_layers
+    with torch.no_grad():
+        a2 = smoothed_target_action(_apply_per_sample(b["next_obs"], _per_sample_weights(target.actor_hyper, mu), A))
+        x2 = torch.cat([b["next_obs"], a2], 1)
+        zq = torch.stack([_apply_per_sample(x2, _per_sample_weights(h, mu), Cs) for h in target.critic_hypers])
+        y = tqc_target(zq, b["r"], b["disc"], TOP_DROP)
+    cws = [_per_sample_weights(h, mu) for h in agent.critic_hypers]
+    x = torch.cat([b["obs"], b["act"]], 1)
+    loss_c = quantile_huber_loss(torch.stack([_apply_per_sample(x, w, Cs) for w in cws]), y)
+    opt_c.zero_grad(set_to_none=True)
+    loss_c.backward()
+    opt_c.step()
+    a = _apply_per_sample(b["obs"], _per_sample_weights(agent.actor_hyper, mu), A)
+    w1 = [(W.detach(), bb.detach(), s.detach()) for W, bb, s in cws[0]]
+    loss_a = actor_loss(_apply_per_sample(torch.cat([b["obs"], a], 1), w1, Cs))
+    opt_a.zero_grad(set_to_none=True)
+    loss_a.backward()
+    opt_a.step()
+    polyak_update(target, agent, tau)
+
+
+def _make_opt(params):
+    try:
+        return torch.optim.AdamW(params, lr=3e-4, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.AdamW(params, lr=3e-4, foreach=True)
+
+
+def gemm_gflops(device):
+    """fp32 GEMM rate right now (the machine may be shared: report it next to the timings)."""
+    a = torch.randn(2048, 2048, device=device)
+    a @ a
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(3):
+        a @ a
+    sync()
+    return 3 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
+
+
+def run_one(scale, variant, batch, steps, device, dtype):
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    agent = build_agent("mlp", "tqc", device=device, dtype=dtype, **SCALES[scale])
+    target = copy.deepcopy(agent)
+    opt_a, opt_c = _make_opt(list(agent.actor_parameters())), _make_opt(list(agent.critic_parameters()))
+    b = make_batch(batch, agent.config, device, gen)
+    b = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in b.items()}
+    step = grouped_update if variant == "grouped" else naive_update
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    step(agent, target, opt_a, opt_c, b)  # warm-up (allocates optimiser state)
+    sync()
+    if str(device).startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        step(agent, target, opt_a, opt_c, b)
+        sync()
+        times.append(time.perf_counter() - t0)
+    peak = (torch.cuda.max_memory_allocated() if str(device).startswith("cuda")
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    return dict(scale=scale, variant=variant, batch=batch, unique_mu=N_UNIQUE, device=str(device),
+                gemm_gflops=gemm_gflops(device), loadavg=os.getloadavg()[0],
+                threads=torch.get_num_threads(), params=count_parameters(agent)["trainable"],
+                s_per_step=min(times), s_per_step_median=sorted(times)[len(times) // 2],
+                peak_mem_gb=peak / 1e9, peak_kind="cuda max_allocated" if str(device).startswith("cuda") else "RSS")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scale", choices=["paper", "cpu", "both"], default="both")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=32768)
+    ap.add_argument("--naive-batch", type=int, default=256)
+    ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.steps < 1 or args.batch < 1 or args.naive_batch < 1:
+        ap.error("--steps, --batch and --naive-batch must be >= 1")
+    dtype = getattr(torch, args.dtype)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    if args.child:
+        scale, variant, batch = args.child.split(":")
+        print(json.dumps(run_one(scale, variant, int(batch), args.steps, args.device, dtype)))
+        return
+    scales = ["paper", "cpu"] if args.scale == "both" else [args.scale]
+    rows = []
+    for scale in scales:
+        for variant, batch in (("grouped", args.batch), ("grouped", args.naive_batch), ("naive", args.naive_batch)):
+            cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{scale}:{variant}:{batch}",
+                   "--steps", str(args.steps), "--device", args.device, "--dtype", args.dtype,
+                   "--threads", str(args.threads)]
+            # passive OpenMP waiting: on a shared CPU, spinning workers of a descheduled team made every small
+            # op wait for a time slice (2-thread runs became 3-10x slower than 1-thread ones under load)
+            env = dict(os.environ)
+            env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if out.returncode != 0:
+                print(out.stderr, file=sys.stderr)
+                raise SystemExit(f"{scale}/{variant}/B={batch} failed")
+            row = json.loads(out.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(f"{scale:5s} {variant:7s} B={batch:6d} U={N_UNIQUE} params={row['params']:,} "
+                  f"{row['s_per_step']:.4f} s/step (median {row['s_per_step_median']:.4f}) "
+                  f"peak {row['peak_mem_gb']:.2f} GB ({row['peak_kind']}) threads={row['threads']} "
+                  f"[GEMM {row['gemm_gflops']:.0f} GFLOP/s, load {row['loadavg']:.1f}]", flush=True)
+        g_small = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.naive_batch)
+        n_small = next(r for r in rows if r["scale"] == scale and r["variant"] == "naive")
+        g_big = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.batch)
+        print(f"{scale:5s} naive/grouped at B={args.naive_batch}: {n_small['s_per_step'] / g_small['s_per_step']:.1f}x; "
+              f"per-sample cost naive {n_small['s_per_step'] / args.naive_batch * 1e6:.1f} us vs grouped "
+              f"{g_big['s_per_step'] / args.batch * 1e6:.2f} us at B={args.batch} "
+              f"({n_small['s_per_step'] / args.naive_batch / (g_big['s_per_step'] / args.batch):.0f}x)")
+
+
+if __name__ == "__main__":
+    main()
