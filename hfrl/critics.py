@@ -106,7 +106,9 @@ class _QuantileHuber(torch.autograd.Function):
         C, B, M = p.shape
         K = target.shape[1]
         wd = p.dtype  # centring keeps float32 prefix sums accurate (see test_quantile_huber_float32_*)
-        Y = torch.sort(target, dim=1).values.to(wd)
+        Y = target.to(wd)
+        if not bool((Y[:, 1:] >= Y[:, :-1]).all()):  # tqc_target output is already sorted: skip the sort
+            Y = torch.sort(Y, dim=1).values
         c = Y.mean(1, keepdim=True)
         Y = (Y - c).contiguous()  # (B, K), centred
         zero = Y.new_zeros(B, 1)
@@ -118,13 +120,16 @@ class _QuantileHuber(torch.autograd.Function):
         # one search for the three break points; at an exact tie both neighbouring pieces agree in value and
         # slope (ρ is C¹ at δ = ±κ and zero with zero slope at δ = 0), so left/right placement is immaterial
         idx = torch.searchsorted(Y, torch.cat([q - k, q, q + k], 1))  # (B, 3n)
-        cnt = idx.to(wd)
-        A = P1.gather(1, idx)
-        Q = P2.gather(1, idx)
-        n1, n2, n3 = cnt[:, :n], cnt[:, n:2 * n], cnt[:, 2 * n:]
-        A1, A2, A3 = A[:, :n], A[:, n:2 * n], A[:, 2 * n:]
-        nb, s1b, s2b = n2 - n1, A2 - A1, Q[:, n:2 * n] - Q[:, :n]  # −κ ≤ δ < 0 (count, ΣY, ΣY²)
-        nc, s1c, s2c = n3 - n2, A3 - A2, Q[:, 2 * n:] - Q[:, n:2 * n]  # 0 ≤ δ ≤ κ
+
+        def split3(t):  # (B, 3n) -> three contiguous (B, n); strided column slices make every later op ~3x slower
+            return t.view(B, 3, n).transpose(0, 1).contiguous().unbind(0)
+
+        n1, n2, n3 = split3(idx.to(wd))
+        A1, A2, A3 = split3(P1.gather(1, idx))
+        Q1, Q2, Q3 = split3(P2.gather(1, idx))
+        q = q.contiguous()
+        nb, s1b, s2b = n2 - n1, A2 - A1, Q2 - Q1  # −κ ≤ δ < 0 (count, ΣY, ΣY²)
+        nc, s1c, s2c = n3 - n2, A3 - A2, Q3 - Q2  # 0 ≤ δ ≤ κ
         # δ < −κ: count n1, ΣY = A1;  δ > κ: count K − n3, ΣY = ΣY_total − A3
         tau = ((torch.arange(M, dtype=wd, device=p.device) + 0.5) / M).repeat(C)[None]  # (1, C·M)
         # d/dq of the δ < 0 pieces and of the δ ≥ 0 pieces; ρ weights them by (1 − τ) and τ (lerp)
