@@ -258,6 +258,43 @@ def baseline_rows(results: Mapping[str, Mapping[str, Any]]) -> List[Dict[str, An
     return rows
 
 
+def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_from: Optional[int] = None,
+            policy: str = "trained") -> Dict[str, Any]:
+    """Heatmap rollout (paper §2.4: T_heat control steps, control switched on at ``control_from``) of the run's
+    final policy — or of a baseline (``policy="lqr"``/``"uncontrolled"``) on the same env settings — cached as
+    ``rollouts/heat_<policy>_mu<μ>_T<T>_c<c>.npz`` in the run folder (baselines: under runs/baselines/)."""
+    from .baselines import BASELINES
+    from .evaluate import record_rollout
+
+    T = int(T_heat if T_heat is not None else cfg.rollout_steps)
+    c0 = int(control_from if control_from is not None else cfg.rollout_control_from)
+    env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
+    name = f"heat_{policy}_mu{mu:+.4f}_T{T}_c{c0}"
+    if policy == "trained":
+        store = runs.RunStore(runs.run_dir_for(cfg))
+        if not store.is_complete():
+            raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
+    elif policy in BASELINES:
+        store = runs.RunStore(runs.runs_root() / "baselines" / f"case{cfg.case}")
+    else:
+        raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
+    path = store.rollouts_dir / f"{name}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    if policy == "trained":
+        from .trainer import load_trained
+
+        tr = load_trained(store.path, device="cpu")
+        policy_for = tr.policy_for()
+    else:
+        policy_for = BASELINES[policy]().policy_for
+    out = record_rollout(policy_for, cfg.case, mu=mu, T_heat=T, control_from=c0, reward_steps=cfg.episode_steps,
+                         env_kwargs=env_kwargs)
+    store.write_rollout(name, out)
+    return out
+
+
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,
                   paper: Optional[Mapping[Any, tuple]] = None):
     """Paper-style summary (Tables 2/3): per group — seeds, training time (summed over seeds, like Table 3),
@@ -271,7 +308,8 @@ def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines:
     done = table[table["status"] == "complete"] if "status" in table else table
     for key, g in done.groupby(list(group_by), sort=False):
         key = key if isinstance(key, tuple) else (key,)
-        r = dict(zip(group_by, key))
+        r = {"policy": f"{g['encoder'].iloc[0]}-{g['critic'].iloc[0]}"}
+        r.update(zip(group_by, key))
         r["seeds"] = len(g)
         r["time_s"] = float(g["train_wall_s"].sum())
         r["final_train"] = float(g["final_train"].mean())
@@ -290,7 +328,7 @@ def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines:
         rows.append(r)
     for name, t in (baselines or {}).items():
         per_mu = np.asarray(t["per_mu_mean"], dtype=float)
-        rows.append({group_by[0]: name, "seeds": 0, "test_min": float(per_mu.min()), "test_max": float(per_mu.max()),
+        rows.append({"policy": name, "seeds": 0, "test_min": float(per_mu.min()), "test_max": float(per_mu.max()),
                      "test_mean": float(per_mu.mean()), "test_sd": float(per_mu.std())})
     return pd.DataFrame(rows)
 
@@ -339,4 +377,4 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "baseline_rows", "mean_ci", "summary_table", "verdict"]
+           "baseline_results", "baseline_rows", "mean_ci", "summary_table", "verdict", "rollout"]

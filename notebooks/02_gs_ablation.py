@@ -1,0 +1,94 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3 (hfrl)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 02 — Gradient-steps ablation (paper §3.1, Table 2)
+#
+# FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
+# paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but
+# gains little asymptotically at a large wall-clock cost; **GS = 2 trades a statistically minor reward
+# loss for a 37 % shorter run than GS = 4** and is used for everything else.
+#
+# We rerun the ablation, report wall-clock on our hardware next to the paper's H100 times, and put the
+# uncontrolled flow and LQR in the same table. Runs are cached (`runs/`), so re-running is free.
+
+# %% tags=["parameters"]
+profile = "auto"
+case = 1
+encoder = "mlp"
+gs_list = None  # None → profile default (paper: 1, 2, 3, 4, 6, 8)
+seeds = None
+total_env_steps = None
+executor = "local"
+workers = 1
+force = False
+
+# %%
+import matplotlib.pyplot as plt
+
+from hfrl import plots, sweep
+from hfrl.config import resolve_profile
+from hfrl.paper import TABLE2
+
+profile = resolve_profile(profile)
+defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0]),
+            "paper": dict(gs=[1, 2, 3, 4, 6, 8], seeds=[0])}[profile]
+gs_list, seeds = list(gs_list or defaults["gs"]), list(seeds or defaults["seeds"])
+fixed = dict(case=case, encoder=encoder)
+if total_env_steps is not None:
+    fixed["total_env_steps"] = int(total_env_steps)
+configs = sweep.expand_grid(profile, {"gs": gs_list, "seed": seeds}, **fixed)
+print(f"profile {profile}: GS {gs_list} × seeds {seeds}; reuse ratio GS·B/N_env = "
+      f"{[g * configs[0].batch_size / configs[0].num_envs for g in gs_list]}")
+
+# %%
+table = sweep.run_sweep(configs, executor=executor, workers=workers, force=force)
+baselines = sweep.baseline_results(configs[0])
+table[["gs", "seed", "status", "wall_s", "final_train", "final_eval", "test_mean", "test_min", "test_max"]]
+
+# %% [markdown]
+# ## Training, evaluation and test rewards per GS (the paper's Figure 4 panels)
+
+# %%
+fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
+frames = {f"GS={g}": [sweep.load_metrics(c) for c in configs if c.gs == g] for g in gs_list}
+tests = {f"GS={g}": [sweep.load_test(c) for c in configs if c.gs == g] for g in gs_list}
+plots.curves_by_group(axes[0], frames, y="train_return", ylabel="training return", title="training")
+plots.curves_by_group(axes[1], frames, y="eval_mean", ylabel="evaluation return", title="evaluation (mean of 10 episodes)")
+plots.hlines_baselines(axes[1], baselines)
+plots.test_profile(axes[2], tests, baselines, title="test over 9 μ")
+for ax in axes:
+    ax.legend(fontsize=7)
+fig.suptitle(f"GS ablation, {encoder} encoder, case {case}, profile {profile}")
+plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
+
+# %% [markdown]
+# ## Table 2 — ours beside the paper's
+# `time_s`: our training wall-clock (single seed as in the paper's Table 2); `paper_time`: H100.
+
+# %%
+summary = sweep.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE2)
+print(plots.save_table(summary, f"02_table2_case{case}_{profile}"))
+
+# %% [markdown]
+# ## What we see
+# The printed comparison below is computed from the table: the wall-clock ratio GS=4 : GS=2 (the paper's
+# "37 %") and the final evaluation return per GS.
+
+# %%
+t = summary.dropna(subset=["time_s"]).set_index("gs")
+lqr = summary.set_index("policy").loc["lqr", "test_mean"]
+if 2 in t.index and 4 in t.index:
+    print(f"GS=2 takes {100 * (1 - t.loc[2, 'time_s'] / t.loc[4, 'time_s']):.0f} % less wall-clock than GS=4 here (paper: 37 %).")
+for g, r in t.iterrows():
+    print(f"GS={int(g)}: final eval {r['final_eval']:.3f}, test mean {r['test_mean']:.3f} (LQR {lqr:.3f})")

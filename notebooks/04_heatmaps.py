@@ -1,0 +1,101 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3 (hfrl)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
+#
+# Three tasks: **case 1** drive y to 0; **case 2** track a four-mode cosine
+# $y_{\rm ref}=\sum_{m=1}^4 a_m\cos(2\pi m x/L)$ (our amplitudes $a = (0.4, 0.3, 0.2, 0.1)$ — the paper gives
+# none); **case 3** the same with a mean 0.5 pinned in the $k=0$ mode. The paper shows, for μ = 0.1125
+# (interpolation) and μ = −0.25 (extrapolation), $T_{\rm heat} = 1000$ control steps with control switched
+# on after step 500, and claims KAN gives the smoothest stabilised field and the cleanest tracking, with
+# MLP leaving travelling-wave residue. We show the same panels for each encoder **and for LQR**, with the
+# reference profile beside cases 2–3. Case-1 runs are shared with notebook 03 (same configs → same cached
+# runs).
+
+# %% tags=["parameters"]
+profile = "auto"
+cases = [1, 2, 3]
+encoders = None  # None → profile default
+critic = "tqc"
+seed = 0
+gs = 2
+heat_mu = [0.1125, -0.25]
+T_heat = 1000
+control_from = 500
+executor = "local"
+workers = 1
+force = False
+
+# %%
+import matplotlib.pyplot as plt
+import numpy as np
+
+from hfrl import plots, sweep
+from hfrl.config import resolve_profile
+
+profile = resolve_profile(profile)
+encoders = list(encoders or {"smoke": ["mlp"], "cpu": ["mlp", "fourier", "kan"], "paper": ["mlp", "fourier", "kan"]}[profile])
+if profile == "smoke":
+    T_heat, control_from = 40, 20
+configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders}, gs=gs, seed=seed, critic=critic)
+print(f"profile {profile}: {len(configs)} runs (cases {cases} × {encoders}); heatmaps at μ = {heat_mu}, "
+      f"T_heat = {T_heat}, control from step {control_from}")
+
+# %%
+table = sweep.run_sweep(configs, executor=executor, workers=workers, force=force)
+base = {c: sweep.baseline_results(next(cfg for cfg in configs if cfg.case == c)) for c in cases}
+table[["case", "encoder", "status", "final_eval", "test_mean", "test_min", "test_max"]]
+
+# %% [markdown]
+# ## Reward curves per case (training, evaluation, test over μ)
+
+# %%
+fig, axes = plt.subplots(len(cases), 3, figsize=(16, 4 * len(cases)), squeeze=False)
+for row, case in zip(axes, cases):
+    cc = [c for c in configs if c.case == case]
+    frames = {c.encoder: [sweep.load_metrics(c)] for c in cc}
+    plots.curves_by_group(row[0], frames, y="train_return", ylabel="training return", title=f"case {case}: training")
+    plots.curves_by_group(row[1], frames, y="eval_mean", ylabel="evaluation return", title=f"case {case}: evaluation")
+    plots.hlines_baselines(row[1], base[case])
+    plots.test_profile(row[2], {c.encoder: [sweep.load_test(c)] for c in cc}, {k: base[case][k] for k in ("uncontrolled", "lqr")},
+                       title=f"case {case}: test")
+    for ax in row:
+        ax.legend(fontsize=7)
+plots.save(fig, f"04_rewards_cases_{profile}")
+
+# %% [markdown]
+# ## Spacetime heatmaps y(x, t)
+# One figure per case: rows = policies (each encoder, then LQR), columns = μ. The dashed line marks the
+# moment control is switched on. For cases 2–3 the reference profile is drawn on top (last panel row).
+
+# %%
+for case in cases:
+    cc = [c for c in configs if c.case == case]
+    names = [c.encoder for c in cc] + ["lqr"]
+    fig, axes = plt.subplots(len(names) + (case > 1), len(heat_mu), figsize=(6 * len(heat_mu), 3.2 * (len(names) + (case > 1))),
+                             squeeze=False, layout="constrained")
+    for j, mu in enumerate(heat_mu):
+        for i, name in enumerate(names):
+            cfg = cc[i] if name != "lqr" else cc[0]
+            r = sweep.rollout(cfg, mu, T_heat, control_from, policy="trained" if name != "lqr" else "lqr")
+            late = r["rewards"][control_from:].mean() if T_heat > control_from else float("nan")
+            plots.spacetime(axes[i, j], r["y"], 22.0, float(r["dt_ctrl"]), vmax=3.5,
+                            control_from=control_from * float(r["dt_ctrl"]),
+                            title=f"{name}, μ = {mu:+.4f} (mean reward after switch-on {late:.4f})")
+        if case > 1:
+            axes[-1, j].plot(r["x"], r["reference"], "k")
+            axes[-1, j].plot(r["x"], r["y"][-1], "r--", label="LQR final field")
+            axes[-1, j].set_title("reference profile y_ref (black)"); axes[-1, j].set_xlabel("x"); axes[-1, j].legend()
+    fig.suptitle(f"case {case}: uncontrolled until t = {control_from * float(r['dt_ctrl']):.0f}, controlled after")
+    plots.save(fig, f"04_heatmaps_case{case}_{profile}")
