@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # The CPU wheel of torch; override for CUDA (see environment-notes.md), e.g. make TORCH_SPEC="torch==2.13.0" ...
 TORCH_SPEC ?= torch==2.13.0
 HFRL_RUNS_DIR ?= runs
-MAIN_NOTEBOOK ?= notebooks/01_ks_solver.py
+MAIN_NOTEBOOK ?= notebooks/03_arch_comparison.py
 
 .PHONY: setup test run bench clean
 
