@@ -208,7 +208,8 @@ class SNLinear(nn.Module):
             return F.linear(x, self.weight * self.gain if self.gain != 1.0 else self.weight, self.bias)
         v = self._sn_v.to(x.dtype)
         xa = torch.cat([x, v[None]], 0)
-        if self.weight.numel() >= _BIG_HEAD and self.weight.requires_grad and torch.is_grad_enabled():
+        if (self.weight.numel() >= _BIG_HEAD and self.weight.device.type == "cpu" and self.weight.requires_grad
+                and torch.is_grad_enabled()):  # CUDA's caching allocator has no page-fault problem
             y = _MatmulIntoGrad.apply(xa, self.weight, self)  # (U+1, m): last row is W v
         else:
             y = xa @ self.weight.t()
@@ -220,7 +221,7 @@ class SNLinear(nn.Module):
         return torch.addcmul(self.bias, y[:-1], (self.gain / sigma).expand(1))
 
 
-#: weights at least this large get their gradient written into a persistent per-module buffer (see below)
+#: CPU weights at least this large get their gradient written into a persistent per-module buffer (below)
 _BIG_HEAD = 1 << 20
 
 
@@ -398,7 +399,7 @@ class GroupedWeights:
 
     def index_of(self, mu_tilde: torch.Tensor) -> torch.Tensor:
         """Group index per sample; ValueError if a μ̃ was not generated."""
-        mu_tilde = mu_tilde.reshape(-1).to(self.mu.dtype)
+        mu_tilde = mu_tilde.reshape(-1).to(device=self.mu.device, dtype=self.mu.dtype)
         idx = torch.searchsorted(self.mu, mu_tilde).clamp_(max=self.mu.numel() - 1)
         if not torch.equal(self.mu[idx], mu_tilde):
             raise ValueError("mu_tilde contains values for which no weights were generated; "
