@@ -1,0 +1,113 @@
+"""End-to-end wall clock of the real training loop, split by component.
+
+Runs ``hfrl.trainer.Trainer`` for N vectorised env steps of a profile (after its random phase, so every
+step includes GS updates) and attributes the time to: env (KS solver + resets), replay (add + sample),
+hypernet (weight generation, online and target), target nets (applying generated actor/critic weights),
+losses (TQC/TD3 targets and losses), backward, optimiser (AdamW + cosine LR + Polyak), other. Timers are
+exclusive (a component's time excludes the components called inside it); on CUDA each timer
+synchronises, which costs a little but makes the split meaningful.
+
+    .venv/bin/python benchmarks/full_run.py --profile cpu --encoder mlp --steps 50 [--set gs=4 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import platform
+import time
+from collections import defaultdict
+
+import torch
+
+from hfrl import critics, hypernet, replay
+from hfrl.config import make_config
+from hfrl.env import KSControlEnv
+
+TIMES = defaultdict(float)
+_STACK = []
+_SYNC = [False]
+
+
+def _now():
+    if _SYNC[0]:
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
+def timed(category, fn):
+    @functools.wraps(fn)
+    def wrapper(*a, **k):
+        t0 = _now()
+        _STACK.append(0.0)
+        try:
+            return fn(*a, **k)
+        finally:
+            inner = _STACK.pop()
+            dt = _now() - t0
+            TIMES[category] += dt - inner
+            if _STACK:
+                _STACK[-1] += dt
+    return wrapper
+
+
+def instrument():
+    KSControlEnv.step = timed("env", KSControlEnv.step)
+    replay.NStepReplay.add = timed("replay", replay.NStepReplay.add)
+    replay.NStepReplay.sample = timed("replay", replay.NStepReplay.sample)
+    A = hypernet.HyperAgent if hasattr(hypernet, "HyperAgent") else type(hypernet.build_agent("concat"))
+    for name in ("actor_weights", "critic_weights"):
+        setattr(A, name, timed("hypernet", getattr(A, name)))
+    for name in ("act", "q_values", "q1"):
+        setattr(A, name, timed("target nets", getattr(A, name)))
+    for name in ("tqc_target", "quantile_huber_loss", "td3_target", "td3_loss", "actor_loss", "smoothed_target_action"):
+        setattr(critics, name, timed("losses", getattr(critics, name)))
+    torch.Tensor.backward = timed("backward", torch.Tensor.backward)
+    torch.optim.AdamW.step = timed("optimiser", torch.optim.AdamW.step)
+    import hfrl.trainer as T
+
+    T.polyak_update = timed("optimiser", T.polyak_update)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--profile", default="cpu", help="smoke | cpu | paper")
+    p.add_argument("--encoder", default="mlp", help="mlp | fourier | kan | concat")
+    p.add_argument("--critic", default="tqc", help="tqc | td3")
+    p.add_argument("--steps", type=int, default=50, help="vectorised env steps to time (after warm-up)")
+    p.add_argument("--device", default=None, help="torch device (default: the profile's)")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="TrainConfig overrides")
+    a = p.parse_args()
+    over = dict(kv.split("=", 1) for kv in a.set)
+    if a.device:
+        over["device"] = a.device
+    cfg = make_config(a.profile, encoder=a.encoder, critic=a.critic, **over)
+    from hfrl.trainer import Trainer
+
+    instrument()
+    tr = Trainer(cfg)
+    _SYNC[0] = tr.device.type == "cuda"
+    # Fill the buffer and leave the random phase quickly: jump the step counter past it.
+    while tr.step < cfg.learning_starts_steps:
+        tr.env_step()
+    tr.step = max(tr.step, cfg.random_steps)
+    for _ in range(3):
+        tr.env_step()  # warm-up with updates
+    TIMES.clear()
+    t0 = _now()
+    for _ in range(a.steps):
+        tr.env_step()
+    total = _now() - t0
+    dev = torch.cuda.get_device_name(tr.device) if tr.device.type == "cuda" else (platform.processor() or platform.machine())
+    print(f"{cfg.encoder}/{cfg.critic} profile={a.profile} device={tr.device} ({dev}) threads={torch.get_num_threads()} "
+          f"envs={cfg.num_envs} batch={cfg.batch_size} gs={cfg.gs}")
+    n_env, n_grad = a.steps * cfg.num_envs, a.steps * cfg.gs
+    print(f"{a.steps} vector steps in {total:.2f} s: {n_env / total:,.0f} env-steps/s, {n_grad / total:.2f} grad-steps/s")
+    print(f"extrapolated {cfg.total_env_steps:,} env steps: {cfg.total_env_steps / (n_env / total) / 60:.1f} min")
+    other = total - sum(TIMES.values())
+    for k, v in sorted(list(TIMES.items()) + [("other", other)], key=lambda kv: -kv[1]):
+        print(f"  {k:<12} {v:8.3f} s  {100 * v / total:5.1f} %")
+
+
+if __name__ == "__main__":
+    main()
