@@ -154,6 +154,7 @@ class TrainConfig:
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
+    norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
     eval_every: int = 250_000  # env steps between periodic evaluations
@@ -233,6 +234,8 @@ class TrainConfig:
             bad("rollout_steps", "an int >= 1")
         if not is_int(self.rollout_control_from) or not 0 <= self.rollout_control_from <= self.rollout_steps:
             bad("rollout_control_from", f"an int in [0, rollout_steps={self.rollout_steps}]")
+        if self.norm_freeze_steps is not None and (not is_int(self.norm_freeze_steps) or self.norm_freeze_steps < 0):
+            bad("norm_freeze_steps", "None or an int >= 0")
         if self.learning_starts is not None and (not is_int(self.learning_starts) or self.learning_starts < 0):
             bad("learning_starts", "None or an int >= 0")
         for name in ("staggered", "obs_norm", "final_test"):

@@ -7,7 +7,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.run`:
    N(0, 0.05²), clipped to [−1, 1], where ŷ is the Welford z-scored observation;
 2. step all N_env envs (same-step auto-reset, staggered clocks); store the raw transition — with the terminal
    observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.replay`);
-3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.normalizers`);
+3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.normalizers`) —
+   until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
+   keeps the actor's effective feedback gain from drifting as the controlled states shrink);
 4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows; generate the *target* actor and critic
    weights once on the batch's unique μ̃; u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target
    (pool both target critics' 25 atoms, sort, drop the top 5) or the TD3 min-target; generate the online
@@ -184,9 +186,10 @@ class Trainer:
                     f"lower the learning rates or enable max_grad_norm") from e
             raise
         self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde)
-        if self.obs_rms is not None:
-            self.obs_rms.update(obs)
-        self.rew_scaler.update(reward, info["done"])
+        if cfg.norm_freeze_steps is None or self.env_steps < cfg.norm_freeze_steps:
+            if self.obs_rms is not None:
+                self.obs_rms.update(obs)
+            self.rew_scaler.update(reward, info["done"])
         self.acc["ret_sum"] += info["episode_return"].to(torch.float64).sum()
         self.acc["ret_n"] += info["done"].to(torch.float64).sum()
         self.obs = next_obs

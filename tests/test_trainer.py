@@ -193,3 +193,10 @@ def test_load_trained_reproduces_final_policy(tmp_path):
     t1 = res.trainer.final_test()
     t2 = tr.final_test()
     assert t1["per_mu_mean"] == t2["per_mu_mean"]
+
+
+def test_norm_freeze_stops_statistics_after_the_given_env_steps(tmp_path):
+    cfg = _cfg(encoder="concat", norm_freeze_steps=8 * 10, final_test=False)
+    res = train(cfg, run_dir=tmp_path / "f", progress=False)
+    assert float(res.trainer.obs_rms.count) == 8 * 10  # one obs per env and vector step, 10 steps
+    assert float(res.trainer.rew_scaler.rms.count) == 8 * 10
