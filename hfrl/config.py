@@ -316,9 +316,12 @@ class TrainConfig:
 PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
     "paper": dict(),
-    # Two CPU cores, ≤ 15 min. Small hypernetworks (z of 64 entries, target hidden width 128).
+    # Two CPU cores, ≈ 8 min (measured 465 s, mlp). Small hypernetworks (z of 64 entries, target hidden 128).
+    # One torch thread: on a shared 2-core machine 2 threads were measured 50× slower (oversubscription).
+    # Normaliser statistics frozen after the random phase (9600 = 5 % of 192k env steps): measured periodic
+    # eval ≈ −0.7…−1.1 instead of −1.6…−2.2 with statistics updated throughout (see README / issue 4 notes).
     "cpu": dict(num_envs=64, batch_size=1024, buffer_size=200_000, total_env_steps=192_000, eval_every=16_000,
-                eval_episodes=10, test_episodes=4, num_threads=1,
+                eval_episodes=10, test_episodes=4, num_threads=1, norm_freeze_steps=9_600,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
                                                                     fourier_features=32, kan_basis=4)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
