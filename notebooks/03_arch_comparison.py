@@ -25,7 +25,8 @@
 # Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
 # completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
 # GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
-# `executor = "slurm"`); `cpu` = 1 seed, GS = 2, small hypernetworks (what `make run` shows); `smoke` = CI.
+# `executor = "slurm"`); `cpu` = 1 seed, GS = 2, small hypernetworks, two runs at a time on two cores
+# (what `make run` shows; wall-clock times are therefore per run with one core each); `smoke` = CI.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -36,8 +37,8 @@ include_concat = True
 gs_list = None  # None → profile default
 seeds = None  # None → profile default
 total_env_steps = None  # None → profile default
-executor = "local"  # "local" | "process" | "submitit-local" | "slurm"
-workers = 1
+executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
+workers = 2  # used by executor="process" (auto picks it for the cpu profile: one torch thread per run)
 slurm_partition = None
 slurm_gpus_per_node = 1
 slurm_timeout_min = 600
@@ -66,6 +67,8 @@ print(f"profile {profile}: {len(configs)} runs ({encoders} × GS {gs_list} × se
 # ## Train (or load) every run, and evaluate the baselines on the same test protocol
 
 # %%
+if executor == "auto":
+    executor = "process" if profile == "cpu" else "local"
 slurm = {"partition": slurm_partition, "gpus_per_node": slurm_gpus_per_node, "timeout_min": slurm_timeout_min}
 slurm = {k: v for k, v in slurm.items() if v is not None}
 table = sweep.run_sweep(configs, executor=executor, workers=workers, slurm=slurm, force=force)
