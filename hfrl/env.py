@@ -212,8 +212,13 @@ class KSControlEnv:
         return v.to(dtype=self.ks.dtype, device=self.device)
 
     def _fresh_states(self, mu: torch.Tensor) -> torch.Tensor:
-        """Random fields burned in uncontrolled (μ forcing only) for ``burn_in`` solver steps."""
-        return self.ks.step_spectral(self._random_spectral(mu.shape[0]), self.forcing_spectral(mu), self.burn_in, mean=self.mean)
+        """Random fields burned in uncontrolled (μ forcing only) for ``burn_in`` solver steps. A field that
+        blows up during the burn-in (only possible for extreme μ) falls back to its un-burned random start,
+        so reset never returns a non-finite observation; the instability then terminates the first step."""
+        v0 = self._random_spectral(mu.shape[0])
+        v = self.ks.step_spectral(v0, self.forcing_spectral(mu), self.burn_in, mean=self.mean)
+        ok = self.ks.to_physical(v).abs().amax(-1) <= self.max_abs_y  # False for NaN too
+        return torch.where(ok[:, None], v, v0)
 
     def _sanitize(self, y: torch.Tensor) -> torch.Tensor:
         m = self.max_abs_y

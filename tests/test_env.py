@@ -150,3 +150,12 @@ def test_nan_action_does_not_corrupt_state():
     with pytest.raises(ValueError):
         env.step(torch.tensor([[float("nan")] * 8, [0.0] * 8]))
     assert torch.isfinite(env.v).all()
+
+
+def test_reset_with_explosive_forcing_never_returns_non_finite_values():
+    env = KSControlEnv(num_envs=3, mu=[0.0, 1000.0, -1000.0], seed=0)
+    obs, info = env.reset()
+    assert torch.isfinite(obs).all() and torch.isfinite(env.shadow).all()
+    obs, r, term, trunc, info = env.step(torch.zeros(3, 8))
+    assert term.tolist() == [False, True, True]  # the huge forcing blows the field up at once
+    assert torch.isfinite(obs).all() and torch.isfinite(r).all() and torch.isfinite(info["final_obs"]).all()
