@@ -108,6 +108,7 @@ MU_TRAIN: Tuple[float, ...] = tuple(round(-0.225 + 0.025 * k, 4) for k in range(
 MU_TEST: Tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.1125, -0.25)
 DTYPES = ("float32", "float64")
 REWARD_SCALES = ("return", "reward", "none")
+AUTOCAST = ("none", "bf16")
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,10 @@ class TrainConfig:
     dtype: str = "float32"
     seed: int = 0
     num_threads: int = 0  # torch.set_num_threads for the run; 0 → leave torch's setting
+    # ---- fast path (issue 6): all off by default, i.e. the plain float32 path
+    autocast: str = "none"  # "none" | "bf16": bfloat16 autocast of the update's forward passes (losses in float32)
+    tf32: bool = False  # allow TF32 matmuls on CUDA (no effect on CPU)
+    compile_env: bool = False  # torch.compile the KS solver step (fixed shapes; first steps pay the compile)
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -234,6 +239,11 @@ class TrainConfig:
             bad("rollout_steps", "an int >= 1")
         if not is_int(self.rollout_control_from) or not 0 <= self.rollout_control_from <= self.rollout_steps:
             bad("rollout_control_from", f"an int in [0, rollout_steps={self.rollout_steps}]")
+        if self.autocast not in AUTOCAST:
+            bad("autocast", f"one of {AUTOCAST}")
+        for name in ("tf32", "compile_env"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "True or False")
         if self.norm_freeze_steps is not None and (not is_int(self.norm_freeze_steps) or self.norm_freeze_steps < 0):
             bad("norm_freeze_steps", "None or an int >= 0")
         if self.learning_starts is not None and (not is_int(self.learning_starts) or self.learning_starts < 0):
@@ -361,7 +371,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
         raise ValueError(f"unknown TrainConfig field(s) {unknown}; allowed: {sorted(names)}")
     kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
     for k, v in overrides.items():
-        if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale"):
+        if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

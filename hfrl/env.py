@@ -116,6 +116,7 @@ class KSControlEnv:
         backend: str = "auto",
         shadow_blocks: int = 8,
         check_actions_every: int | None = None,
+        compile: bool = False,
     ):
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -136,7 +137,7 @@ class KSControlEnv:
             raise ValueError("mu_grid must contain at least one value")
         self.num_envs, self.case = num_envs, case
         self.device = torch.device(device)
-        self.ks = KuramotoSivashinsky(L=L, N=N, dt=dt, dtype=dtype, device=self.device, backend=backend)
+        self.ks = KuramotoSivashinsky(L=L, N=N, dt=dt, dtype=dtype, device=self.device, backend=backend, compile=compile)
         self.N, self.L, self.dx = N, float(L), float(L) / N
         self.substeps, self.episode_steps, self.alpha = substeps, episode_steps, float(alpha)
         self.dt_ctrl = substeps * dt

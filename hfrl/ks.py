@@ -57,6 +57,7 @@ class KuramotoSivashinsky:
     device : any torch device.
     backend : "auto" | "fft" | "matmul" (see module docstring).
     n_contour : contour points for the ETDRK4 coefficients (paper: 32).
+    compile : torch.compile the matmul back-end's step loop (see benchmarks/RESULTS.md for when it pays).
     """
 
     def __init__(
@@ -68,6 +69,7 @@ class KuramotoSivashinsky:
         device: torch.device | str = "cpu",
         backend: str = "auto",
         n_contour: int = 32,
+        compile: bool = False,
     ):
         if not (isinstance(L, (int, float)) and math.isfinite(L) and L > 0):
             raise ValueError(f"L must be a positive finite domain length, got {L!r}")
@@ -113,6 +115,8 @@ class KuramotoSivashinsky:
         self._NL_f3 = (nl * c64.f3).to(**opts)
         self._f_total = (c64.f1 + 4 * c64.f2 + c64.f3).to(**opts)  # weight of a constant forcing
         self._half_k = (0.5 * torch.from_numpy(k)).to(**opts)
+        # Optional torch.compile of the matmul step (fuses the element-wise ops; shapes are fixed per call site).
+        self._loop = torch.compile(self._loop_matmul, dynamic=False) if compile else self._loop_matmul
 
     # ------------------------------------------------------------------ transforms
     def _synthesis(self, M: int) -> torch.Tensor:
@@ -237,6 +241,10 @@ class KuramotoSivashinsky:
         else:
             f_hat = f_hat.reshape(-1, self.N) if f_hat.ndim > 1 else f_hat
             Qf, Ff = co.Q * f_hat, self._f_total * f_hat
+        return self._loop(v, Qf, Ff, n_steps, mean).reshape(shape)
+
+    def _loop_matmul(self, v: torch.Tensor, Qf: torch.Tensor, Ff: torch.Tensor, n_steps: int, mean) -> torch.Tensor:
+        co = self.coef
         S, NQ, NQ2, F1, F2, F3 = self._S_M, self._NL_Q, self._NL_Q2, self._NL_f1, self._NL_2f2, self._NL_f3
         for _ in range(n_steps):
             sv = torch.square(v @ S)
@@ -251,7 +259,7 @@ class KuramotoSivashinsky:
             w = torch.addmm(torch.addmm(w, sv, F1), sa, F2)
             v = torch.addmm(torch.addmm(w, sb, F2), sc, F3)
             v = self._pin(v, mean)
-        return v.reshape(shape)
+        return v
 
     def step(self, y: torch.Tensor, forcing=None, n_steps: int = 1, mean=None) -> torch.Tensor:
         """Advance physical fields ``y`` (B, N) by ``n_steps`` solver steps; returns physical fields.

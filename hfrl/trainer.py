@@ -105,6 +105,11 @@ class Trainer:
             torch.set_num_threads(cfg.num_threads)
         torch.manual_seed(cfg.seed)  # agent initialisation (build_agent constructs on CPU)
         self.env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
+        if cfg.compile_env:
+            self.env_kwargs["compile"] = True
+        if dev.type == "cuda":
+            torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
+            torch.backends.cudnn.allow_tf32 = cfg.tf32
         self.env = KSControlEnv(cfg.num_envs, cfg.case, mu=None, device=dev, seed=cfg.seed, mu_grid=cfg.mu_grid,
                                 episode_steps=cfg.episode_steps, staggered=cfg.staggered, dtype=self.dtype,
                                 **self.env_kwargs)
@@ -199,24 +204,34 @@ class Trainer:
                 self.update()
 
     # ------------------------------------------------------------------ Algorithm 1, one gradient step
+    def _autocast(self):
+        """bfloat16 autocast of forward passes when ``cfg.autocast == "bf16"`` (a no-op context otherwise)."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.autocast == "bf16")
+
+    def critic_loss(self, o, o2, act, mu, r, discount):
+        """TQC (or TD3) critic loss on one batch: target weights generated once under no_grad, online critic
+        weights once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
+        cfg, agent, target, mu_u = self.cfg, self.agent, self.target, self.mu_all
+        with torch.no_grad(), self._autocast():  # target hypernetworks: weights generated once for the batch's μ̃
+            tw_a = target.actor_weights(mu_u)
+            tw_c = target.critic_weights(mu_u)
+            a2 = C.smoothed_target_action(target.act(o2, mu, tw_a).to(self.dtype), cfg.policy_noise, cfg.noise_clip, self.gen)
+            nq = target.q_values(o2, a2, mu, tw_c).to(self.dtype)
+        y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
+        with self._autocast():
+            cw = agent.critic_weights(mu_u)  # online critics: generated once
+            q = agent.q_values(o, act, mu, cw)
+        q = q.to(self.dtype)
+        loss = C.quantile_huber_loss(q, y) if cfg.critic == "tqc" else C.td3_loss(q, y)
+        return loss, q, cw
+
     def update(self) -> None:
         cfg, agent, target = self.cfg, self.agent, self.target
         b = self.rb.sample(cfg.batch_size, self.gen)
         o, o2, act, mu = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"], b["mu"]
         r = b["reward_n"] * self.rew_scaler.scale.to(self.dtype)
         mu_u = self.mu_all  # superset of the batch's unique μ̃ (fixed per env): no torch.unique host sync
-        with torch.no_grad():  # target hypernetworks: weights generated once for the batch's unique μ̃
-            tw_a = target.actor_weights(mu_u)
-            tw_c = target.critic_weights(mu_u)
-            a2 = C.smoothed_target_action(target.act(o2, mu, tw_a), cfg.policy_noise, cfg.noise_clip, self.gen)
-            nq = target.q_values(o2, a2, mu, tw_c)
-            if cfg.critic == "tqc":
-                y = C.tqc_target(nq, r, b["discount"], cfg.top_drop)
-            else:
-                y = C.td3_target(nq, r, b["discount"])
-        cw = agent.critic_weights(mu_u)  # online critics: generated once
-        q = agent.q_values(o, act, mu, cw)
-        loss_c = C.quantile_huber_loss(q, y) if cfg.critic == "tqc" else C.td3_loss(q, y)
+        loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         self.opt_critic.zero_grad(set_to_none=True)
         loss_c.backward()
         if cfg.max_grad_norm > 0:
@@ -228,9 +243,11 @@ class Trainer:
         self.acc["critic_n"] += 1
         self.acc["q_mean"] += q.detach().mean().to(torch.float64)
         if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
-            aw = agent.actor_weights(mu_u)
-            cwd = [w.detach() if w is not None else None for w in cw]
-            loss_a = C.actor_loss(agent.q1(o, agent.act(o, mu, aw), mu, cwd))
+            with self._autocast():
+                aw = agent.actor_weights(mu_u)
+                cwd = [w.detach() if w is not None else None for w in cw]
+                q1 = agent.q1(o, agent.act(o, mu, aw), mu, cwd)
+            loss_a = C.actor_loss(q1.to(self.dtype))
             self.opt_actor.zero_grad(set_to_none=True)
             loss_a.backward()
             if cfg.max_grad_norm > 0:

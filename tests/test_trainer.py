@@ -200,3 +200,43 @@ def test_norm_freeze_stops_statistics_after_the_given_env_steps(tmp_path):
     res = train(cfg, run_dir=tmp_path / "f", progress=False)
     assert float(res.trainer.obs_rms.count) == 8 * 10  # one obs per env and vector step, 10 steps
     assert float(res.trainer.rew_scaler.rms.count) == 8 * 10
+
+
+def test_fast_path_bf16_autocast_matches_plain_losses_on_a_fixed_batch():
+    """Correctness guard for the fast path: on one fixed batch the bf16-autocast critic loss equals the
+    float32 loss within 5 % (bf16 keeps 8 mantissa bits; the losses are sums over 25 × 45 quantile pairs)."""
+    import dataclasses
+
+    cfg = make_config("smoke", encoder="mlp")
+    tr = Trainer(cfg)
+    for _ in range(12):  # fill the buffer with random-action transitions, no updates needed
+        obs = tr.obs
+        a = torch.rand(cfg.num_envs, 8, generator=tr.gen) * 2 - 1
+        nobs, r, te, trn, info = tr.env.step(a)
+        tr.rb.add(obs, a, r, info["final_obs"], te, trn, tr.env.mu_tilde)
+        tr.obs = nobs
+    g = torch.Generator().manual_seed(0)
+    b = tr.rb.sample(64, g)
+    args = (b["obs"], b["next_obs"], b["action"], b["mu"], b["reward_n"], b["discount"])
+    state, weights = tr.gen.get_state(), {k: v.clone() for k, v in tr.agent.state_dict().items()}
+
+    def loss(autocast):
+        tr.gen.set_state(state)  # the same target-smoothing noise
+        tr.agent.load_state_dict(weights)  # and the same spectral-norm vectors (a training forward advances them)
+        tr.cfg = dataclasses.replace(cfg, autocast=autocast)
+        return tr.critic_loss(*args)[0].item()
+
+    plain, fast = loss("none"), loss("bf16")
+    assert abs(fast - plain) <= 0.05 * abs(plain), (plain, fast)
+    assert fast != plain  # bf16 really ran
+    assert loss("none") == plain  # and the plain path is deterministic
+
+
+def test_compiled_env_step_matches_eager():
+    from hfrl.ks import KuramotoSivashinsky, random_fields
+
+    eager, comp = KuramotoSivashinsky(), KuramotoSivashinsky(compile=True)
+    v = eager.to_spectral(random_fields(eager, 16, generator=torch.Generator().manual_seed(0)))
+    f = eager.forcing_to_spectral(0.2 * torch.cos(4 * math.pi * eager.x / 22.0))
+    a, c = eager.step_spectral(v, f, 4, mean=0.0), comp.step_spectral(v, f, 4, mean=0.0)
+    assert (a - c).abs().max() < 1e-5 * a.abs().max()
