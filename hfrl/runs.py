@@ -50,9 +50,19 @@ def runs_root() -> Path:
     return Path(env).resolve() if env else repo_root() / "runs"
 
 
+#: Fields added to TrainConfig after runs were first stored: they enter the hash only when they differ from
+#: their default, so a run made before the field existed (≡ the default) keeps its folder and cache.
+HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env")
+
+
 def config_hash(cfg: TrainConfig, length: int = 10) -> str:
     """SHA-256 of the canonical JSON of the resolved config (first ``length`` hex digits)."""
-    text = json.dumps(cfg.to_dict(), sort_keys=True, separators=(",", ":"))
+    d = cfg.to_dict()
+    defaults = TrainConfig()
+    for name in HASH_IF_NON_DEFAULT:
+        if d.get(name) == getattr(defaults, name):
+            d.pop(name, None)
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 

@@ -240,3 +240,17 @@ def test_compiled_env_step_matches_eager():
     f = eager.forcing_to_spectral(0.2 * torch.cos(4 * math.pi * eager.x / 22.0))
     a, c = eager.step_spectral(v, f, 4, mean=0.0), comp.step_spectral(v, f, 4, mean=0.0)
     assert (a - c).abs().max() < 1e-5 * a.abs().max()
+
+
+def test_config_hash_ignores_later_fields_at_their_default():
+    from hfrl.runs import config_hash
+
+    cfg = make_config("smoke")
+    d = cfg.to_dict()
+    for k in ("autocast", "tf32", "compile_env"):
+        d.pop(k)
+    import hashlib
+
+    old_style = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:10]
+    assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
+    assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
