@@ -56,6 +56,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .paper import TABLE5
+
 ENCODERS = ("mlp", "fourier", "kan", "concat")
 CRITICS = ("tqc", "td3")
 
@@ -64,11 +66,7 @@ CRITICS = ("tqc", "td3")
 MU_TILDE_STD = 10.0 / math.sqrt(3.0)
 
 #: Paper Table 5 (trainable, non-trainable) counted over the three hypernetworks.
-PAPER_PARAM_COUNTS = {
-    "mlp": (90_011_252, 0),
-    "fourier": (90_404_468, 771),
-    "kan": (95_975_322, 0),
-}
+PAPER_PARAM_COUNTS = TABLE5  # kept under this name for notebook 05
 
 
 # --------------------------------------------------------------------------------------------------------------

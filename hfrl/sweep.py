@@ -247,17 +247,6 @@ def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "
     return out
 
 
-def baseline_rows(results: Mapping[str, Mapping[str, Any]]) -> List[Dict[str, Any]]:
-    """Rows in the shape of :func:`run_summary` for the baselines (test columns only)."""
-    rows = []
-    for name, t in results.items():
-        row = {"encoder": name, "test_mean": t["mean"], "test_min": t["min"], "test_max": t["max"], "test_std": t["std"]}
-        for m, v in zip(t["test_mu"], t["per_mu_mean"]):
-            row[f"test_mu_{m:+.4f}"] = v
-        rows.append(row)
-    return rows
-
-
 def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_from: Optional[int] = None,
             policy: str = "trained") -> Dict[str, Any]:
     """Heatmap rollout (paper §2.4: T_heat control steps, control switched on at ``control_from``) of the run's
@@ -377,4 +366,4 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "baseline_rows", "mean_ci", "summary_table", "verdict", "rollout"]
+           "baseline_results", "mean_ci", "summary_table", "verdict", "rollout"]

@@ -208,6 +208,15 @@ class Trainer:
         """bfloat16 autocast of forward passes when ``cfg.autocast == "bf16"`` (a no-op context otherwise)."""
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.autocast == "bf16")
 
+    def _optimise(self, loss, opt, sched, params) -> None:
+        """zero_grad → backward → optional grad-norm clip → AdamW step → cosine LR step."""
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(list(params()), self.cfg.max_grad_norm)
+        opt.step()
+        sched.step()
+
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights generated once under no_grad, online critic
         weights once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
@@ -232,12 +241,7 @@ class Trainer:
         r = b["reward_n"] * self.rew_scaler.scale.to(self.dtype)
         mu_u = self.mu_all  # superset of the batch's unique μ̃ (fixed per env): no torch.unique host sync
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
-        self.opt_critic.zero_grad(set_to_none=True)
-        loss_c.backward()
-        if cfg.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(list(agent.critic_parameters()), cfg.max_grad_norm)
-        self.opt_critic.step()
-        self.sched_critic.step()
+        self._optimise(loss_c, self.opt_critic, self.sched_critic, agent.critic_parameters)
         self.grad_steps += 1
         self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
         self.acc["critic_n"] += 1
@@ -248,12 +252,7 @@ class Trainer:
                 cwd = [w.detach() if w is not None else None for w in cw]
                 q1 = agent.q1(o, agent.act(o, mu, aw), mu, cwd)
             loss_a = C.actor_loss(q1.to(self.dtype))
-            self.opt_actor.zero_grad(set_to_none=True)
-            loss_a.backward()
-            if cfg.max_grad_norm > 0:
-                torch.nn.utils.clip_grad_norm_(list(agent.actor_parameters()), cfg.max_grad_norm)
-            self.opt_actor.step()
-            self.sched_actor.step()
+            self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
             self.opt_critic.zero_grad(set_to_none=True)  # the actor loss also reached concat critics
             polyak_update(target, agent, cfg.tau)
             self.actor_steps += 1
