@@ -7,6 +7,7 @@ of all three target hypernetworks. Each configuration runs in its own subprocess
 
     python benchmarks/update_step.py --scale both --steps 3
     python benchmarks/update_step.py --scale cpu --device cuda
+    python benchmarks/update_step.py --scale cpu --bf16      # adds the bfloat16-autocast update
 
 Scales: ``paper`` = Table 5 hypernetworks (3 × ~30M, widths 256/512/1024), B = 32768, 19 unique μ̃;
 ``cpu`` = the small-width CPU profile (widths 64/128/256). Each scale also runs the naive per-sample variant
@@ -45,20 +46,28 @@ def make_batch(B, cfg, device, gen):
                 next_obs=f(B, cfg.obs_dim), mu=mu.to(device))
 
 
-def grouped_update(agent, target, opt_a, opt_c, b, tau=0.01):
+def grouped_update(agent, target, opt_a, opt_c, b, tau=0.01, autocast=False):
+    """One update; ``autocast=True`` runs the forward passes under bfloat16 autocast (losses in float32),
+    as ``TrainConfig.autocast="bf16"`` does in the trainer."""
     mu_u = torch.unique(b["mu"])
-    with torch.no_grad():
+    ac = lambda: torch.autocast(b["mu"].device.type, dtype=torch.bfloat16, enabled=autocast)  # noqa: E731
+    with torch.no_grad(), ac():
         tw_a = target.actor_weights(mu_u)
         tw_c = target.critic_weights(mu_u)
-        a2 = smoothed_target_action(target.act(b["next_obs"], b["mu"], tw_a))
-        y = tqc_target(target.q_values(b["next_obs"], a2, b["mu"], tw_c), b["r"], b["disc"], TOP_DROP)
-    cw = agent.critic_weights(mu_u)
-    loss_c = quantile_huber_loss(agent.q_values(b["obs"], b["act"], b["mu"], cw), y)
+        a2 = smoothed_target_action(target.act(b["next_obs"], b["mu"], tw_a).float())
+        nq = target.q_values(b["next_obs"], a2, b["mu"], tw_c).float()
+    y = tqc_target(nq, b["r"], b["disc"], TOP_DROP)
+    with ac():
+        cw = agent.critic_weights(mu_u)
+        q = agent.q_values(b["obs"], b["act"], b["mu"], cw)
+    loss_c = quantile_huber_loss(q.float(), y)
     opt_c.zero_grad(set_to_none=True)
     loss_c.backward()
     opt_c.step()
-    aw = agent.actor_weights(mu_u)
-    loss_a = actor_loss(agent.q1(b["obs"], agent.act(b["obs"], b["mu"], aw), b["mu"], [w.detach() for w in cw]))
+    with ac():
+        aw = agent.actor_weights(mu_u)
+        q1 = agent.q1(b["obs"], agent.act(b["obs"], b["mu"], aw), b["mu"], [w.detach() for w in cw])
+    loss_a = actor_loss(q1.float())
     opt_a.zero_grad(set_to_none=True)
     loss_a.backward()
     opt_a.step()
@@ -128,7 +137,10 @@ def run_one(scale, variant, batch, steps, device, dtype):
     opt_a, opt_c = _make_opt(list(agent.actor_parameters())), _make_opt(list(agent.critic_parameters()))
     b = make_batch(batch, agent.config, device, gen)
     b = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in b.items()}
-    step = grouped_update if variant == "grouped" else naive_update
+    if variant == "grouped-bf16":
+        step = lambda *a: grouped_update(*a, autocast=True)  # noqa: E731
+    else:
+        step = grouped_update if variant == "grouped" else naive_update
     sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
     step(agent, target, opt_a, opt_c, b)  # warm-up (allocates optimiser state)
     sync()
@@ -158,6 +170,7 @@ def main():
     ap.add_argument("--naive-batch", type=int, default=256)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    ap.add_argument("--bf16", action="store_true", help="also time the grouped update under bfloat16 autocast")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.steps < 1 or args.batch < 1 or args.naive_batch < 1:
@@ -172,7 +185,8 @@ def main():
     scales = ["paper", "cpu"] if args.scale == "both" else [args.scale]
     rows = []
     for scale in scales:
-        for variant, batch in (("grouped", args.batch), ("grouped", args.naive_batch), ("naive", args.naive_batch)):
+        variants = [("grouped", args.batch)] + ([("grouped-bf16", args.batch)] if args.bf16 else [])
+        for variant, batch in variants + [("grouped", args.naive_batch), ("naive", args.naive_batch)]:
             cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{scale}:{variant}:{batch}",
                    "--steps", str(args.steps), "--device", args.device, "--dtype", args.dtype,
                    "--threads", str(args.threads)]
@@ -186,7 +200,7 @@ def main():
                 raise SystemExit(f"{scale}/{variant}/B={batch} failed")
             row = json.loads(out.stdout.strip().splitlines()[-1])
             rows.append(row)
-            print(f"{scale:5s} {variant:7s} B={batch:6d} U={N_UNIQUE} params={row['params']:,} "
+            print(f"{scale:5s} {variant:12s} B={batch:6d} U={N_UNIQUE} params={row['params']:,} "
                   f"{row['s_per_step']:.4f} s/step (median {row['s_per_step_median']:.4f}) "
                   f"peak {row['peak_mem_gb']:.2f} GB ({row['peak_kind']}) threads={row['threads']} "
                   f"[GEMM {row['gemm_gflops']:.0f} GFLOP/s, load {row['loadavg']:.1f}]", flush=True)

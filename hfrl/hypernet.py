@@ -243,7 +243,9 @@ class _MatmulIntoGrad(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         x, weight = ctx.saved_tensors
-        gx = g @ weight if ctx.needs_input_grad[0] else None
+        g = g.to(weight.dtype)  # under autocast the output (hence g) is bfloat16; gradients stay in the weight dtype
+        gx = (g @ weight).to(x.dtype) if ctx.needs_input_grad[0] else None
+        x = x.to(weight.dtype)
         param = ctx.module.weight
         if param.grad is None:
             buf = getattr(ctx.module, "_grad_buf", None)
