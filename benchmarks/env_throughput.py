@@ -3,7 +3,7 @@
 Prints hfrl's batched env for B = 1, 64, 1024, 16384 on the chosen device and, measured in the same run,
 a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline.
 
-    .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384]
+    .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384] [--compile] [--peers]
 """
 
 from __future__ import annotations
@@ -65,11 +65,41 @@ def numpy_loop_throughput(n_envs: int = 8, n_ctrl: int = 50, N: int = 64, L: flo
     return n_envs * n_ctrl / (time.perf_counter() - t)
 
 
+def exponax_throughput(B: int, n_ctrl: int = 20):
+    """Peer (optional): exponax's KuramotoSivashinskyConservative (ETDRK4, its default 2/3 de-aliasing),
+    L = 22, N = 64, dt = 0.05, jax.vmap over the batch, 4 steps per control step; unforced and without the
+    env bookkeeping, so it is an upper bound for an exponax-based env. None if exponax/jax are not installed."""
+    try:
+        import exponax as ex
+        import jax
+        import jax.numpy as jnp
+    except ImportError:
+        return None
+    ks = ex.stepper.KuramotoSivashinskyConservative(1, 22.0, 64, 0.05)
+
+    @jax.jit
+    def ctrl_step(u):
+        for _ in range(4):
+            u = jax.vmap(ks)(u)
+        return u
+
+    u = 0.1 * jax.random.normal(jax.random.PRNGKey(0), (B, 1, 64))
+    u = ctrl_step(u).block_until_ready()
+    t = time.perf_counter()
+    for _ in range(n_ctrl):
+        u = ctrl_step(u)
+    u.block_until_ready()
+    assert bool(jnp.isfinite(u).all())
+    return B * n_ctrl / (time.perf_counter() - t)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384], help="batch sizes B")
     p.add_argument("--steps", type=int, default=40, help="control steps timed per size")
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd solver")
+    p.add_argument("--peers", action="store_true", help="also time exponax (if installed) in the same run")
     a = p.parse_args()
     name = torch.cuda.get_device_name(a.device) if a.device.startswith("cuda") else platform.processor() or platform.machine()
     print(f"device: {a.device} ({name}); torch {torch.__version__}; threads {torch.get_num_threads()}")
@@ -79,6 +109,14 @@ def main():
         steps = a.steps if B <= 4096 else max(5, a.steps // 4)
         r = measure_throughput(B, steps, a.device)
         print(f"hfrl KSControlEnv B={B:>6}: {r:>12,.0f} control-steps/s   ({r / base:,.0f}x baseline)")
+        if a.compile:
+            rc = measure_throughput(B, steps, a.device, compile=True)
+            print(f"  with torch.compile'd solver:  {rc:>12,.0f} control-steps/s   ({rc / r:.2f}x eager)")
+        if a.peers:
+            rx = exponax_throughput(B)
+            print(f"  peer exponax (vmap, 2/3 rule): " + ("not installed" if rx is None else f"{rx:>12,.0f} control-steps/s ({r / rx:.2f}x ours)"))
+    if a.peers:
+        print("peer controlgym: not wired in (its KS env API was not available to verify here)")
 
 
 if __name__ == "__main__":
