@@ -231,7 +231,7 @@ class KuramotoSivashinsky:
 
     def _step_matmul(self, v: torch.Tensor, f_hat, n_steps: int, mean) -> torch.Tensor:
         """The same ETDRK4 step with the −½∂_x/3⁄2-rule/ETDRK4 weights folded into dense matrices, so a
-        step is 12 small GEMMs (fused with the adds via addmm) and 7 element-wise ops."""
+        step is 10 small GEMMs (fused with the adds via addmm) and 9 element-wise ops."""
         co = self.coef
         shape = v.shape
         v = v.reshape(-1, self.N)
@@ -253,11 +253,12 @@ class KuramotoSivashinsky:
             sa = torch.square(a @ S)
             b = torch.addmm(base, sa, NQ)
             sb = torch.square(b @ S)
-            c = torch.addmm(torch.addmm(torch.addcmul(Qf, co.E2, a).expand_as(v), sb, NQ2), sv, NQ, alpha=-1.0)
+            # c = E2 a + Q f + (2 sb − sv) NQ, as one GEMM on (sb − sv/2) with 2Q folded in
+            c = torch.addmm(torch.addcmul(Qf, co.E2, a).expand_as(v), torch.add(sb, sv, alpha=-0.5), NQ2)
             sc = torch.square(c @ S)
             w = torch.addcmul(Ff, co.E, v).expand_as(v)
-            w = torch.addmm(torch.addmm(w, sv, F1), sa, F2)
-            v = torch.addmm(torch.addmm(w, sb, F2), sc, F3)
+            w = torch.addmm(torch.addmm(w, sv, F1), sa.add_(sb), F2)  # sa is not needed after this
+            v = torch.addmm(w, sc, F3)
             v = self._pin(v, mean)
         return v
 
