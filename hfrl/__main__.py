@@ -80,9 +80,12 @@ def cmd_evaluate(args) -> int:
     from .runs import RunStore
     from .trainer import load_trained
 
+    store = RunStore(args.run_dir)
+    if not store.is_complete():
+        # test.json marks a run complete (train() would then never resume it): only re-test finished runs
+        raise SystemExit(f"{args.run_dir} is not a finished run (no test.json); resume it with `python -m hfrl train`")
     tr = load_trained(args.run_dir, device=args.device)
     test = tr.final_test()
-    store = RunStore(args.run_dir)
     old = store.read_test() or {}
     if "train_wall_s" in old:
         test["train_wall_s"] = old["train_wall_s"]

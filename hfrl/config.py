@@ -202,6 +202,11 @@ class TrainConfig:
         return max(1, -(-self.eval_every // self.num_envs))
 
     # ------------------------------------------------------------------ validation
+    @property
+    def env_settings(self) -> Dict[str, Any]:
+        """Keyword arguments for every KSControlEnv of this run (training, evaluation, baselines, rollouts)."""
+        return dict(self.env_kwargs, burn_in=self.burn_in)
+
     def validate(self) -> "TrainConfig":
         """Raise ValueError naming the first invalid field and its allowed range; return self."""
 
@@ -325,7 +330,7 @@ class TrainConfig:
 #: Profile overrides of the TrainConfig defaults (the defaults are the paper's Table 4).
 PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
-    "paper": dict(),
+    "paper": dict(device="auto"),
     # Two CPU cores, ≈ 8 min (measured 465 s, mlp). Small hypernetworks (z of 64 entries, target hidden 128).
     # One torch thread: on a shared 2-core machine 2 threads were measured 50× slower (oversubscription).
     # Normaliser statistics frozen after the random phase (9600 = 5 % of 192k env steps): measured periodic

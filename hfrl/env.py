@@ -49,7 +49,7 @@ from typing import Sequence
 
 import torch
 
-from .ks import KuramotoSivashinsky
+from .ks import KuramotoSivashinsky, random_spectral
 
 MU_TRAIN: tuple[float, ...] = tuple(round(-0.225 + 0.025 * k, 4) for k in range(19))
 MU_TEST: tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.1125, -0.25)
@@ -157,7 +157,6 @@ class KSControlEnv:
         self._c_hat = self.ks.to_spectral(self.mu_profile)  # (N,)
         self.reference = reference_field(x, L, case, self.ref_amplitudes, self.ref_mean).to(**opts)
 
-        self._seed = seed
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0 if seed is None else int(seed))
         self._mu_request = mu
@@ -197,20 +196,10 @@ class KSControlEnv:
         return f if u is None else f + u @ self._G_hat
 
     def _random_spectral(self, batch: int) -> torch.Tensor:
-        """Random 8-mode sine superpositions (see :func:`hfrl.ks.random_fields`) built directly in the
-        spectral layout, rescaled to mean square ``init_mean_square``, with the case's mean."""
-        g, dev, nm = self.generator, self.generator.device, 8
-        amp = torch.rand(batch, nm, generator=g, device=dev, dtype=torch.float64)
-        phase = 2 * math.pi * torch.rand(batch, nm, generator=g, device=dev, dtype=torch.float64)
-        # A sin(k x + φ) has coefficient ŷ_m = (A/2)(sin φ − i cos φ).
-        v = torch.zeros(batch, self.N, dtype=torch.float64, device=dev)
-        nk = self.N // 2
-        v[:, 1:nm + 1] = 0.5 * amp * torch.sin(phase)
-        v[:, nk + 1:nk + nm + 1] = -0.5 * amp * torch.cos(phase)
-        ms = 2.0 * (v * v).sum(-1, keepdim=True)  # Parseval: mean of y²
-        v = v * torch.sqrt(self.init_mean_square / ms)
+        """Random 8-mode fields (:func:`hfrl.ks.random_spectral`) with the case's mean, from the env's generator."""
+        v = random_spectral(self.ks, batch, 8, self.init_mean_square, self.generator)
         v[:, 0] = self.mean
-        return v.to(dtype=self.ks.dtype, device=self.device)
+        return v
 
     def _fresh_states(self, mu: torch.Tensor) -> torch.Tensor:
         """Random fields burned in uncontrolled (μ forcing only) for ``burn_in`` solver steps. A field that

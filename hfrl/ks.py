@@ -289,19 +289,28 @@ class KuramotoSivashinsky:
         return (v * v) @ w
 
 
+def random_spectral(ks: KuramotoSivashinsky, batch: int, n_modes: int = 8, mean_square: float = 1.0,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random superpositions Σ_{m=1}^{n_modes} A_m sin(2πm x/L + φ_m), A ~ U(0,1), φ ~ U(0,2π), rescaled to
+    a spatial mean of y² equal to ``mean_square`` (paper §2.1 "CFD Process": 8 modes, fixed energy), built
+    directly in the spectral layout: A sin(k x + φ) has ŷ_m = (A/2)(sin φ − i cos φ). Mean zero.
+    Returns (batch, N) on ``ks``'s device and dtype."""
+    if not (1 <= n_modes < ks.nk):
+        raise ValueError(f"n_modes must be in [1, {ks.nk - 1}], got {n_modes!r}")
+    dev = generator.device if generator is not None else torch.device("cpu")
+    amp = torch.rand(batch, n_modes, generator=generator, device=dev, dtype=torch.float64)
+    phase = 2 * math.pi * torch.rand(batch, n_modes, generator=generator, device=dev, dtype=torch.float64)
+    v = torch.zeros(batch, ks.N, dtype=torch.float64, device=dev)
+    v[:, 1:n_modes + 1] = 0.5 * amp * torch.sin(phase)
+    v[:, ks.nk + 1:ks.nk + n_modes + 1] = -0.5 * amp * torch.cos(phase)
+    v = v * torch.sqrt(mean_square / (2.0 * (v * v).sum(-1, keepdim=True)))  # Parseval: mean of y²
+    return v.to(dtype=ks.dtype, device=ks.device)
+
+
 def random_fields(ks: KuramotoSivashinsky, batch: int, n_modes: int = 8, mean_square: float = 1.0,
                   generator: torch.Generator | None = None) -> torch.Tensor:
-    """Random superpositions Σ_{m=1}^{n_modes} A_m sin(2πm x/L + φ_m), A ~ U(0,1), φ ~ U(0,2π),
-    rescaled to a spatial mean of y² equal to ``mean_square`` (paper §2.1 "CFD Process": 8 modes,
-    fixed energy). Returns physical fields (batch, N) on ``ks``'s device and dtype."""
-    gen_dev = generator.device if generator is not None else torch.device("cpu")
-    amp = torch.rand(batch, n_modes, 1, generator=generator, device=gen_dev, dtype=torch.float64)
-    phase = 2 * math.pi * torch.rand(batch, n_modes, 1, generator=generator, device=gen_dev, dtype=torch.float64)
-    m = torch.arange(1, n_modes + 1, dtype=torch.float64, device=gen_dev)[None, :, None]
-    x = ks.x.to(gen_dev)[None, None, :]
-    y = (amp * torch.sin(2 * math.pi * m * x / ks.L + phase)).sum(1)
-    y = y * torch.sqrt(mean_square / (y * y).mean(-1, keepdim=True))
-    return y.to(dtype=ks.dtype, device=ks.device)
+    """The fields of :func:`random_spectral` on the physical grid, (batch, N)."""
+    return ks.to_physical(random_spectral(ks, batch, n_modes, mean_square, generator))
 
 
 def leading_lyapunov_exponent(ks: KuramotoSivashinsky, y0: torch.Tensor, t_transient: float = 100.0,

@@ -132,7 +132,10 @@ class NStepReplay:
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> Dict[str, torch.Tensor]:
-        """Only the written slots in ring order (oldest first), plus counters — all tensors."""
+        """Only the written slots in ring order (oldest first), plus counters — all tensors. A non-finite value
+        seen since the last (deferred, CUDA) check raises here rather than being lost with the flag."""
+        if bool(self._bad):
+            raise ValueError("a non-finite value reached the replay buffer (stored as 0) since the last check")
         idx = (torch.arange(self.size, device=self.device) + (self.ptr - self.size)) % self.capacity
         sd = {name: getattr(self, name)[idx] for name in _FIELDS}
         sd.update(capacity=torch.tensor(self.capacity), size=torch.tensor(self.size), adds=torch.tensor(self._adds))

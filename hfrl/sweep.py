@@ -220,6 +220,12 @@ def load_test(cfg: TrainConfig) -> Optional[Dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------------- baselines
+def _protocol_key(cfg: TrainConfig) -> str:
+    """Hash of everything a baseline's evaluation depends on (case, episodes, episode length, env settings)."""
+    proto = {"case": cfg.case, "episodes": cfg.test_episodes, "T": cfg.episode_steps, "env": cfg.env_settings}
+    return hashlib.sha1(json.dumps(proto, sort_keys=True).encode()).hexdigest()[:10]
+
+
 def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "random", "lqr"),
                      force: bool = False) -> Dict[str, Dict[str, Any]]:
     """``final_test`` results of the classical baselines on exactly the protocol a run of ``cfg`` is tested
@@ -228,9 +234,8 @@ def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "
     from .baselines import BASELINES
     from .evaluate import final_test
 
-    env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
-    proto = {"case": cfg.case, "episodes": cfg.test_episodes, "T": cfg.episode_steps, "env": env_kwargs}
-    key = hashlib.sha1(json.dumps(proto, sort_keys=True).encode()).hexdigest()[:10]
+    env_kwargs = cfg.env_settings
+    key = _protocol_key(cfg)
     out = {}
     for name in names:
         if name not in BASELINES:
@@ -257,14 +262,14 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
 
     T = int(T_heat if T_heat is not None else cfg.rollout_steps)
     c0 = int(control_from if control_from is not None else cfg.rollout_control_from)
-    env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
+    env_kwargs = cfg.env_settings
     name = f"heat_{policy}_mu{mu:+.4f}_T{T}_c{c0}"
     if policy == "trained":
         store = runs.RunStore(runs.run_dir_for(cfg))
         if not store.is_complete():
             raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
     elif policy in BASELINES:
-        store = runs.RunStore(runs.runs_root() / "baselines" / f"case{cfg.case}")
+        store = runs.RunStore(runs.runs_root() / "baselines" / f"case{cfg.case}_{_protocol_key(cfg)}")
     else:
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
     path = store.rollouts_dir / f"{name}.npz"
@@ -361,7 +366,11 @@ def mean_ci(values, confidence: float = 0.95):
     t95 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365, 9: 2.306, 10: 2.262}
     if confidence != 0.95:
         raise ValueError("confidence: only 0.95 is supported")
-    t = t95.get(v.size, 1.96)
+    if v.size in t95:
+        t = t95[v.size]
+    else:  # Cornish–Fisher expansion of the t quantile (2.2254 vs 2.2281 at df = 10, closer beyond)
+        z, df = 1.959964, v.size - 1
+        t = z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
     return float(v.mean()), float(t * v.std(ddof=1) / sqrt(v.size))
 
 

@@ -32,7 +32,6 @@ uninterrupted one bit for bit.
 from __future__ import annotations
 
 import copy
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,7 +103,7 @@ class Trainer:
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
         torch.manual_seed(cfg.seed)  # agent initialisation (build_agent constructs on CPU)
-        self.env_kwargs = dict(cfg.env_kwargs, burn_in=cfg.burn_in)
+        self.env_kwargs = cfg.env_settings
         if cfg.compile_env:
             self.env_kwargs["compile"] = True
         if dev.type == "cuda":
@@ -249,11 +248,13 @@ class Trainer:
         if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
             with self._autocast():
                 aw = agent.actor_weights(mu_u)
+                # Algorithm 1 generates the current networks once per gradient step, so the actor sees the
+                # critic weights from before this step's critic update; `concat` has no generated weights and
+                # sees its updated critic (a one-step difference, noted in README).
                 cwd = [w.detach() if w is not None else None for w in cw]
                 q1 = agent.q1(o, agent.act(o, mu, aw), mu, cwd)
             loss_a = C.actor_loss(q1.to(self.dtype))
             self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
-            self.opt_critic.zero_grad(set_to_none=True)  # the actor loss also reached concat critics
             polyak_update(target, agent, cfg.tau)
             self.actor_steps += 1
             self.acc["actor_loss"] += loss_a.detach().to(torch.float64)
@@ -338,10 +339,11 @@ class Trainer:
         self.env.load_state_dict(sd["env"])
         self.obs = sd["obs"].to(self.device)
         self.rb.load_state_dict(sd["buffer"])
-        torch.set_rng_state(sd["rng"]["torch_cpu"])
-        self.gen.set_state(sd["rng"]["trainer"])
+        # RNG states must be CPU byte tensors, whatever map_location did to the checkpoint
+        torch.set_rng_state(sd["rng"]["torch_cpu"].cpu())
+        self.gen.set_state(sd["rng"]["trainer"].cpu())
         if "cuda" in sd["rng"] and self.device.type == "cuda":
-            torch.cuda.set_rng_state(sd["rng"]["cuda"], self.device)
+            torch.cuda.set_rng_state(sd["rng"]["cuda"].cpu(), self.device)
         self.acc = {k: v.to(self.device) for k, v in sd["acc"].items()}
         c = sd["counters"]
         self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
@@ -379,7 +381,11 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
     store.init(cfg)
     tr = Trainer(cfg, env_hook=env_hook)
     ck = store.load_checkpoint(map_location=tr.device)
-    if ck is not None and ck.get("buffer") is not None:
+    if ck is not None and ck.get("buffer") is None:
+        # (retraining would overwrite its metrics.csv; resuming is impossible without the buffer)
+        raise ValueError(f"{store.path} holds a final checkpoint (no replay buffer) but no test.json: training "
+                         f"finished but writing its results was interrupted; pass force=True (--force) to retrain")
+    if ck is not None:
         tr.load_state_dict(ck)
         tr.metrics = store.read_metrics()[: tr.n_evals]
     bar = _progress_bar(cfg, progress, tr.env_steps)

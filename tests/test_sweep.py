@@ -64,3 +64,10 @@ def test_mean_ci_matches_t_distribution():
     m, h = sweep.mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
     assert m == 3.0 and abs(h - 2.776 * (2.5 ** 0.5) / 5 ** 0.5) < 1e-9
     assert sweep.mean_ci([2.0]) == (2.0, 0.0)
+
+
+def test_mean_ci_beyond_the_table_uses_t_not_z():
+    v = [0.0, 1.0] * 6  # n = 12, df = 11: t = 2.201 (tables), not 1.96
+    m, h = sweep.mean_ci(v)
+    sd = float(__import__("numpy").std(v, ddof=1))
+    assert abs(h / (sd / 12 ** 0.5) - 2.201) < 5e-3

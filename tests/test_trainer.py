@@ -254,3 +254,12 @@ def test_config_hash_ignores_later_fields_at_their_default():
     old_style = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:10]
     assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
     assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
+
+
+def test_final_checkpoint_without_results_refuses_to_restart(tmp_path):
+    cfg = make_config("smoke", encoder="concat", total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5)
+    res = train(cfg, run_dir=tmp_path / "run", progress=False)
+    (res.run_dir / "test.json").unlink()  # as if killed while writing results
+    with pytest.raises(ValueError, match="final checkpoint"):
+        train(cfg, run_dir=res.run_dir, progress=False)
+    assert train(cfg, run_dir=res.run_dir, progress=False, force=True).completed
