@@ -71,6 +71,15 @@ def _check_mu_list(name: str, mu_values) -> list[float]:
     return mus
 
 
+def _check_env_kwargs(env_kwargs) -> dict:
+    """Further KSControlEnv settings; the ones the protocol itself fixes are refused."""
+    kw = dict(env_kwargs or {})
+    clash = {"num_envs", "case", "mu", "device", "seed", "staggered", "episode_steps"} & set(kw)
+    if clash:
+        raise ValueError(f"env_kwargs must not set {sorted(clash)}; they are arguments of the evaluation functions")
+    return kw
+
+
 def _check_policy_for(policy_for) -> None:
     if not callable(policy_for):
         raise ValueError(f"policy_for must be a callable env -> policy, got {type(policy_for).__name__}")
@@ -97,10 +106,7 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
     E = _check_int("episodes_per_mu", episodes_per_mu)
     T = _check_int("episode_steps", episode_steps)
     seed = _check_int("seed", seed, lo=0)
-    kw = dict(env_kwargs or {})
-    clash = {"num_envs", "case", "mu", "device", "seed", "staggered", "episode_steps"} & set(kw)
-    if clash:
-        raise ValueError(f"env_kwargs must not set {sorted(clash)}; pass them as arguments of evaluate_policy")
+    kw = _check_env_kwargs(env_kwargs)
     n = len(mus) * E
     mu_env = torch.tensor(mus, dtype=torch.float64).repeat_interleave(E)
     env = KSControlEnv(num_envs=n, case=case, mu=mu_env, device=device, seed=seed, staggered=False,
@@ -203,10 +209,7 @@ def record_rollout(policy_for: PolicyFor, case: int = 1, mu: float = 0.0, T_heat
     mu_f = _check_mu_list("mu", mu)
     if len(mu_f) != 1:
         raise ValueError(f"mu must be a single number, got {mu!r}")
-    kw = dict(env_kwargs or {})
-    clash = {"num_envs", "case", "mu", "device", "seed", "staggered", "episode_steps"} & set(kw)
-    if clash:
-        raise ValueError(f"env_kwargs must not set {sorted(clash)}")
+    kw = _check_env_kwargs(env_kwargs)
     env = KSControlEnv(num_envs=1, case=case, mu=mu_f[0], device=device, seed=seed, staggered=False, episode_steps=T, **kw)
     obs, _ = env.reset(seed=seed)
     policy = policy_for(env)

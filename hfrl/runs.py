@@ -196,6 +196,10 @@ class RunStore:
     def is_complete(self) -> bool:
         return self.test_path.is_file()
 
+    def is_complete_for(self, cfg: TrainConfig) -> bool:
+        """Finished (test.json written) with exactly this config — the cache hit of train() and run_sweep()."""
+        return self.is_complete() and self.read_config() == cfg
+
     # ---------------------------------------------------------------- metrics
     def write_metrics(self, rows: List[Dict[str, Any]]) -> None:
         buf = io.StringIO()

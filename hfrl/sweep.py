@@ -116,7 +116,7 @@ def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: 
     configs = [c.validate() for c in configs]
     if not configs:
         raise ValueError("configs is empty: nothing to run")
-    todo = [c for c in configs if force or not _is_complete(c)]
+    todo = [c for c in configs if force or not runs.RunStore(runs.run_dir_for(c)).is_complete_for(c)]
     records: Dict[str, Dict[str, Any]] = {}
     bar = _bar(len(configs), progress, initial=len(configs) - len(todo))
     dicts = [c.to_dict() for c in todo]
@@ -152,11 +152,6 @@ def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: 
     for r in failed:
         print(f"run failed: {r['run_dir']}\n  {r['error']}\n  log: {r.get('log')}")
     return results_table(configs, records)
-
-
-def _is_complete(cfg: TrainConfig) -> bool:
-    store = runs.RunStore(runs.run_dir_for(cfg))
-    return store.is_complete() and store.read_config() == cfg
 
 
 def _bar(total: int, enabled: bool, initial: int):
@@ -264,6 +259,8 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
     c0 = int(control_from if control_from is not None else cfg.rollout_control_from)
     env_kwargs = cfg.env_settings
     name = f"heat_{policy}_mu{mu:+.4f}_T{T}_c{c0}"
+    if policy == "trained" and (T, c0) == (cfg.rollout_steps, cfg.rollout_control_from):
+        name = f"mu_{mu:+.4f}"  # the name Trainer.rollouts uses for the same rollout: record it once
     if policy == "trained":
         store = runs.RunStore(runs.run_dir_for(cfg))
         if not store.is_complete():

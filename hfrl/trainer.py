@@ -376,7 +376,7 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
     store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
     if force:
         store.clear()
-    if store.is_complete() and store.read_config() == cfg:
+    if store.is_complete_for(cfg):
         return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
     store.init(cfg)
     tr = Trainer(cfg, env_hook=env_hook)
