@@ -8,6 +8,11 @@ of all three target hypernetworks. Each configuration runs in its own subprocess
     python benchmarks/update_step.py --scale both --steps 3
     python benchmarks/update_step.py --scale cpu --device cuda
     python benchmarks/update_step.py --scale cpu --bf16      # adds the bfloat16-autocast update
+    python benchmarks/update_step.py --scale paper --optimizers   # AdamW default vs foreach vs fused
+
+Each scale also prints a roofline lower bound for its big-batch update, from two rates measured in the same
+process: the update's FLOPs (:func:`update_flops`) at the measured fp32 GEMM rate, and the bytes the
+optimiser and Polyak averaging must move (:func:`adamw_bytes`) at the measured copy bandwidth.
 
 Scales: ``paper`` = Table 5 hypernetworks (3 × ~30M, widths 256/512/1024), B = 32768, 19 unique μ̃;
 ``cpu`` = the small-width CPU profile (widths 64/128/256). Each scale also runs the naive per-sample variant
@@ -129,6 +134,61 @@ def gemm_gflops(device):
     return 3 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
 
 
+def copy_bandwidth_gbs(device, mib=256):
+    """Memory bandwidth right now: bytes read + written per second by a large tensor copy."""
+    n = mib * 2 ** 20 // 4
+    a, b = torch.ones(n, device=device), torch.empty(n, device=device)
+    b.copy_(a)
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        b.copy_(a)
+    sync()
+    return 5 * 2 * n * 4 / (time.perf_counter() - t0) / 1e9
+
+
+def update_flops(cfg, batch, n_unique, n_params):
+    """FLOPs of one update (multiply-add = 2): generated networks on the batch — target actor and critics
+    forward; online critics forward + backward (×3); actor forward + backward and critic 1 forward + backward
+    to the action (×3 each) — plus the hypernetworks on the unique μ̃ (target forward, online forward +
+    backward for the critics every step and the actor every second step: ≈ 3.5 passes over all parameters)."""
+    a = sum(i * o for i, o, _ in cfg.actor_layers)
+    c = sum(i * o for i, o, _ in cfg.critic_layers)
+    per_sample = a + 2 * c + 3 * 2 * c + (3 * a + 3 * c) / 2
+    return 2 * batch * per_sample + 2 * n_unique * n_params * 3.5
+
+
+def adamw_bytes(n_critic, n_actor):
+    """Bytes the optimiser and Polyak averaging must move per update at best: fused AdamW reads p, g, m, v and
+    writes p, m, v (7 × 4 bytes per float32 parameter) for the critics every update and the actor every second
+    update; Polyak reads target and online and writes target (3 × 4 bytes) every second update."""
+    return 28 * (n_critic + n_actor / 2) + 12 * (n_critic + n_actor) / 2
+
+
+def time_optimizers(scale, device, steps=3):
+    """Seconds per AdamW step over the critic hypernetworks' parameters: torch's default, foreach, fused."""
+    agent = build_agent("mlp", "tqc", device=device, **SCALES[scale])
+    params = list(agent.critic_parameters())
+    for p in params:
+        p.grad = torch.randn_like(p) * 1e-3
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    out = {}
+    for name, kw in (("default", {}), ("foreach", dict(foreach=True)), ("fused", dict(fused=True))):
+        opt = torch.optim.AdamW(params, lr=3e-4, **kw)
+        opt.step()
+        sync()
+        times = []
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            opt.step()
+            sync()
+            times.append(time.perf_counter() - t0)
+        out[name] = min(times)
+        del opt
+    return dict(params=sum(p.numel() for p in params), **out)
+
+
 def run_one(scale, variant, batch, steps, device, dtype):
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
@@ -154,7 +214,11 @@ def run_one(scale, variant, batch, steps, device, dtype):
         times.append(time.perf_counter() - t0)
     peak = (torch.cuda.max_memory_allocated() if str(device).startswith("cuda")
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    n_critic = sum(p.numel() for p in agent.critic_parameters())
+    n_actor = sum(p.numel() for p in agent.actor_parameters())
     return dict(scale=scale, variant=variant, batch=batch, unique_mu=N_UNIQUE, device=str(device),
+                gflop=update_flops(agent.config, batch, N_UNIQUE, n_critic + n_actor) / 1e9,
+                opt_gb=adamw_bytes(n_critic, n_actor) / 1e9, copy_gbs=copy_bandwidth_gbs(device),
                 gemm_gflops=gemm_gflops(device), loadavg=os.getloadavg()[0],
                 threads=torch.get_num_threads(), params=count_parameters(agent)["trainable"],
                 s_per_step=min(times), s_per_step_median=sorted(times)[len(times) // 2],
@@ -171,6 +235,8 @@ def main():
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     ap.add_argument("--bf16", action="store_true", help="also time the grouped update under bfloat16 autocast")
+    ap.add_argument("--optimizers", action="store_true",
+                    help="also time one AdamW step over the critic hypernetworks: torch default, foreach, fused")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.steps < 1 or args.batch < 1 or args.naive_batch < 1:
@@ -180,33 +246,51 @@ def main():
         torch.set_num_threads(args.threads)
     if args.child:
         scale, variant, batch = args.child.split(":")
-        print(json.dumps(run_one(scale, variant, int(batch), args.steps, args.device, dtype)))
+        if variant == "optimizers":
+            print(json.dumps(time_optimizers(scale, args.device, args.steps)))
+        else:
+            print(json.dumps(run_one(scale, variant, int(batch), args.steps, args.device, dtype)))
         return
     scales = ["paper", "cpu"] if args.scale == "both" else [args.scale]
     rows = []
+
+    def child(scale, variant, batch):
+        cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{scale}:{variant}:{batch}",
+               "--steps", str(args.steps), "--device", args.device, "--dtype", args.dtype,
+               "--threads", str(args.threads)]
+        # passive OpenMP waiting: on a shared CPU, spinning workers of a descheduled team made every small
+        # op wait for a time slice (2-thread runs became 3-10x slower than 1-thread ones under load)
+        env = dict(os.environ)
+        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if out.returncode != 0:
+            print(out.stderr, file=sys.stderr)
+            raise SystemExit(f"{scale}/{variant}/B={batch} failed")
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
     for scale in scales:
+        if args.optimizers:
+            o = child(scale, "optimizers", 0)
+            print(f"{scale:5s} AdamW step over {o['params']:,} critic parameters: default {o['default']:.4f} s, "
+                  f"foreach {o['foreach']:.4f} s, fused {o['fused']:.4f} s "
+                  f"(fused {o['default'] / o['fused']:.1f}x faster than the default)", flush=True)
         variants = [("grouped", args.batch)] + ([("grouped-bf16", args.batch)] if args.bf16 else [])
         for variant, batch in variants + [("grouped", args.naive_batch), ("naive", args.naive_batch)]:
-            cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{scale}:{variant}:{batch}",
-                   "--steps", str(args.steps), "--device", args.device, "--dtype", args.dtype,
-                   "--threads", str(args.threads)]
-            # passive OpenMP waiting: on a shared CPU, spinning workers of a descheduled team made every small
-            # op wait for a time slice (2-thread runs became 3-10x slower than 1-thread ones under load)
-            env = dict(os.environ)
-            env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if out.returncode != 0:
-                print(out.stderr, file=sys.stderr)
-                raise SystemExit(f"{scale}/{variant}/B={batch} failed")
-            row = json.loads(out.stdout.strip().splitlines()[-1])
+            row = child(scale, variant, batch)
             rows.append(row)
             print(f"{scale:5s} {variant:12s} B={batch:6d} U={N_UNIQUE} params={row['params']:,} "
                   f"{row['s_per_step']:.4f} s/step (median {row['s_per_step_median']:.4f}) "
                   f"peak {row['peak_mem_gb']:.2f} GB ({row['peak_kind']}) threads={row['threads']} "
                   f"[GEMM {row['gemm_gflops']:.0f} GFLOP/s, load {row['loadavg']:.1f}]", flush=True)
+        g_big = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.batch)
+        t_flop = g_big["gflop"] / g_big["gemm_gflops"]
+        t_mem = g_big["opt_gb"] / g_big["copy_gbs"]
+        print(f"{scale:5s} roofline at B={args.batch}: {g_big['gflop']:.1f} GFLOP at the measured GEMM rate = {t_flop:.3f} s; "
+              f"optimiser + Polyak >= {g_big['opt_gb']:.2f} GB at the measured copy bandwidth "
+              f"{g_big['copy_gbs']:.1f} GB/s = {t_mem:.3f} s; lower bound max/sum {max(t_flop, t_mem):.3f}/"
+              f"{t_flop + t_mem:.3f} s against {g_big['s_per_step']:.3f} s measured", flush=True)
         g_small = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.naive_batch)
         n_small = next(r for r in rows if r["scale"] == scale and r["variant"] == "naive")
-        g_big = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.batch)
         print(f"{scale:5s} naive/grouped at B={args.naive_batch}: {n_small['s_per_step'] / g_small['s_per_step']:.1f}x; "
               f"per-sample cost naive {n_small['s_per_step'] / args.naive_batch * 1e6:.1f} us vs grouped "
               f"{g_big['s_per_step'] / args.batch * 1e6:.2f} us at B={args.batch} "

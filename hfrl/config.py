@@ -155,6 +155,7 @@ class TrainConfig:
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
+    reward_gain: float = 1.0  # constant factor on the critic's rewards after reward_scale (1 = the paper)
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
@@ -260,7 +261,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or not 0.0 <= v <= 1.0:
                 bad(name, "a number in [0, 1]")
-        for name in ("actor_lr", "critic_lr"):
+        for name in ("actor_lr", "critic_lr", "reward_gain"):
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
                 bad(name, "a finite number > 0")
@@ -357,7 +358,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm") and isinstance(v, int) \
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

@@ -60,6 +60,7 @@ from .paper import TABLE5
 
 ENCODERS = ("mlp", "fourier", "kan", "concat")
 CRITICS = ("tqc", "td3")
+ACTOR_OUT = ("softsign", "tanh")
 
 #: μ̃ is scaled to roughly [-10, 10] by the environment; a uniform variable on that range has std 10/√3.
 #: The KAN stem divides by this so its analytic basis normalisation (which assumes x ~ N(0, 1)) applies.
@@ -93,6 +94,8 @@ class HyperConfig:
     # reaches ≈0.91 of the true σ after 3, 0.97 after 10, 0.99 after 30 — slow MP-spectrum convergence)
     s_init_std: float = 0.01  # std of s_ℓ - 1 at init
     b_init_std: float = 0.01  # std of b_ℓ at init
+    actor_out: str = "softsign"  # actor output squashing: "softsign" (paper, Algorithm 1) or "tanh"
+    concat_mu_scale: float = 1.0 / MU_TILDE_STD  # concat only: μ̃ enters its MLPs as μ̃ · this (unit std)
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -124,6 +127,11 @@ class HyperConfig:
             bad("fourier_sigma" if self.fourier_sigma <= 0 else "kan_eps", "a float > 0")
         if not isinstance(self.spectral_norm, bool):
             bad("spectral_norm", "True or False")
+        if self.actor_out not in ACTOR_OUT:
+            bad("actor_out", "one of " + ", ".join(ACTOR_OUT))
+        if not isinstance(self.concat_mu_scale, (int, float)) or isinstance(self.concat_mu_scale, bool) \
+                or not math.isfinite(self.concat_mu_scale) or self.concat_mu_scale <= 0:
+            bad("concat_mu_scale", "a finite float > 0")
 
     @property
     def z_dim(self) -> int:
@@ -136,7 +144,7 @@ class HyperConfig:
     @property
     def actor_layers(self) -> List[Tuple[int, int, str]]:
         """(fan_in, fan_out, activation) per generated actor layer."""
-        return [(self.obs_dim, self.hidden, "relu"), (self.hidden, self.act_dim, "softsign")]
+        return [(self.obs_dim, self.hidden, "relu"), (self.hidden, self.act_dim, self.actor_out)]
 
     @property
     def critic_layers(self) -> List[Tuple[int, int, str]]:
@@ -488,6 +496,8 @@ def _act(name: str, x: torch.Tensor) -> torch.Tensor:
         return F.relu(x)
     if name == "softsign":
         return F.softsign(x)
+    if name == "tanh":
+        return torch.tanh(x)
     return x
 
 
@@ -683,7 +693,7 @@ class ConcatAgent(nn.Module):
         self.config = cfg
         h = cfg.hidden
         self.actor_net = nn.Sequential(nn.Linear(cfg.obs_dim + 1, h), nn.ReLU(), nn.Linear(h, cfg.act_dim),
-                                       nn.Softsign())
+                                       nn.Softsign() if cfg.actor_out == "softsign" else nn.Tanh())
         self.critic_nets = nn.ModuleList(
             nn.Sequential(nn.Linear(cfg.obs_dim + cfg.act_dim + 1, h), nn.ReLU(), nn.Linear(h, cfg.critic_out))
             for _ in range(2))
@@ -703,21 +713,23 @@ class ConcatAgent(nn.Module):
     def critic_weights(self, mu_tilde_unique):
         return [None, None]
 
+    def _mu_column(self, mu_tilde, obs):
+        """μ̃ as an input column, scaled to unit std: raw μ̃ (|μ̃| ≤ 11) swamped the z-scored state inputs
+        (measured: plain TD3 test mean −1.00 with raw μ̃ against −0.56 with μ̃/10, README "Networks")."""
+        return (_mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype) * self.config.concat_mu_scale)[:, None]
+
     def act(self, obs, mu_tilde, weights=None):
         _check_batch("obs", obs, self.config.obs_dim)
-        mu = _mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype)
-        return self.actor_net(torch.cat([obs, mu[:, None]], 1))
+        return self.actor_net(torch.cat([obs, self._mu_column(mu_tilde, obs)], 1))
 
     def q_values(self, obs, actions, mu_tilde, weights=None):
         _check_batch("obs", obs, self.config.obs_dim)
         _check_batch("actions", actions, self.config.act_dim, obs.shape[0])
-        mu = _mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype)
-        x = torch.cat([obs, actions, mu[:, None]], 1)
+        x = torch.cat([obs, actions, self._mu_column(mu_tilde, obs)], 1)
         return torch.stack([net(x) for net in self.critic_nets])
 
     def q1(self, obs, actions, mu_tilde, weights=None):
-        mu = _mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype)
-        return self.critic_nets[0](torch.cat([obs, actions, mu[:, None]], 1))
+        return self.critic_nets[0](torch.cat([obs, actions, self._mu_column(mu_tilde, obs)], 1))
 
     def policy_for(self, mu_tilde_per_env):
         return CachedPolicy(self, mu_tilde_per_env)

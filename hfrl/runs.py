@@ -52,12 +52,19 @@ def runs_root() -> Path:
 
 #: Fields added to TrainConfig after runs were first stored: they enter the hash only when they differ from
 #: their default, so a run made before the field existed (≡ the default) keeps its folder and cache.
-HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env")
+HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env", "reward_gain")
+
+
+#: Bumped when the same config would train differently (so cached runs are not silently reused): 2 = concat's
+#: μ̃ input scaled to unit std and fused AdamW.
+RESULTS_VERSION = 2
 
 
 def config_hash(cfg: TrainConfig, length: int = 10) -> str:
-    """SHA-256 of the canonical JSON of the resolved config (first ``length`` hex digits)."""
+    """SHA-256 of the canonical JSON of the resolved config and :data:`RESULTS_VERSION` (first ``length``
+    hex digits)."""
     d = cfg.to_dict()
+    d["results_version"] = RESULTS_VERSION
     defaults = TrainConfig()
     for name in HASH_IF_NON_DEFAULT:
         if d.get(name) == getattr(defaults, name):
@@ -177,6 +184,10 @@ class RunStore:
         if old is not None and old != cfg:
             raise ValueError(f"run folder {self.path} belongs to a different config (hash "
                              f"{config_hash(old)} != {config_hash(cfg)}); use another run_dir or force=True")
+        if old is not None and self.stored_hash() != config_hash(cfg):
+            raise ValueError(f"run folder {self.path} was written by an hfrl whose results differ for the same "
+                             f"config (stored hash {self.stored_hash()}, now {config_hash(cfg)}; see "
+                             f"hfrl.runs.RESULTS_VERSION); use another run_dir or force=True")
         self.path.mkdir(parents=True, exist_ok=True)
         if old is None:
             meta = {"config": cfg.to_dict(), "hash": config_hash(cfg), "hfrl_version": _version(),
@@ -198,7 +209,13 @@ class RunStore:
 
     def is_complete_for(self, cfg: TrainConfig) -> bool:
         """Finished (test.json written) with exactly this config — the cache hit of train() and run_sweep()."""
-        return self.is_complete() and self.read_config() == cfg
+        return self.is_complete() and self.read_config() == cfg and self.stored_hash() == config_hash(cfg)
+
+    def stored_hash(self) -> Optional[str]:
+        """The config hash recorded in config.json when the run was created (None without one)."""
+        if not self.config_path.is_file():
+            return None
+        return json.loads(self.config_path.read_text()).get("hash")
 
     # ---------------------------------------------------------------- metrics
     def write_metrics(self, rows: List[Dict[str, Any]]) -> None:

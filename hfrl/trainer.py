@@ -58,6 +58,12 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW with the fused kernel (one pass over all tensors; CPU and CUDA) — torch's default on CPU is a
+    per-tensor Python loop, measured ~2x slower at paper scale (benchmarks/update_step.py --optimizers)."""
+    return torch.optim.AdamW(list(params), lr=lr, weight_decay=weight_decay, fused=True)
+
+
 def make_policy_for(agent, obs_rms: Optional[RunningMeanStd]):
     """Deterministic ``policy_for(env)`` of :mod:`hfrl.evaluate`: actor weights generated once for the env's μ̃
     (regenerated if the env was reset with other μ), applied to the z-scored observation."""
@@ -120,10 +126,8 @@ class Trainer:
                                  **cfg.agent_kwargs)
         self.target = copy.deepcopy(self.agent)
         self.target.requires_grad_(False)
-        self.opt_actor = torch.optim.AdamW(list(self.agent.actor_parameters()), lr=cfg.actor_lr,
-                                           weight_decay=cfg.weight_decay)
-        self.opt_critic = torch.optim.AdamW(list(self.agent.critic_parameters()), lr=cfg.critic_lr,
-                                            weight_decay=cfg.weight_decay)
+        self.opt_actor = adamw(self.agent.actor_parameters(), cfg.actor_lr, cfg.weight_decay)
+        self.opt_critic = adamw(self.agent.critic_parameters(), cfg.critic_lr, cfg.weight_decay)
         n_updates = max(1, (cfg.vector_steps - cfg.learning_starts_steps + 1) * cfg.gs)
         self.sched_critic = torch.optim.lr_scheduler.CosineAnnealingLR(
             self.opt_critic, T_max=n_updates, eta_min=cfg.critic_lr * cfg.lr_final_fraction)
@@ -216,6 +220,10 @@ class Trainer:
         opt.step()
         sched.step()
 
+    def critic_rewards(self, reward_n: torch.Tensor) -> torch.Tensor:
+        """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain``."""
+        return reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
+
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights generated once under no_grad, online critic
         weights once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
@@ -237,7 +245,7 @@ class Trainer:
         cfg, agent, target = self.cfg, self.agent, self.target
         b = self.rb.sample(cfg.batch_size, self.gen)
         o, o2, act, mu = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"], b["mu"]
-        r = b["reward_n"] * self.rew_scaler.scale.to(self.dtype)
+        r = self.critic_rewards(b["reward_n"])
         mu_u = self.mu_all  # superset of the batch's unique μ̃ (fixed per env): no torch.unique host sync
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         self._optimise(loss_c, self.opt_critic, self.sched_critic, agent.critic_parameters)

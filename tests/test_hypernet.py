@@ -281,12 +281,26 @@ def test_concat_agent_api():
     assert a.shape == (6, 8) and a.abs().max() <= 1
     q = agent.q_values(obs, a, mu, agent.critic_weights(mu))
     assert q.shape == (2, 6, 25)
-    # μ̃ really enters: the first actor layer sees [obs, μ̃]
+    # μ̃ really enters: the first actor layer sees [obs, μ̃ / std(μ̃ on its range)] = [obs, μ̃·√3/10]
     lin = agent.actor_net[0]
-    x = torch.cat([obs, mu[:, None]], 1)
+    x = torch.cat([obs, mu[:, None] * 3 ** 0.5 / 10], 1)
     torch.testing.assert_close(a, F.softsign(agent.actor_net[2](torch.relu(x @ lin.weight.t() + lin.bias))))
     torch.testing.assert_close(agent.policy_for(mu)(obs), a.detach())
     torch.testing.assert_close(agent.q1(obs, a, mu), q[0])
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "concat"])
+def test_tanh_actor_output(encoder):
+    torch.manual_seed(7)
+    obs, mu = torch.randn(5, 64) * 3, torch.tensor([0.0, 1.0, 1.0, 2.0, 3.0])
+    soft, tanh = build_agent(encoder, hidden=16, widths=(8, 16)), build_agent(encoder, hidden=16, widths=(8, 16), actor_out="tanh")
+    tanh.load_state_dict(soft.state_dict())  # the same weights: only the squashing differs
+    s = soft.act(obs, mu).double()
+    pre = s / (1 - s.abs())  # the pre-activation, inverting softsign(x) = x / (1 + |x|)
+    assert pre.abs().max() > 0.1  # not all near zero, where the two squashings agree
+    torch.testing.assert_close(tanh.act(obs, mu).double(), torch.tanh(pre), atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="actor_out"):
+        build_agent(encoder, actor_out="sigmoid")
 
 
 def test_config_validation():

@@ -202,6 +202,19 @@ def test_norm_freeze_stops_statistics_after_the_given_env_steps(tmp_path):
     assert float(res.trainer.rew_scaler.rms.count) == 8 * 10
 
 
+@pytest.mark.parametrize("scale", ["none", "return"])
+def test_critic_rewards_carry_the_scaler_factor_and_the_gain(scale):
+    cfg = _cfg(encoder="concat", reward_scale=scale, reward_gain=10.0, final_test=False)
+    res = train(cfg, run_dir=None, progress=False)
+    tr = res.trainer
+    factor = float(tr.rew_scaler.scale)
+    assert (factor == 1.0) == (scale == "none")  # "return" divides by a std measured from the run's rewards
+    r = torch.tensor([-0.5, -0.01, 0.0])
+    assert torch.allclose(tr.critic_rewards(r), r * 10.0 * factor)
+    with pytest.raises(ValueError, match="reward_gain"):
+        cfg.replace(reward_gain=0.0)
+
+
 def test_fast_path_bf16_autocast_matches_plain_losses_on_a_fixed_batch():
     """Correctness guard for the fast path: on one fixed batch the bf16-autocast critic loss equals the
     float32 loss within 5 % (bf16 keeps 8 mantissa bits; the losses are sums over 25 × 45 quantile pairs)."""
@@ -247,13 +260,26 @@ def test_config_hash_ignores_later_fields_at_their_default():
 
     cfg = make_config("smoke")
     d = cfg.to_dict()
-    for k in ("autocast", "tf32", "compile_env"):
+    for k in ("autocast", "tf32", "compile_env", "reward_gain"):
         d.pop(k)
+    d["results_version"] = runs.RESULTS_VERSION
     import hashlib
 
     old_style = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:10]
     assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
     assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
+
+
+def test_run_from_an_older_results_version_is_not_reused(tmp_path):
+    cfg = _cfg(encoder="concat", final_test=False)
+    res = train(cfg, run_dir=tmp_path / "v", progress=False)
+    meta = json.loads((res.run_dir / "config.json").read_text())
+    meta["hash"] = "0123456789"  # as written by an earlier RESULTS_VERSION
+    (res.run_dir / "config.json").write_text(json.dumps(meta))
+    assert not runs.RunStore(res.run_dir).is_complete_for(cfg)
+    with pytest.raises(ValueError, match="RESULTS_VERSION"):
+        train(cfg, run_dir=tmp_path / "v", progress=False)
+    assert not train(cfg, run_dir=tmp_path / "v", progress=False, force=True).cached
 
 
 def test_final_checkpoint_without_results_refuses_to_restart(tmp_path):
