@@ -336,8 +336,13 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # One torch thread: on a shared 2-core machine 2 threads were measured 50× slower (oversubscription).
     # Normaliser statistics frozen after the random phase (9600 = 5 % of 192k env steps): measured periodic
     # eval ≈ −0.7…−1.1 instead of −1.6…−2.2 with statistics updated throughout (see README / issue 4 notes).
+    # Critic rewards = 10 × raw (reward_scale "none", reward_gain 10) instead of raw ÷ the random-phase return
+    # std (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
+    # leave the controlled-state values in its noise. Measured test means: mlp seeds 0/1 −1.04/−0.73 → −0.80/−0.71,
+    # concat −3.29 → −0.90; plain TD3 (2 seeds) −0.87 (×1) → −0.54 (×10), −0.56 (×50).
     "cpu": dict(num_envs=64, batch_size=1024, buffer_size=200_000, total_env_steps=192_000, eval_every=16_000,
                 eval_episodes=10, test_episodes=4, num_threads=1, norm_freeze_steps=9_600,
+                reward_scale="none", reward_gain=10.0,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128,
                                                                     fourier_features=32, kan_basis=4)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.

@@ -74,6 +74,7 @@ def curves_by_group(ax, frames: dict, y: str = "eval_mean", x: str = "env_steps"
         (line,) = ax.plot(xs, m, marker="o", ms=3, label=f"{label} (n={len(dfs)})")
         ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("env steps")
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))  # 1e5-style ticks instead of run-together digits
     ax.set_ylabel(ylabel or y)
     ax.set_title(title)
     ax.grid(alpha=0.3)
@@ -90,10 +91,13 @@ def hlines_baselines(ax, baselines: dict, key: str = "mean", names=("uncontrolle
     return ax
 
 
-def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = False, title: str = ""):
+def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = False, title: str = "",
+                 relative_to: dict | None = None):
     """Return vs μ: per-μ test means (or the dense sweep) for policies and baselines on the same axes.
 
-    ``tests``: {label: [test.json dict per seed]}; seeds are averaged, the band is min–max over seeds."""
+    ``tests``: {label: [test.json dict per seed]}; seeds are averaged, the band is min–max over seeds.
+    ``relative_to``: a baseline's result (e.g. LQR's); every curve is then drawn as its difference from it
+    (above 0 = better than that baseline), which shows gaps the uncontrolled flow's scale would hide."""
     styles = {"uncontrolled": dict(color="k", ls=":"), "random": dict(color="grey", ls=":"),
               "lqr": dict(color="k", ls="--")}
 
@@ -103,12 +107,20 @@ def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = F
         order = np.argsort(t["test_mu"])
         return np.asarray(t["test_mu"])[order], np.asarray(t["per_mu_mean"])[order]
 
+    def ref(mu):
+        if relative_to is None:
+            return 0.0
+        rmu, rv = xy(relative_to)
+        if rmu.shape != mu.shape or not np.allclose(rmu, mu):
+            raise ValueError("relative_to must be evaluated at the same μ values as the curves it is subtracted from")
+        return rv
+
     for label, ts in tests.items():
         ts = [t for t in ts if t is not None and (not dense or t.get("dense"))]
         if not ts:
             continue
         mu = xy(ts[0])[0]
-        vals = np.stack([xy(t)[1] for t in ts])
+        vals = np.stack([xy(t)[1] for t in ts]) - ref(mu)
         (line,) = ax.plot(mu, vals.mean(0), marker="o", ms=3, label=label)
         if len(ts) > 1:
             ax.fill_between(mu, vals.min(0), vals.max(0), color=line.get_color(), alpha=0.2)
@@ -116,12 +128,12 @@ def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = F
         if dense and not t.get("dense"):
             continue
         mu, v = xy(t)
-        ax.plot(mu, v, label=name, **styles.get(name, {}))
+        ax.plot(mu, v - ref(mu), label=name, **styles.get(name, {}))
     for m, txt in ((0.1125, "interp."), (-0.25, "extrap.")):
         ax.axvline(m, color="0.7", lw=0.8)
     ax.axvspan(-0.225, 0.225, color="0.9", zorder=-1, label="training range")
     ax.set_xlabel("μ")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel("episode return" if relative_to is None else "episode return − reference")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     return ax

@@ -102,7 +102,8 @@ class RunResult:
 class Trainer:
     """All state of one training run (see module docstring)."""
 
-    def __init__(self, cfg: TrainConfig, env_hook: Optional[Callable[[KSControlEnv], None]] = None):
+    def __init__(self, cfg: TrainConfig, env_hook: Optional[Callable[[KSControlEnv], None]] = None,
+                 replay: bool = True):
         self.cfg = cfg = cfg.validate()
         self.device = dev = resolve_device(cfg.device)
         self.dtype = _DTYPES[cfg.dtype]
@@ -133,8 +134,9 @@ class Trainer:
             self.opt_critic, T_max=n_updates, eta_min=cfg.critic_lr * cfg.lr_final_fraction)
         self.sched_actor = torch.optim.lr_scheduler.CosineAnnealingLR(
             self.opt_actor, T_max=max(1, n_updates // cfg.policy_delay), eta_min=cfg.actor_lr * cfg.lr_final_fraction)
+        # replay=False (evaluation only, load_trained): no buffer (≈ 2 GB at the paper's 4·10⁶ transitions)
         self.rb = NStepReplay(cfg.capacity_per_env, cfg.num_envs, self.env.N, self.env.n_actuators, cfg.n_step,
-                              cfg.gamma, device=dev, dtype=self.dtype)
+                              cfg.gamma, device=dev, dtype=self.dtype) if replay else None
         self.obs_rms = RunningMeanStd((self.env.N,), device=dev) if cfg.obs_norm else None
         self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
         self.gen = torch.Generator(device=dev)
@@ -182,6 +184,8 @@ class Trainer:
 
     def env_step(self) -> None:
         cfg = self.cfg
+        if self.rb is None:
+            raise RuntimeError("this Trainer has no replay buffer (built by load_trained for evaluation); it cannot train")
         obs = self.obs
         actions = self.act(obs)
         try:
@@ -323,7 +327,7 @@ class Trainer:
               "rng": rng, "acc": dict(self.acc), "policy_built": self.policy is not None,
               "counters": {"step": self.step, "grad_steps": self.grad_steps, "actor_steps": self.actor_steps,
                            "n_evals": self.n_evals, "wall_s": self.wall_s},
-              "buffer": self.rb.state_dict() if with_buffer else None}
+              "buffer": self.rb.state_dict() if with_buffer and self.rb is not None else None}
         return sd
 
     def load_state_dict(self, sd: Dict[str, Any], weights_only: bool = False) -> None:
@@ -432,14 +436,15 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
 
 
 def load_trained(run_dir, device: Optional[str] = None) -> Trainer:
-    """A Trainer holding a run's final (or latest) agent and obs normaliser, for re-evaluation."""
+    """A Trainer holding a run's final (or latest) agent and obs normaliser, for re-evaluation (no replay
+    buffer is allocated: it cannot continue training)."""
     store = runs.RunStore(run_dir)
     cfg = store.read_config()
     if cfg is None:
         raise FileNotFoundError(f"{run_dir} has no config.json (not a run folder)")
     if device is not None:
         cfg = cfg.replace(device=device)
-    tr = Trainer(cfg)
+    tr = Trainer(cfg, replay=False)
     ck = store.load_checkpoint(map_location=tr.device)
     if ck is None:
         raise FileNotFoundError(f"{run_dir} has no checkpoint.pt")

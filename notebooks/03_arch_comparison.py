@@ -27,6 +27,12 @@
 # GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
 # `executor = "slurm"`); `cpu` = 1 seed, GS = 2, small hypernetworks, two runs at a time on two cores
 # (what `make run` shows; wall-clock times are therefore per run with one core each); `smoke` = CI.
+#
+# The `cpu` profile departs from the paper's normalisation in two measured places (README, reproduction
+# notes): the observation/reward statistics freeze after the random phase (`norm_freeze_steps`), and the
+# critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`) instead of the reward divided by
+# the running return std (≈ 0.5 × raw here) — with the smaller rewards the values of controlled states sat
+# inside the critic's optimiser noise and every policy plateaued further from LQR.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -79,10 +85,12 @@ table[["encoder", "gs", "seed", "status", "wall_s", "final_eval", "test_mean", "
 # ## Learning curves (mean and 95 % CI over seeds), and the per-μ test profile
 # Left: rolling training return (episodes finished since the previous evaluation). Middle: periodic
 # evaluation (10 episodes over the training grid, deterministic policy). Right: the final test on the 7
-# seen μ, the interpolation point 0.1125 and the extrapolation point −0.25, against the baselines.
+# seen μ, the interpolation point 0.1125 and the extrapolation point −0.25, against the baselines. Far
+# right: the same test returns minus LQR's at each μ (above 0 = better than LQR), the gap the uncontrolled
+# flow's scale hides.
 
 # %%
-fig, axes = plt.subplots(len(gs_list), 3, figsize=(16, 4.2 * len(gs_list)), squeeze=False)
+fig, axes = plt.subplots(len(gs_list), 4, figsize=(21, 4.2 * len(gs_list)), squeeze=False)
 for row, gs in zip(axes, gs_list):
     frames = {e: [sweep.load_metrics(c) for c in configs if c.encoder == e and c.gs == gs] for e in encoders}
     tests = {e: [sweep.load_test(c) for c in configs if c.encoder == e and c.gs == gs] for e in encoders}
@@ -90,6 +98,8 @@ for row, gs in zip(axes, gs_list):
     plots.curves_by_group(row[1], frames, y="eval_mean", ylabel="evaluation return", title=f"evaluation, GS = {gs}")
     plots.hlines_baselines(row[1], baselines)
     plots.test_profile(row[2], tests, baselines, title=f"test, GS = {gs}")
+    plots.test_profile(row[3], tests, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"],
+                       title=f"test return − LQR's, GS = {gs}")
     for ax in row:
         ax.legend(fontsize=7)
 fig.suptitle(f"Encoder comparison, case {case}, {critic.upper()}, profile {profile}")

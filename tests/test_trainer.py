@@ -193,6 +193,9 @@ def test_load_trained_reproduces_final_policy(tmp_path):
     t1 = res.trainer.final_test()
     t2 = tr.final_test()
     assert t1["per_mu_mean"] == t2["per_mu_mean"]
+    assert tr.rb is None  # evaluation only: no replay buffer allocated
+    with pytest.raises(RuntimeError, match="replay buffer"):
+        tr.env_step()
 
 
 def test_norm_freeze_stops_statistics_after_the_given_env_steps(tmp_path):

@@ -1,0 +1,30 @@
+"""Plot helpers (hfrl.plots): the relative test profile draws differences from the reference baseline."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from hfrl import plots  # noqa: E402
+
+
+def _test(mu, vals):
+    return {"test_mu": list(mu), "per_mu_mean": list(vals)}
+
+
+def test_test_profile_relative_to_subtracts_the_reference_at_each_mu():
+    mu = [0.1, -0.2, 0.0]  # unsorted on purpose: test_profile sorts by μ
+    lqr = _test(mu, [-0.5, -0.8, -0.2])
+    pol = {"mlp": [_test(mu, [-0.7, -0.6, -0.2]), _test(mu, [-0.9, -1.0, -0.4])]}
+    fig, ax = plt.subplots()
+    plots.test_profile(ax, pol, {"lqr": lqr}, relative_to=lqr)
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    np.testing.assert_allclose(lines["mlp"].get_xdata(), [-0.2, 0.0, 0.1])
+    # seed mean minus LQR, by hand: μ=−0.2: (−0.6−1.0)/2+0.8 = 0; μ=0: −0.3+0.2 = −0.1; μ=0.1: −0.8+0.5 = −0.3
+    np.testing.assert_allclose(lines["mlp"].get_ydata(), [0.0, -0.1, -0.3], atol=1e-12)
+    np.testing.assert_allclose(lines["lqr"].get_ydata(), 0.0)
+    with pytest.raises(ValueError, match="same μ"):
+        plots.test_profile(ax, pol, relative_to=_test([0.1, -0.2, 0.05], [0, 0, 0]))
+    plt.close(fig)
