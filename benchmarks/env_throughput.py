@@ -1,7 +1,8 @@
 """Env throughput: control steps/s (4 ETDRK4 solver steps each, float32, 3/2 de-aliasing).
 
 Prints hfrl's batched env for B = 1, 64, 1024, 16384 on the chosen device and, measured in the same run,
-a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline.
+a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline; with
+``--peers`` also exponax (jax.vmap) and controlgym (one numpy env) where installed.
 
     .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384] [--compile] [--peers]
 """
@@ -93,13 +94,36 @@ def exponax_throughput(B: int, n_ctrl: int = 20):
     return B * n_ctrl / (time.perf_counter() - t)
 
 
+def controlgym_throughput(n_ctrl: int = 200):
+    """Peer (optional): controlgym's ``kuramoto_sivashinsky`` env configured to L = 22, N = 64, integration
+    time 0.05, sample (control) time 0.2, 8 actuators, full-state noiseless observation — one env, numpy,
+    stepped with zero actions. controlgym has no batched env, so its rate is per env whatever B is. None if
+    controlgym is not installed (``pip install --no-deps controlgym==1.0.0 gymnasium==0.29.1 cloudpickle
+    farama-notifications`` avoids its numpy<2 pin; it ran with numpy 2.4 here)."""
+    try:
+        import controlgym
+    except ImportError:
+        return None
+    env = controlgym.make("kuramoto_sivashinsky", domain_length=22.0, n_state=64, integration_time=0.05,
+                          sample_time=0.2, n_observation=64, n_action=8, sensor_noise_cov=0.0, n_steps=n_ctrl + 1)
+    env.reset(seed=0)
+    a = np.zeros(8, dtype=np.float32)
+    env.step(a)
+    t = time.perf_counter()
+    for _ in range(n_ctrl):
+        obs = env.step(a)[0]
+    assert np.isfinite(obs).all()
+    return n_ctrl / (time.perf_counter() - t)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384], help="batch sizes B")
     p.add_argument("--steps", type=int, default=40, help="control steps timed per size")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd solver")
-    p.add_argument("--peers", action="store_true", help="also time exponax (if installed) in the same run")
+    p.add_argument("--peers", action="store_true",
+                   help="also time exponax and controlgym (each if installed) in the same run")
     a = p.parse_args()
     name = torch.cuda.get_device_name(a.device) if a.device.startswith("cuda") else platform.processor() or platform.machine()
     print(f"device: {a.device} ({name}); torch {torch.__version__}; threads {torch.get_num_threads()}")
@@ -116,7 +140,12 @@ def main():
             rx = exponax_throughput(B)
             print(f"  peer exponax (vmap, 2/3 rule): " + ("not installed" if rx is None else f"{rx:>12,.0f} control-steps/s ({r / rx:.2f}x ours)"))
     if a.peers:
-        print("peer controlgym: not wired in (its KS env API was not available to verify here)")
+        rc = controlgym_throughput()
+        if rc is None:
+            print("peer controlgym: not installed")
+        else:
+            print(f"peer controlgym (one numpy env, no batching): {rc:,.0f} control-steps/s; hfrl at the largest "
+                  f"B above is {r / rc:,.0f}x that")
 
 
 if __name__ == "__main__":

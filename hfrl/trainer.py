@@ -142,6 +142,7 @@ class Trainer:
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(cfg.seed + 1_000_003)
         self.policy = None  # CachedPolicy for the training envs (built when the random phase ends)
+        self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
         self.grad_steps = 0
@@ -228,13 +229,22 @@ class Trainer:
         """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain``."""
         return reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
 
+    def target_weights(self):
+        """(actor, [critic 1, critic 2]) weights of the target hypernetworks on all μ̃ of the run. The targets
+        change only at the Polyak step (every ``policy_delay``-th update), so the weights are generated once
+        per Polyak step and reused by the updates in between (identical values, half the target passes)."""
+        key = self.cfg.autocast
+        if self._target_cache is None or self._target_cache[0] != key:
+            with torch.no_grad(), self._autocast():
+                self._target_cache = (key, self.target.actor_weights(self.mu_all), self.target.critic_weights(self.mu_all))
+        return self._target_cache[1], self._target_cache[2]
+
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights generated once under no_grad, online critic
         weights once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
         cfg, agent, target, mu_u = self.cfg, self.agent, self.target, self.mu_all
-        with torch.no_grad(), self._autocast():  # target hypernetworks: weights generated once for the batch's μ̃
-            tw_a = target.actor_weights(mu_u)
-            tw_c = target.critic_weights(mu_u)
+        with torch.no_grad(), self._autocast():
+            tw_a, tw_c = self.target_weights()
             a2 = C.smoothed_target_action(target.act(o2, mu, tw_a).to(self.dtype), cfg.policy_noise, cfg.noise_clip, self.gen)
             nq = target.q_values(o2, a2, mu, tw_c).to(self.dtype)
         y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
@@ -268,6 +278,7 @@ class Trainer:
             loss_a = C.actor_loss(q1.to(self.dtype))
             self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
             polyak_update(target, agent, cfg.tau)
+            self._target_cache = None
             self.actor_steps += 1
             self.acc["actor_loss"] += loss_a.detach().to(torch.float64)
             self.acc["actor_n"] += 1
@@ -337,6 +348,7 @@ class Trainer:
             raise ValueError("checkpoint was written for a different TrainConfig")
         self.agent.load_state_dict(sd["agent"])
         self.target.load_state_dict(sd["target"])
+        self._target_cache = None
         if self.obs_rms is not None and sd["obs_rms"] is not None:
             self.obs_rms.load_state_dict(sd["obs_rms"])
         if weights_only:

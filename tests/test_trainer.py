@@ -218,6 +218,25 @@ def test_critic_rewards_carry_the_scaler_factor_and_the_gain(scale):
         cfg.replace(reward_gain=0.0)
 
 
+def test_target_weights_are_generated_once_per_polyak_step_and_stay_exact():
+    cfg = _cfg(encoder="mlp", final_test=False)
+    tr = train(cfg, run_dir=None, progress=False).trainer
+    calls = []
+    orig = tr.target.actor_weights
+    tr.target.actor_weights = lambda mu: calls.append(1) or orig(mu)
+    g0 = tr.grad_steps
+    for _ in range(4):
+        tr.update()
+    assert tr.grad_steps - g0 == 4 and len(calls) == 2  # policy_delay = 2: one target generation per Polyak step
+    cached_a, cached_c = tr.target_weights()
+    fresh_a = orig(tr.mu_all)  # the targets after the last Polyak step
+    for c, f in zip(cached_a.layers, fresh_a.layers):
+        for tc, tf in zip(c, f):
+            assert torch.equal(tc, tf)
+    for cw, fw in zip(cached_c, tr.target.critic_weights(tr.mu_all)):
+        assert all(torch.equal(tc, tf) for c, f in zip(cw.layers, fw.layers) for tc, tf in zip(c, f))
+
+
 def test_fast_path_bf16_autocast_matches_plain_losses_on_a_fixed_batch():
     """Correctness guard for the fast path: on one fixed batch the bf16-autocast critic loss equals the
     float32 loss within 5 % (bf16 keeps 8 mantissa bits; the losses are sums over 25 × 45 quantile pairs)."""
