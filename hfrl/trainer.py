@@ -60,7 +60,8 @@ def resolve_device(device: str) -> torch.device:
 
 def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW with the fused kernel (one pass over all tensors; CPU and CUDA) — torch's default on CPU is a
-    per-tensor Python loop, measured ~2x slower at paper scale (benchmarks/update_step.py --optimizers)."""
+    per-tensor loop, measured 4.1x slower over the paper-scale critics, 0.29 vs 0.07 s per step
+    (benchmarks/update_step.py --optimizers)."""
     return torch.optim.AdamW(list(params), lr=lr, weight_decay=weight_decay, fused=True)
 
 
