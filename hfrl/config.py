@@ -338,8 +338,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # eval ≈ −0.7…−1.1 instead of −1.6…−2.2 with statistics updated throughout (see README / issue 4 notes).
     # Critic rewards = 10 × raw (reward_scale "none", reward_gain 10) instead of raw ÷ the random-phase return
     # std (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
-    # leave the controlled-state values in its noise. Measured test means: mlp seeds 0/1 −1.04/−0.73 → −0.80/−0.71,
-    # concat −3.29 → −0.90; plain TD3 (2 seeds) −0.87 (×1) → −0.54 (×10), −0.56 (×50).
+    # leave the controlled-state values in its noise. Measured test means: concat −3.29 → −0.90 (with unit-scale
+    # μ̃), plain TD3 −0.68 (×1) → −0.54 (×10, 2 seeds); mlp −1.04/−0.73 (seeds 0/1) → −1.00/−0.71/−0.94 (0/1/2),
+    # i.e. within seed noise for the hypernetwork (README, "What we tried").
     "cpu": dict(num_envs=64, batch_size=1024, buffer_size=200_000, total_env_steps=192_000, eval_every=16_000,
                 eval_episodes=10, test_episodes=4, num_threads=1, norm_freeze_steps=9_600,
                 reward_scale="none", reward_gain=10.0,
