@@ -18,8 +18,8 @@ Encoders (Appendix B, Table 5):
   ψ_k(x) = sin(ω_k w0_ℓ x + φ_k) with learnable ω, φ, per-layer w0_ℓ, closed-form Gaussian mean/variance
   normalisation, mixing h' = Σ_k β_k ⊙ (ψ̂_k(h) Λ) + W_lin h + b, LayerNorm in the backbone; the heads are
   sinusoidal KAN maps (see :class:`KANHeads` for the tractable shared-basis form and why).
-* ``concat``: non-hypernetwork baseline, plain MLPs with μ̃ concatenated to the input (65 -> 256 -> 8,
-  73 -> 256 -> M), same public methods.
+* ``concat``: non-hypernetwork baseline, plain MLPs with μ̃ (scaled to unit std, ``concat_mu_scale``)
+  concatenated to the input (65 -> 256 -> 8, 73 -> 256 -> M), same public methods.
 
 Unique-μ optimisation (eq. ``eq:unique_weight``): the hypernetworks run on the U unique μ̃ of a batch only;
 the generated networks are applied per group of samples sharing a μ̃ (samples sorted by group, one small GEMM

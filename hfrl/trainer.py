@@ -1,6 +1,6 @@
 """FastTD3/TQC training loop of *hyperFastRL* — paper Algorithm 1 (§2.4), setup §2.5, Table 4.
 
-Read top to bottom, one vectorised env step of :meth:`Trainer.run`:
+Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven by :func:`train`):
 
 1. act: for the first ``random_fraction`` of the budget uniform random actions in [−1, 1]^8; afterwards the
    actor's weights are generated once from the envs' μ̃ (θ_π ← H_φ(μ̃)), u = softsign(π(ŷ; θ_π)) +
@@ -11,7 +11,7 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.run`:
    until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
    keeps the actor's effective feedback gain from drifting as the controlled states shrink);
 4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows; generate the *target* actor and critic
-   weights once on the batch's unique μ̃; u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target
+   weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between); u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target
    (pool both target critics' 25 atoms, sort, drop the top 5) or the TD3 min-target; generate the online
    critic weights once, quantile-Huber (or MSE) loss, AdamW step, cosine LR step; every ``policy_delay``-th
    gradient step generate the online actor weights once, maximise critic 1's mean quantile (critic weights
@@ -241,8 +241,8 @@ class Trainer:
         return self._target_cache[1], self._target_cache[2]
 
     def critic_loss(self, o, o2, act, mu, r, discount):
-        """TQC (or TD3) critic loss on one batch: target weights generated once under no_grad, online critic
-        weights once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
+        """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online
+        critic weights generated once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
         cfg, agent, target, mu_u = self.cfg, self.agent, self.target, self.mu_all
         with torch.no_grad(), self._autocast():
             tw_a, tw_c = self.target_weights()
