@@ -58,15 +58,17 @@ table[["gs", "seed", "status", "wall_s", "final_train", "final_eval", "test_mean
 
 # %% [markdown]
 # ## Training, evaluation and test rewards per GS (the paper's Figure 4 panels)
+# Far right (not in the paper): each GS's test return minus LQR's at the same μ (above 0 = better than LQR).
 
 # %%
-fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
+fig, axes = plt.subplots(1, 4, figsize=(21, 4.2))
 frames = {f"GS={g}": [sweep.load_metrics(c) for c in configs if c.gs == g] for g in gs_list}
 tests = {f"GS={g}": [sweep.load_test(c) for c in configs if c.gs == g] for g in gs_list}
 plots.curves_by_group(axes[0], frames, y="train_return", ylabel="training return", title="training")
 plots.curves_by_group(axes[1], frames, y="eval_mean", ylabel="evaluation return", title="evaluation (mean of 10 episodes)")
 plots.hlines_baselines(axes[1], baselines)
 plots.test_profile(axes[2], tests, baselines, title="test over 9 μ")
+plots.test_profile(axes[3], tests, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"], title="test return − LQR's")
 for ax in axes:
     ax.legend(fontsize=7)
 fig.suptitle(f"GS ablation, {encoder} encoder, case {case}, profile {profile}")
