@@ -75,6 +75,19 @@ for row, case in zip(axes, cases):
 plots.save(fig, f"04_rewards_cases_{profile}")
 
 # %% [markdown]
+# ## Test returns per case, beside LQR and the uncontrolled flow
+# Mean over the 9 test μ (and seeds); test range = [min, max] of the per-μ means.
+
+# %%
+import pandas as pd
+
+summary = pd.concat([sweep.summary_table(table[table["case"] == case], ("encoder",),
+                                         baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}).assign(case=case)
+                     for case in cases], ignore_index=True)
+print(plots.save_table(summary[["case", "policy", "final_eval", "test_min", "test_max", "test_mean"]],
+                       f"04_test_by_case_{profile}"))
+
+# %% [markdown]
 # ## Spacetime heatmaps y(x, t)
 # One figure per case: rows = policies (each encoder, then LQR), columns = μ. The dashed line marks the
 # moment control is switched on. For cases 2–3 the reference profile is drawn on top (last panel row).
