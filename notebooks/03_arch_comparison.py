@@ -31,8 +31,9 @@
 # The `cpu` profile departs from the paper's normalisation in two measured places (README, reproduction
 # notes): the observation/reward statistics freeze after the random phase (`norm_freeze_steps`), and the
 # critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`) instead of the reward divided by
-# the running return std (≈ 0.5 × raw here) — with the smaller rewards the values of controlled states sat
-# inside the critic's optimiser noise and every policy plateaued further from LQR.
+# the running return std (≈ 0.5 × raw here): with the smaller rewards the values of controlled states sat
+# inside the critic's optimiser noise, which cost `concat` and a plain TD3 reference clearly (for the
+# hypernetwork encoders the difference is within seed noise).
 
 # %% tags=["parameters"]
 profile = "auto"
