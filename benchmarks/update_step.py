@@ -122,11 +122,23 @@ def _make_opt(params):
         return torch.optim.AdamW(params, lr=3e-4, foreach=True)
 
 
+def _sync_for(device):
+    """A function that waits for the device (CUDA) or does nothing (CPU), for honest wall-clock timings."""
+    return torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+
+
+def _peak_bytes(device):
+    """Peak memory so far: CUDA max_allocated, or this process's peak RSS on CPU (see ``peak_kind``)."""
+    if str(device).startswith("cuda"):
+        return torch.cuda.max_memory_allocated()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
 def gemm_gflops(device):
     """fp32 GEMM rate right now (the machine may be shared: report it next to the timings)."""
     a = torch.randn(2048, 2048, device=device)
     a @ a
-    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync = _sync_for(device)
     sync()
     t0 = time.perf_counter()
     for _ in range(3):
@@ -140,7 +152,7 @@ def copy_bandwidth_gbs(device, mib=256):
     n = mib * 2 ** 20 // 4
     a, b = torch.ones(n, device=device), torch.empty(n, device=device)
     b.copy_(a)
-    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync = _sync_for(device)
     sync()
     t0 = time.perf_counter()
     for _ in range(5):
@@ -173,7 +185,7 @@ def time_optimizers(scale, device, steps=3):
     params = list(agent.critic_parameters())
     for p in params:
         p.grad = torch.randn_like(p) * 1e-3
-    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync = _sync_for(device)
     out = {}
     for name, kw in (("default", {}), ("foreach", dict(foreach=True)), ("fused", dict(fused=True))):
         opt = torch.optim.AdamW(params, lr=3e-4, **kw)
@@ -205,7 +217,7 @@ def run_trainer(scale, batch, steps, device):
     tr = Trainer(cfg)
     for _ in range(cfg.learning_starts_steps - 1):  # random-action transitions, no updates yet
         tr.env_step()
-    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync = _sync_for(device)
     tr.update()
     tr.update()  # warm-up pair (optimiser state)
     sync()
@@ -215,8 +227,7 @@ def run_trainer(scale, batch, steps, device):
         tr.update()
     sync()
     dt = (time.perf_counter() - t0) / (2 * pairs)
-    peak = (torch.cuda.max_memory_allocated() if str(device).startswith("cuda")
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    peak = _peak_bytes(device)
     return dict(scale=scale, variant="trainer", batch=batch, s_per_step=dt, peak_mem_gb=peak / 1e9,
                 gemm_gflops=gemm_gflops(device), loadavg=os.getloadavg()[0], threads=torch.get_num_threads(),
                 params=count_parameters(tr.agent)["trainable"])
@@ -234,7 +245,7 @@ def run_one(scale, variant, batch, steps, device, dtype):
         step = lambda *a: grouped_update(*a, autocast=True)  # noqa: E731
     else:
         step = grouped_update if variant == "grouped" else naive_update
-    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync = _sync_for(device)
     step(agent, target, opt_a, opt_c, b)  # warm-up (allocates optimiser state)
     sync()
     if str(device).startswith("cuda"):
@@ -245,8 +256,7 @@ def run_one(scale, variant, batch, steps, device, dtype):
         step(agent, target, opt_a, opt_c, b)
         sync()
         times.append(time.perf_counter() - t0)
-    peak = (torch.cuda.max_memory_allocated() if str(device).startswith("cuda")
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    peak = _peak_bytes(device)
     n_critic = sum(p.numel() for p in agent.critic_parameters())
     n_actor = sum(p.numel() for p in agent.actor_parameters())
     return dict(scale=scale, variant=variant, batch=batch, unique_mu=N_UNIQUE, device=str(device),

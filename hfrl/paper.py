@@ -13,7 +13,6 @@ TABLE2 = {
     6: ("1h 28m", -5.11, 0.07, -5.17, 2.46, -2.28, -1.28, 0.30),
     8: ("1h 49m", -5.18, 0.07, -5.36, 2.48, -3.20, -1.55, 0.50),
 }
-TABLE2_RUNTIME_S = {1: 1772, 2: 2351, 3: 3305, 4: 3720, 6: 5280, 8: 6540}  # "1h 02m" etc. rounded to minutes
 
 #: Table 3 — (encoder, GS) → (time over 5 seeds, final train, ±σ, final eval, ±σ, test min, test max, test σ)
 TABLE3 = {

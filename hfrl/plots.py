@@ -129,7 +129,7 @@ def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = F
             continue
         mu, v = xy(t)
         ax.plot(mu, v - ref(mu), label=name, **styles.get(name, {}))
-    for m, txt in ((0.1125, "interp."), (-0.25, "extrap.")):
+    for m in (0.1125, -0.25):  # interpolation and extrapolation test points
         ax.axvline(m, color="0.7", lw=0.8)
     ax.axvspan(-0.225, 0.225, color="0.9", zorder=-1, label="training range")
     ax.set_xlabel("μ")

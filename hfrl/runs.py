@@ -173,23 +173,33 @@ class RunStore:
     rollouts_dir = property(lambda self: self.path / "rollouts")
 
     # ---------------------------------------------------------------- config
+    def _read_meta(self) -> Optional[Dict[str, Any]]:
+        return json.loads(self.config_path.read_text()) if self.config_path.is_file() else None
+
     def read_config(self) -> Optional[TrainConfig]:
-        if not self.config_path.is_file():
-            return None
-        return TrainConfig.from_dict(json.loads(self.config_path.read_text())["config"])
+        meta = self._read_meta()
+        return None if meta is None else TrainConfig.from_dict(meta["config"])
+
+    def _mismatch(self, meta: Dict[str, Any], cfg: TrainConfig) -> Optional[str]:
+        """Why the run described by ``meta`` (config.json) is not a run of ``cfg``; None if it is — same
+        config and the same hash, i.e. written under this :data:`RESULTS_VERSION`."""
+        old = TrainConfig.from_dict(meta["config"])
+        if old != cfg:
+            return f"belongs to a different config (hash {config_hash(old)} != {config_hash(cfg)})"
+        if meta.get("hash") != config_hash(cfg):
+            return (f"was written by an hfrl whose results differ for the same config (stored hash "
+                    f"{meta.get('hash')}, now {config_hash(cfg)}; see hfrl.runs.RESULTS_VERSION)")
+        return None
 
     def init(self, cfg: TrainConfig) -> None:
-        """Create the folder and config.json; a folder holding a different config → ValueError."""
-        old = self.read_config()
-        if old is not None and old != cfg:
-            raise ValueError(f"run folder {self.path} belongs to a different config (hash "
-                             f"{config_hash(old)} != {config_hash(cfg)}); use another run_dir or force=True")
-        if old is not None and self.stored_hash() != config_hash(cfg):
-            raise ValueError(f"run folder {self.path} was written by an hfrl whose results differ for the same "
-                             f"config (stored hash {self.stored_hash()}, now {config_hash(cfg)}; see "
-                             f"hfrl.runs.RESULTS_VERSION); use another run_dir or force=True")
+        """Create the folder and config.json; a folder holding another config (or one written under another
+        RESULTS_VERSION) → ValueError."""
+        meta = self._read_meta()
+        why = None if meta is None else self._mismatch(meta, cfg)
+        if why is not None:
+            raise ValueError(f"run folder {self.path} {why}; use another run_dir or force=True")
         self.path.mkdir(parents=True, exist_ok=True)
-        if old is None:
+        if meta is None:
             meta = {"config": cfg.to_dict(), "hash": config_hash(cfg), "hfrl_version": _version(),
                     "git_commit": _git_commit(), "torch_version": torch.__version__,
                     "device_name": _device_name(cfg.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
@@ -209,13 +219,8 @@ class RunStore:
 
     def is_complete_for(self, cfg: TrainConfig) -> bool:
         """Finished (test.json written) with exactly this config — the cache hit of train() and run_sweep()."""
-        return self.is_complete() and self.read_config() == cfg and self.stored_hash() == config_hash(cfg)
-
-    def stored_hash(self) -> Optional[str]:
-        """The config hash recorded in config.json when the run was created (None without one)."""
-        if not self.config_path.is_file():
-            return None
-        return json.loads(self.config_path.read_text()).get("hash")
+        meta = self._read_meta() if self.is_complete() else None
+        return meta is not None and self._mismatch(meta, cfg) is None
 
     # ---------------------------------------------------------------- metrics
     def write_metrics(self, rows: List[Dict[str, Any]]) -> None:
