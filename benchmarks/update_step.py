@@ -215,11 +215,11 @@ def run_trainer(scale, batch, steps, device):
                       agent_kwargs=SCALES[scale])
     torch.manual_seed(0)
     tr = Trainer(cfg)
-    for _ in range(cfg.learning_starts_steps - 1):  # random-action transitions, no updates yet
-        tr.env_step()
+    for _ in range(cfg.learning_starts_steps):  # random-action transitions; the last step runs the first
+        tr.env_step()                            # GS updates (warm-up: optimiser state)
     sync = _sync_for(device)
     tr.update()
-    tr.update()  # warm-up pair (optimiser state)
+    tr.update()  # one more warm-up pair
     sync()
     pairs = max(1, steps // 2)
     t0 = time.perf_counter()
