@@ -13,7 +13,8 @@ what it measured.
 Options (key=value): steps (vector steps, 6000), gs (updates per vector step, 1), batch (256), hidden (256),
 layers (hidden layers, 2), out (tanh | softsign), rscale (critic reward factor, 1), muscale (μ̃ input factor,
 0.1), expl (0.1), pn (target smoothing std, 0.2), lr (3e-4), eps (Adam ε, 1e-8), tau (0.005), gamma (0.99),
-cos (1 = cosine lr decay), seed (0), save (path for the trained actor).
+cos (1 = cosine lr decay), seed (0), save (path for the trained actor), act (hidden activation of actor and
+critics: relu | silu | elu | tanh, relu).
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from hfrl import evaluate  # noqa: E402
 from hfrl.env import KSControlEnv  # noqa: E402
 
 DEFAULTS = dict(steps=6000, gs=1, batch=256, hidden=256, layers=2, out="tanh", rscale=1.0, muscale=0.1, expl=0.1,
-                pn=0.2, lr=3e-4, eps=1e-8, tau=0.005, gamma=0.99, cos=0, seed=0, save="")
+                pn=0.2, lr=3e-4, eps=1e-8, tau=0.005, gamma=0.99, cos=0, seed=0, save="", act="relu")
+ACTS = {"relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU, "tanh": nn.Tanh}
 N_ENVS, RANDOM_STEPS, BUFFER = 64, 150, 200_000
 
 
@@ -46,6 +48,8 @@ def parse(argv):
         opts[key] = type(DEFAULTS[key])(val)
     if opts["out"] not in ("tanh", "softsign"):
         raise SystemExit(f"out must be tanh or softsign, got {opts['out']!r}")
+    if opts["act"] not in ACTS:
+        raise SystemExit(f"act must be one of {sorted(ACTS)}, got {opts['act']!r}")
     if opts["steps"] <= RANDOM_STEPS:
         raise SystemExit(f"steps must exceed the {RANDOM_STEPS} random-action steps")
     return opts
@@ -54,7 +58,7 @@ def parse(argv):
 def mlp(n_in, n_out, o, squash=None):
     layers, d = [], n_in
     for _ in range(o["layers"]):
-        layers += [nn.Linear(d, o["hidden"]), nn.ReLU()]
+        layers += [nn.Linear(d, o["hidden"]), ACTS[o["act"]]()]
         d = o["hidden"]
     layers.append(nn.Linear(d, n_out))
     if squash is not None:

@@ -109,6 +109,7 @@ MU_TEST: Tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.
 DTYPES = ("float32", "float64")
 REWARD_SCALES = ("return", "reward", "none")
 AUTOCAST = ("none", "bf16")
+SAMPLING = ("uniform", "stratified")
 
 
 @dataclass(frozen=True)
@@ -175,6 +176,10 @@ class TrainConfig:
     autocast: str = "none"  # "none" | "bf16": bfloat16 autocast of the update's forward passes (losses in float32)
     tf32: bool = False  # allow TF32 matmuls on CUDA (no effect on CPU)
     compile_env: bool = False  # torch.compile the KS solver step (fixed shapes; first steps pay the compile)
+    # "uniform": env of each sample drawn uniformly (the paper); "stratified": every env batch_size/num_envs
+    # times, grouped by μ — the same distribution over envs with less variance, and fixed per-μ group sizes, so
+    # the generated networks need no per-batch grouping (no host sync on CUDA; needs batch_size % num_envs == 0)
+    sampling: str = "uniform"
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -247,6 +252,8 @@ class TrainConfig:
             bad("rollout_control_from", f"an int in [0, rollout_steps={self.rollout_steps}]")
         if self.autocast not in AUTOCAST:
             bad("autocast", f"one of {AUTOCAST}")
+        if self.sampling not in SAMPLING:
+            bad("sampling", f"one of {SAMPLING}")
         for name in ("tf32", "compile_env"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
@@ -291,6 +298,8 @@ class TrainConfig:
         if self.batch_size > start_content:
             bad("batch_size", f"at most the buffer content when updates start ({start_content} sampleable "
                               f"transitions with capacity {self.capacity_per_env} per env)")
+        if self.sampling == "stratified" and self.batch_size % self.num_envs:
+            bad("batch_size", f"a multiple of num_envs={self.num_envs} for sampling='stratified'")
         return self
 
     # ------------------------------------------------------------------ serialisation
@@ -383,7 +392,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
         raise ValueError(f"unknown TrainConfig field(s) {unknown}; allowed: {sorted(names)}")
     kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
     for k, v in overrides.items():
-        if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast"):
+        if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

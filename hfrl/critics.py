@@ -76,11 +76,13 @@ def huber(delta: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
 
 
 def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, kappa: float = 1.0,
-                        reduction: str = "paper") -> torch.Tensor:
+                        reduction: str = "paper", target_sorted: bool = False) -> torch.Tensor:
     """Quantile Huber loss of predicted quantiles pred (2, B, M) or (B, M) against targets (B, K).
 
     δ_{i,m,j} = Y_{i,j} − q_{i,m}; weight |τ̂_m − 1[δ < 0]|, τ̂_m = (m − ½)/M. ``reduction="paper"``:
     Σ_m Σ_j, mean over i, summed over critics; ``"mean"``: mean over m and j instead of the sum.
+    ``target_sorted=True`` promises rows in ascending order (:func:`tqc_target`'s output) and skips the
+    sortedness check, a host sync on CUDA; otherwise unsorted rows are sorted first.
     """
     _check("kappa", kappa > 0, "> 0", kappa)
     _check("reduction", reduction in ("paper", "mean"), "'paper' or 'mean'", reduction)
@@ -88,7 +90,7 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, kappa: float =
     p = pred if pred.dim() == 3 else pred[None]
     _check("pred", p.dim() == 3 and p.shape[1] == target.shape[0], f"(2, {target.shape[0]}, M) or "
            f"({target.shape[0]}, M)", tuple(pred.shape))
-    return _QuantileHuber.apply(p, target.detach(), float(kappa), reduction == "mean")
+    return _QuantileHuber.apply(p, target.detach(), float(kappa), reduction == "mean", bool(target_sorted))
 
 
 class _QuantileHuber(torch.autograd.Function):
@@ -102,12 +104,12 @@ class _QuantileHuber(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, p, target, kappa, mean):
+    def forward(ctx, p, target, kappa, mean, target_sorted):
         C, B, M = p.shape
         K = target.shape[1]
         wd = p.dtype  # centring keeps float32 prefix sums accurate (see test_quantile_huber_float32_*)
         Y = target.to(wd)
-        if not bool((Y[:, 1:] >= Y[:, :-1]).all()):  # tqc_target output is already sorted: skip the sort
+        if not target_sorted and not bool((Y[:, 1:] >= Y[:, :-1]).all()):  # sorted rows need no sort
             Y = torch.sort(Y, dim=1).values
         c = Y.mean(1, keepdim=True)
         Y = (Y - c).contiguous()  # (B, K), centred
@@ -151,7 +153,7 @@ class _QuantileHuber(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         (grad,) = ctx.saved_tensors
-        return g * grad, None, None, None
+        return g * grad, None, None, None, None
 
 
 def smoothed_target_action(action: torch.Tensor, noise_std: float = 0.2, noise_clip: float = 0.5,

@@ -484,7 +484,10 @@ class HyperNetwork(nn.Module):
 
     def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
         ref = next(self.parameters())
-        mu = mu_unique.reshape(-1).to(device=ref.device, dtype=ref.dtype)  # μ̃ may come as float32 / other device
+        mu = mu_unique
+        if mu.dim() != 1 or mu.device != ref.device or mu.dtype != ref.dtype:  # μ̃ may come as float32 / other device
+            mu = mu.reshape(-1).to(device=ref.device, dtype=ref.dtype)
+        # the μ̃ tensor itself is kept (not a copy or view), so identity checks downstream skip comparisons
         return GroupedWeights(mu, self.heads(self.encoder(mu)))
 
 
@@ -502,22 +505,31 @@ def _act(name: str, x: torch.Tensor) -> torch.Tensor:
 
 
 class _Groups:
-    """Sort order of a batch by group so each group is one contiguous slice (computed once per call)."""
+    """Sort order of a batch by group so each group is one contiguous slice (computed once per call).
+
+    One host read per construction (the group sizes, and whether the batch is already grouped). A batch
+    that arrives sorted by group — the trainer's stratified sampling — skips the gather/scatter."""
 
     def __init__(self, idx: torch.Tensor, n_groups: int):
         self.single = n_groups == 1
         if self.single:
             return
-        self.order = torch.argsort(idx, stable=True)
-        self.counts = torch.bincount(idx, minlength=n_groups).tolist()  # one host sync per call
-        self.inverse = torch.empty_like(self.order)
-        self.inverse[self.order] = torch.arange(idx.numel(), device=idx.device)
+        counts = torch.bincount(idx, minlength=n_groups)
+        is_sorted = (idx[1:] >= idx[:-1]).all() if idx.numel() > 1 else torch.ones((), dtype=torch.bool, device=idx.device)
+        host = torch.cat([counts, is_sorted.to(counts.dtype).reshape(1)]).tolist()  # the one host sync
+        self.counts, self.presorted = host[:-1], bool(host[-1])
+        if not self.presorted:
+            self.order = torch.argsort(idx, stable=True)
+            self.inverse = torch.empty_like(self.order)
+            self.inverse[self.order] = torch.arange(idx.numel(), device=idx.device)
 
     def apply(self, x: torch.Tensor, fns: List[Callable[[torch.Tensor, int], torch.Tensor]]):
         if self.single:
             return [fn(x, 0) for fn in fns]
-        segs = x.index_select(0, self.order).split(self.counts)
+        segs = (x if self.presorted else x.index_select(0, self.order)).split(self.counts)
         outs = [[fn(seg, g) for g, seg in enumerate(segs) if seg.shape[0] > 0] for fn in fns]
+        if self.presorted:
+            return [torch.cat(o, 0) for o in outs]
         return [torch.cat(o, 0).index_select(0, self.inverse) for o in outs]
 
 
@@ -547,11 +559,13 @@ def _groups_for(mu_tilde: torch.Tensor, weights: GroupedWeights) -> _Groups:
     tensors, so identity and version checks cannot be fooled by freed-and-reused memory.
     """
     key = _GROUP_CACHE.get("key")
-    if (key is not None and key[0] is mu_tilde and key[1] == mu_tilde._version and key[2].shape == weights.mu.shape
-            and key[2].device == weights.mu.device and torch.equal(key[2], weights.mu)):
+    if (key is not None and key[0] is mu_tilde and key[1] == mu_tilde._version
+            and (key[2] is weights.mu and key[3] == weights.mu._version  # same tensor: no comparison (host sync)
+                 or key[2].shape == weights.mu.shape and key[2].device == weights.mu.device
+                 and torch.equal(key[2], weights.mu))):
         return _GROUP_CACHE["groups"]
     groups = _Groups(weights.index_of(mu_tilde), weights.mu.numel())
-    _GROUP_CACHE["key"] = (mu_tilde, mu_tilde._version, weights.mu)
+    _GROUP_CACHE["key"] = (mu_tilde, mu_tilde._version, weights.mu, weights.mu._version)
     _GROUP_CACHE["groups"] = groups
     return groups
 
@@ -560,7 +574,7 @@ def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[G
                     acts: Sequence[str]) -> List[torch.Tensor]:
     """Apply one or more generated networks (same grouping) to x (B, in); returns a list of (B, out)."""
     for w in weights[1:]:
-        if not torch.equal(w.mu, weights[0].mu):
+        if w.mu is not weights[0].mu and not torch.equal(w.mu, weights[0].mu):
             raise ValueError("all weights passed together must be generated for the same mu values")
     groups = _groups_for(mu_tilde, weights[0])
     return groups.apply(x, [_net_fn(w, acts) for w in weights])
@@ -595,14 +609,18 @@ class CachedPolicy:
     def __init__(self, agent: "HyperAgent", mu_per_env: torch.Tensor):
         self.agent = agent
         self.mu = mu_per_env.reshape(-1)
+        self._mu_unique = torch.unique(self.mu)
+        self._groups = None  # μ per env is fixed: grouped once, on the first refresh
         self.refresh()
 
     @torch.no_grad()
     def refresh(self):
-        self.weights = self.agent.actor_weights(torch.unique(self.mu))
+        """Regenerate the actor weights (no host sync after the first call)."""
+        self.weights = self.agent.actor_weights(self._mu_unique, presorted=True)
         if self.weights is not None:
             self._fn = _net_fn(self.weights, [a for _, _, a in self.agent.config.actor_layers])
-            self._groups = _Groups(self.weights.index_of(self.mu), self.weights.mu.numel())
+            if self._groups is None:
+                self._groups = _Groups(self.weights.index_of(self.mu), self.weights.mu.numel())
         return self
 
     @torch.no_grad()
@@ -630,11 +648,14 @@ class HyperAgent(nn.Module):
         return (p for p in self.critic_hypers.parameters() if p.requires_grad)
 
     # weight generation (run on unique μ̃ only)
-    def actor_weights(self, mu_tilde_unique: torch.Tensor) -> GroupedWeights:
-        return self.actor_hyper(_unique_sorted(mu_tilde_unique))
+    def actor_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> GroupedWeights:
+        """Actor weights for the μ̃ values given (deduplicated and sorted first unless ``presorted=True``, which
+        promises a 1-D ascending tensor without repeats and skips ``torch.unique``, a host sync on CUDA)."""
+        return self.actor_hyper(_unique_sorted(mu_tilde_unique, presorted))
 
-    def critic_weights(self, mu_tilde_unique: torch.Tensor) -> List[GroupedWeights]:
-        mu = _unique_sorted(mu_tilde_unique)
+    def critic_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> List[GroupedWeights]:
+        """Both critics' weights (``presorted`` as in :meth:`actor_weights`)."""
+        mu = _unique_sorted(mu_tilde_unique, presorted)
         return [h(mu) for h in self.critic_hypers]
 
     # generated-network evaluation
@@ -679,9 +700,13 @@ def _unwrap(weights):
     raise ValueError("weights must be a GroupedWeights from actor_weights() (or a (unique_mu, GroupedWeights) pair)")
 
 
-def _unique_sorted(mu: torch.Tensor) -> torch.Tensor:
+def _unique_sorted(mu: torch.Tensor, presorted: bool = False) -> torch.Tensor:
     if not torch.is_tensor(mu):
         raise ValueError("mu_tilde_unique must be a tensor of shape (U,) or (U, 1)")
+    if presorted:
+        if mu.dim() != 1:
+            raise ValueError(f"presorted=True needs a 1-D tensor of unique ascending mu_tilde, got shape {tuple(mu.shape)}")
+        return mu
     return torch.unique(mu.reshape(-1))  # sorted; cheap no-op on already-unique input
 
 
@@ -707,10 +732,10 @@ class ConcatAgent(nn.Module):
     def critic_parameters(self):
         return iter(self.critic_nets.parameters())
 
-    def actor_weights(self, mu_tilde_unique):
+    def actor_weights(self, mu_tilde_unique, presorted=False):
         return None  # nothing to generate
 
-    def critic_weights(self, mu_tilde_unique):
+    def critic_weights(self, mu_tilde_unique, presorted=False):
         return [None, None]
 
     def _mu_column(self, mu_tilde, obs):

@@ -106,8 +106,13 @@ class NStepReplay:
             raise ValueError("replay buffer received a non-finite value (NaN or inf) in obs, action, reward, "
                              "next_obs or mu; allowed: finite values only (stored as 0 instead)")
 
-    def sample(self, batch_size: int, generator: Optional[torch.Generator] = None) -> Dict[str, torch.Tensor]:
+    def sample(self, batch_size: int, generator: Optional[torch.Generator] = None,
+               envs: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
         """Uniform sample of ``batch_size`` complete n-step windows.
+
+        ``envs`` (long tensor (batch_size,)) fixes the env of every sample instead of drawing it uniformly —
+        the trainer's stratified sampling passes each env B/N_env times, in an order grouped by μ; the
+        window start within each env stays uniform.
 
         Returns dict: ``obs`` (B, D), ``action`` (B, A), ``mu`` (B,), ``reward_n`` (raw n-step return, B),
         ``discount`` (γ^{n_eff}·(1 − terminated), B), ``n_eff`` (B,), ``next_obs`` (bootstrap obs, B, D).
@@ -120,7 +125,13 @@ class NStepReplay:
         dev = self.device
         oldest = (self.ptr - self.size) % self.capacity
         off = torch.randint(0, n_start, (batch_size,), generator=generator, device=dev)
-        env = torch.randint(0, self.num_envs, (batch_size,), generator=generator, device=dev)
+        if envs is None:
+            env = torch.randint(0, self.num_envs, (batch_size,), generator=generator, device=dev)
+        else:
+            if not torch.is_tensor(envs) or envs.shape != (batch_size,) or envs.dtype != torch.long:
+                raise ValueError(f"envs must be a long tensor of shape ({batch_size},), got "
+                                 f"{tuple(envs.shape) if torch.is_tensor(envs) else type(envs).__name__}")
+            env = envs.to(dev)
         start = (oldest + off) % self.capacity
         win = (start[:, None] + torch.arange(self.n_step, device=dev)[None, :]) % self.capacity  # (B, n)
         envw = env[:, None].expand_as(win)

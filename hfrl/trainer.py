@@ -22,8 +22,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
 After the budget: the final test (:func:`hfrl.evaluate.final_test`) → ``test.json`` and heatmap rollouts.
 
 Reported returns are always raw env returns; the reward scale only enters the critic target
-(R⁽ⁿ⁾·scale). No host synchronisation in the hot loop except what the env/agent do internally (env action
-check, the hypernetwork's group counts); scalars (losses, returns) are accumulated on the device and read
+(R⁽ⁿ⁾·scale). No host synchronisation in the hot loop except what the env/agent do internally (the env's
+amortised action check; with ``sampling="uniform"`` the hypernetwork's group counts once per batch —
+``sampling="stratified"`` removes that too, tested by counting host reads); scalars (losses, returns) are accumulated on the device and read
 once per evaluation. Exact resume: the checkpoint holds agent, targets, optimisers, schedulers, normalisers,
 replay buffer, env state, every RNG state and the counters, so on CPU a resumed run reproduces an
 uninterrupted one bit for bit.
@@ -124,6 +125,14 @@ class Trainer:
             env_hook(self.env)
         self.obs, _ = self.env.reset(seed=cfg.seed)
         self.mu_all = torch.unique(self.env.mu_tilde)  # the envs' μ̃ never change (hfrl.env keeps μ per env)
+        # sampling="stratified": every env batch_size/num_envs times, envs ordered by μ̃, so the batch arrives
+        # grouped by μ̃ with fixed group sizes; its μ̃ column is then one constant tensor, and the generated
+        # networks' grouping (cached by tensor identity) is computed once per run instead of once per batch
+        self._strat_envs = self._strat_mu = None
+        if cfg.sampling == "stratified":
+            order = torch.argsort(self.env.mu_tilde, stable=True)
+            self._strat_envs = order.repeat_interleave(cfg.batch_size // cfg.num_envs)
+            self._strat_mu = self.env.mu_tilde[self._strat_envs].to(self.dtype)
         self.agent = build_agent(cfg.encoder, cfg.critic, device=dev, dtype=self.dtype, n_quantiles=cfg.n_quantiles,
                                  **cfg.agent_kwargs)
         self.target = copy.deepcopy(self.agent)
@@ -237,7 +246,8 @@ class Trainer:
         key = self.cfg.autocast
         if self._target_cache is None or self._target_cache[0] != key:
             with torch.no_grad(), self._autocast():
-                self._target_cache = (key, self.target.actor_weights(self.mu_all), self.target.critic_weights(self.mu_all))
+                self._target_cache = (key, self.target.actor_weights(self.mu_all, presorted=True),
+                                      self.target.critic_weights(self.mu_all, presorted=True))
         return self._target_cache[1], self._target_cache[2]
 
     def critic_loss(self, o, o2, act, mu, r, discount):
@@ -250,16 +260,17 @@ class Trainer:
             nq = target.q_values(o2, a2, mu, tw_c).to(self.dtype)
         y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
         with self._autocast():
-            cw = agent.critic_weights(mu_u)  # online critics: generated once
+            cw = agent.critic_weights(mu_u, presorted=True)  # online critics: generated once
             q = agent.q_values(o, act, mu, cw)
         q = q.to(self.dtype)
-        loss = C.quantile_huber_loss(q, y) if cfg.critic == "tqc" else C.td3_loss(q, y)
+        loss = C.quantile_huber_loss(q, y, target_sorted=True) if cfg.critic == "tqc" else C.td3_loss(q, y)
         return loss, q, cw
 
     def update(self) -> None:
         cfg, agent, target = self.cfg, self.agent, self.target
-        b = self.rb.sample(cfg.batch_size, self.gen)
-        o, o2, act, mu = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"], b["mu"]
+        b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
+        o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
+        mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values; the constant one keeps the grouping
         r = self.critic_rewards(b["reward_n"])
         mu_u = self.mu_all  # superset of the batch's unique μ̃ (fixed per env): no torch.unique host sync
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
@@ -270,7 +281,7 @@ class Trainer:
         self.acc["q_mean"] += q.detach().mean().to(torch.float64)
         if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
             with self._autocast():
-                aw = agent.actor_weights(mu_u)
+                aw = agent.actor_weights(mu_u, presorted=True)
                 # Algorithm 1 generates the current networks once per gradient step, so the actor sees the
                 # critic weights from before this step's critic update; `concat` has no generated weights and
                 # sees its updated critic (a one-step difference, noted in README).

@@ -161,6 +161,12 @@ def test_quantile_huber_matches_dense_reference_with_ties(kappa):
     l1.backward()
     l2.backward()
     torch.testing.assert_close(p1.grad, p2.grad, rtol=1e-12, atol=1e-12)
+    # target_sorted=True (the trainer's TQC targets) skips the check and gives the same loss on sorted rows
+    p3 = pred.clone().requires_grad_(True)
+    l3 = quantile_huber_loss(p3, target.sort(1).values, kappa=kappa, target_sorted=True)
+    torch.testing.assert_close(l3, l2, rtol=1e-12, atol=1e-12)
+    l3.backward()
+    torch.testing.assert_close(p3.grad, p2.grad, rtol=1e-12, atol=1e-12)
 
 
 def test_quantile_huber_float32_large_offsets():

@@ -188,13 +188,19 @@ def _per_sample_reference(hyper, spec, x, mu):
 
 @pytest.mark.parametrize("enc", HYPER_ENCODERS)
 @pytest.mark.parametrize("critic", ["tqc", "td3"])
-def test_grouped_equals_per_sample_float64(enc, critic):
+@pytest.mark.parametrize("order", ["shuffled", "grouped"])
+def test_grouped_equals_per_sample_float64(enc, critic, order):
+    from hfrl.hypernet import _groups_for
+
     torch.manual_seed(2)
     # eval(): a training-mode forward with grad takes one SN power step, which would change later calls
     agent = build_agent(enc, critic=critic, dtype=torch.float64, **SMALL).eval()
     B = 23
     grid = torch.linspace(-10, 10, 5, dtype=torch.float64)
     mu = torch.cat([grid[torch.randint(0, 5, (B - 3,))], torch.tensor([0.123, -7.77, 0.123], dtype=torch.float64)])
+    if order == "grouped":  # a batch already sorted by μ̃ (stratified sampling) takes the no-gather path
+        mu = mu.sort().values
+    assert _groups_for(mu, agent.actor_weights(mu)).presorted == (order == "grouped")
     obs = torch.randn(B, 64, dtype=torch.float64)
     act = torch.rand(B, 8, dtype=torch.float64) * 2 - 1
     a = agent.act(obs, mu)

@@ -225,7 +225,7 @@ def test_target_weights_are_generated_once_per_polyak_step_and_stay_exact():
         tr.update()  # start after a Polyak step, so the 4 updates below end on a critic-only one
     calls = []
     orig = tr.target.actor_weights
-    tr.target.actor_weights = lambda mu: calls.append(1) or orig(mu)
+    tr.target.actor_weights = lambda mu, **kw: calls.append(1) or orig(mu, **kw)
     g0 = tr.grad_steps
     for _ in range(4):
         tr.update()
@@ -285,7 +285,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
 
     cfg = make_config("smoke")
     d = cfg.to_dict()
-    for k in ("autocast", "tf32", "compile_env", "reward_gain"):
+    for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -314,3 +314,53 @@ def test_final_checkpoint_without_results_refuses_to_restart(tmp_path):
     with pytest.raises(ValueError, match="final checkpoint"):
         train(cfg, run_dir=res.run_dir, progress=False)
     assert train(cfg, run_dir=res.run_dir, progress=False, force=True).completed
+
+
+def test_stratified_sampling_draws_every_env_equally_grouped_by_mu():
+    cfg = _cfg(encoder="mlp", final_test=False, sampling="stratified")
+    tr = train(cfg, run_dir=None, progress=False).trainer
+    per_env = cfg.batch_size // cfg.num_envs
+    envs = tr._strat_envs
+    assert torch.equal(torch.bincount(envs, minlength=cfg.num_envs), torch.full((cfg.num_envs,), per_env))
+    b = tr.rb.sample(cfg.batch_size, tr.gen, envs=envs)
+    assert torch.equal(b["mu"], tr._strat_mu)  # the constant μ̃ column the update uses is the batch's own
+    assert bool((tr._strat_mu[1:] >= tr._strat_mu[:-1]).all())  # grouped by μ̃: no gather/scatter needed
+    with pytest.raises(ValueError, match="multiple of num_envs"):
+        _cfg(sampling="stratified", batch_size=cfg.num_envs * per_env + 1)
+    with pytest.raises(ValueError, match="sampling"):
+        _cfg(sampling="sorted")
+
+
+def test_stratified_update_makes_no_host_sync(tmp_path):
+    """Issue 6 (host–device syncs): after its first batch, a stratified update and the act step read nothing back
+    from the device — no torch.unique, torch.equal, .item(), .tolist() or bool(tensor). On CUDA each of those
+    would stall the stream; on CPU we count the calls."""
+    env_kwargs = dict(check_actions_every=10_000)  # the env's own amortised action check is not the update's
+    cfg = _cfg(encoder="mlp", final_test=False, sampling="stratified", env_kwargs=env_kwargs)
+    tr = train(cfg, run_dir=tmp_path / "s", progress=False).trainer
+    tr.update()  # the run's grouping is computed once (one host read), then reused
+    tr.act(tr.obs)
+    calls = []
+
+    def spy(name, fn):
+        def wrapped(*a, **k):
+            calls.append(name)
+            return fn(*a, **k)
+        return wrapped
+
+    with pytest.MonkeyPatch.context() as mp:
+        for name in ("unique", "equal"):
+            mp.setattr(torch, name, spy(name, getattr(torch, name)))
+        for name in ("item", "tolist", "__bool__"):
+            mp.setattr(torch.Tensor, name, spy(name, getattr(torch.Tensor, name)))
+        for _ in range(4):
+            tr.update()
+            tr.act(tr.obs)
+    assert calls == []
+    # the same probe sees the uniform sampler's per-batch grouping (so the probe can fail)
+    cfg_u = cfg.replace(sampling="uniform")
+    tr_u = train(cfg_u, run_dir=tmp_path / "u", progress=False).trainer
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch.Tensor, "tolist", spy("tolist", torch.Tensor.tolist))
+        tr_u.update()
+    assert "tolist" in calls
