@@ -61,6 +61,7 @@ from .paper import TABLE5
 ENCODERS = ("mlp", "fourier", "kan", "concat")
 CRITICS = ("tqc", "td3")
 ACTOR_OUT = ("softsign", "tanh")
+HIDDEN_ACT = ("relu", "silu")
 
 #: μ̃ is scaled to roughly [-10, 10] by the environment; a uniform variable on that range has std 10/√3.
 #: The KAN stem divides by this so its analytic basis normalisation (which assumes x ~ N(0, 1)) applies.
@@ -95,6 +96,10 @@ class HyperConfig:
     s_init_std: float = 0.01  # std of s_ℓ - 1 at init
     b_init_std: float = 0.01  # std of b_ℓ at init
     actor_out: str = "softsign"  # actor output squashing: "softsign" (paper, Algorithm 1) or "tanh"
+    # hidden-layer activation of the generated actor and critics (and of concat's MLPs): "relu" (paper eq. for
+    # h_ℓ) or "silu", smooth — a piecewise-linear critic resolves the nearly quadratic Q of this regulator
+    # problem coarsely (plain TD3 test means, 3 seeds: ReLU −0.68, SiLU −0.53; README "What we tried")
+    hidden_act: str = "relu"
     concat_mu_scale: float = 1.0 / MU_TILDE_STD  # concat only: μ̃ enters its MLPs as μ̃ · this (unit std)
 
     def __post_init__(self):
@@ -129,6 +134,8 @@ class HyperConfig:
             bad("spectral_norm", "True or False")
         if self.actor_out not in ACTOR_OUT:
             bad("actor_out", "one of " + ", ".join(ACTOR_OUT))
+        if self.hidden_act not in HIDDEN_ACT:
+            bad("hidden_act", "one of " + ", ".join(HIDDEN_ACT))
         if not isinstance(self.concat_mu_scale, (int, float)) or isinstance(self.concat_mu_scale, bool) \
                 or not math.isfinite(self.concat_mu_scale) or self.concat_mu_scale <= 0:
             bad("concat_mu_scale", "a finite float > 0")
@@ -144,11 +151,11 @@ class HyperConfig:
     @property
     def actor_layers(self) -> List[Tuple[int, int, str]]:
         """(fan_in, fan_out, activation) per generated actor layer."""
-        return [(self.obs_dim, self.hidden, "relu"), (self.hidden, self.act_dim, self.actor_out)]
+        return [(self.obs_dim, self.hidden, self.hidden_act), (self.hidden, self.act_dim, self.actor_out)]
 
     @property
     def critic_layers(self) -> List[Tuple[int, int, str]]:
-        return [(self.obs_dim + self.act_dim, self.hidden, "relu"), (self.hidden, self.critic_out, "identity")]
+        return [(self.obs_dim + self.act_dim, self.hidden, self.hidden_act), (self.hidden, self.critic_out, "identity")]
 
 
 def make_config(encoder: str = "mlp", critic: str = "tqc", **overrides) -> HyperConfig:
@@ -497,6 +504,8 @@ class HyperNetwork(nn.Module):
 def _act(name: str, x: torch.Tensor) -> torch.Tensor:
     if name == "relu":
         return F.relu(x)
+    if name == "silu":
+        return F.silu(x)
     if name == "softsign":
         return F.softsign(x)
     if name == "tanh":
@@ -717,10 +726,11 @@ class ConcatAgent(nn.Module):
         super().__init__()
         self.config = cfg
         h = cfg.hidden
-        self.actor_net = nn.Sequential(nn.Linear(cfg.obs_dim + 1, h), nn.ReLU(), nn.Linear(h, cfg.act_dim),
+        act = nn.ReLU if cfg.hidden_act == "relu" else nn.SiLU
+        self.actor_net = nn.Sequential(nn.Linear(cfg.obs_dim + 1, h), act(), nn.Linear(h, cfg.act_dim),
                                        nn.Softsign() if cfg.actor_out == "softsign" else nn.Tanh())
         self.critic_nets = nn.ModuleList(
-            nn.Sequential(nn.Linear(cfg.obs_dim + cfg.act_dim + 1, h), nn.ReLU(), nn.Linear(h, cfg.critic_out))
+            nn.Sequential(nn.Linear(cfg.obs_dim + cfg.act_dim + 1, h), act(), nn.Linear(h, cfg.critic_out))
             for _ in range(2))
         # attribute names shared with HyperAgent so trainer code can address the parts uniformly
         self.actor_hyper = self.actor_net

@@ -181,7 +181,8 @@ def _per_sample_reference(hyper, spec, x, mu):
         h = x[i]
         for (W, b, s), (_, _, a) in zip(w.layers, spec):
             pre = s[0] * (W[0] @ h) + b[0]
-            h = torch.relu(pre) if a == "relu" else (pre / (1 + pre.abs()) if a == "softsign" else pre)
+            h = {"relu": torch.relu, "silu": lambda t: t * torch.sigmoid(t),
+                 "softsign": lambda t: t / (1 + t.abs())}.get(a, lambda t: t)(pre)
         outs.append(h)
     return torch.stack(outs)
 
@@ -401,3 +402,27 @@ def test_float64_agent_accepts_float32_mu():
     assert a.dtype == torch.float64
     torch.testing.assert_close(a, agent.act(obs, mu32.double()))
     assert agent.actor_weights(mu32).mu.dtype == torch.float64
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "concat"])
+def test_silu_hidden_activation(encoder):
+    """hidden_act="silu" changes only the generated (or concat) hidden layers: x·sigmoid(x) instead of ReLU."""
+    torch.manual_seed(8)
+    obs, mu = torch.randn(5, 64, dtype=torch.float64), torch.tensor([0.0, 1.0, 1.0, 2.0, 3.0], dtype=torch.float64)
+    act = torch.rand(5, 8, dtype=torch.float64) * 2 - 1
+    kw = dict(hidden=16, widths=(8, 16), dtype=torch.float64)
+    relu, silu = build_agent(encoder, **kw).eval(), build_agent(encoder, hidden_act="silu", **kw).eval()
+    silu.load_state_dict(relu.state_dict())
+    assert not torch.allclose(silu.act(obs, mu), relu.act(obs, mu))
+    if encoder == "concat":
+        x = torch.cat([obs, act, mu[:, None] * silu.config.concat_mu_scale], 1)
+        l1, l2 = silu.critic_nets[0][0], silu.critic_nets[0][2]
+        ref_q1 = l2(F.silu(l1(x)))
+    else:
+        with torch.no_grad():
+            ref_a = _per_sample_reference(silu.actor_hyper, silu.config.actor_layers, obs, mu)
+            ref_q1 = _per_sample_reference(silu.critic_hypers[0], silu.config.critic_layers, torch.cat([obs, act], 1), mu)
+        torch.testing.assert_close(silu.act(obs, mu), ref_a, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(silu.q1(obs, act, mu), ref_q1, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="hidden_act"):
+        build_agent(encoder, hidden_act="gelu")
