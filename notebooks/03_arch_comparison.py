@@ -25,15 +25,20 @@
 # Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
 # completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
 # GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
-# `executor = "slurm"`); `cpu` = 1 seed, GS = 2, small hypernetworks, two runs at a time on two cores
-# (what `make run` shows; wall-clock times are therefore per run with one core each); `smoke` = CI.
+# `executor = "slurm"`); `cpu` = 1 seed, GS = 1, B = 256, 3.84·10⁵ env steps, small hypernetworks, two runs
+# at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each);
+# `smoke` = CI.
 #
-# The `cpu` profile departs from the paper's normalisation in two measured places (README, reproduction
-# notes): the observation/reward statistics freeze after the random phase (`norm_freeze_steps`), and the
-# critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`) instead of the reward divided by
-# the running return std (≈ 0.5 × raw here): with the smaller rewards the values of controlled states sat
-# inside the critic's optimiser noise, which cost `concat` and a plain TD3 reference clearly (for the
-# hypernetwork encoders the difference is within seed noise).
+# The `cpu` profile departs from Table 4 in measured places (README "What we tried"; `hfrl/config.py` lists
+# each with its figure). The critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`)
+# instead of the reward divided by the running return std (≈ 0.5 × raw here), which left the values of
+# controlled states inside the critic's optimiser noise. GS 1 with B 256 over twice the env steps replaces
+# GS 2 with B 1024 (runs with the latter drifted late). TQC drops 2 of the 50 pooled atoms, not 5 (a run with
+# 5 collapsed at the end). The generated networks use SiLU hidden layers (`hidden_act`), not ReLU. Last,
+# 1-step returns, no normalisation, no weight decay, τ = 0.005 and exploration noise 0.1: each of these was
+# within seed noise alone, but together they took the mlp hypernetwork from −0.88 (3 seeds, old profile)
+# to ≈ −0.56.
+# The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -55,11 +60,12 @@ force = False
 import matplotlib.pyplot as plt
 
 from hfrl import plots, sweep
-from hfrl.config import resolve_profile
+from hfrl.config import make_config, resolve_profile
 from hfrl.paper import TABLE3
 
 profile = resolve_profile(profile)
-defaults = {"smoke": dict(gs=[2], seeds=[0]), "cpu": dict(gs=[2], seeds=[0]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
+gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
+defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
 encoders = list(encoders or ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
 gs_list = list(gs_list or defaults["gs"])
 seeds = list(seeds or defaults["seeds"])
@@ -127,7 +133,10 @@ plots.save(fig, f"03_dense_mu_case{case}_{profile}")
 # uncontrolled or `concat`.
 
 # %%
-summary = sweep.summary_table(table, ("encoder", "gs"), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE3)
+# the paper has GS 2 and 4 only: a GS it did not run is shown beside its GS 2 row
+paper_cols = {(e, g): TABLE3.get((e, g), TABLE3.get((e, 2))) for e in encoders for g in gs_list if (e, 2) in TABLE3}
+summary = sweep.summary_table(table, ("encoder", "gs"), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")},
+                              paper=paper_cols)
 md = plots.save_table(summary, f"03_table3_case{case}_{profile}")
 print(md)
 

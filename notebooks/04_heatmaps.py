@@ -29,7 +29,7 @@ cases = [1, 2, 3]
 encoders = None  # None → profile default
 critic = "tqc"
 seed = 0
-gs = 2
+gs = None  # None → the profile's GS (so case-1 runs are notebook 03's)
 heat_mu = [0.1125, -0.25]
 T_heat = 1000
 control_from = 500
@@ -42,9 +42,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from hfrl import plots, sweep
-from hfrl.config import resolve_profile
+from hfrl.config import make_config, resolve_profile
 
 profile = resolve_profile(profile)
+gs = int(gs or make_config(profile).gs)
 encoders = list(encoders or {"smoke": ["mlp"], "cpu": ["mlp", "fourier", "kan"], "paper": ["mlp", "fourier", "kan"]}[profile])
 if profile == "smoke":
     T_heat, control_from = 40, 20
