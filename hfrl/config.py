@@ -347,8 +347,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
     #   (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
     #   left the controlled-state values in its noise (concat −3.29 → −0.90, plain TD3 −0.68 → −0.54);
-    # * GS 1, B 256, 384k env steps instead of GS 2, B 1024, 192k: the same env budget per update, half the
-    #   updates' samples; with GS 2 / B 1024 runs drifted late (eval −0.53 → −1.02 at 256k steps);
+    # * GS 1, B 256, 384k env steps instead of GS 2, B 1024, 192k: as many updates (6000) over twice the env
+    #   steps, each on a quarter of the samples; with GS 2 / B 1024 runs drifted late (eval −0.53 → −1.02 at
+    #   256k steps);
     # * TQC drops the top 2 of the 50 pooled atoms, not 5: with 5 a run collapsed in its last eval
     #   (−0.45 → −0.82; top 0 / 2: test −0.553 / −0.555);
     # * SiLU hidden layers in the generated networks (ReLU in the paper): smooth critics resolve the nearly

@@ -129,8 +129,9 @@ class NStepReplay:
             env = torch.randint(0, self.num_envs, (batch_size,), generator=generator, device=dev)
         else:
             if not torch.is_tensor(envs) or envs.shape != (batch_size,) or envs.dtype != torch.long:
-                raise ValueError(f"envs must be a long tensor of shape ({batch_size},), got "
-                                 f"{tuple(envs.shape) if torch.is_tensor(envs) else type(envs).__name__}")
+                got = f"{envs.dtype} {tuple(envs.shape)}" if torch.is_tensor(envs) else type(envs).__name__
+                raise ValueError(f"envs must be a torch.long tensor of shape ({batch_size},) with env indices in "
+                                 f"[0, {self.num_envs}), got {got}")
             env = envs.to(dev)
         start = (oldest + off) % self.capacity
         win = (start[:, None] + torch.arange(self.n_step, device=dev)[None, :]) % self.capacity  # (B, n)

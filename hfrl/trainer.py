@@ -24,8 +24,8 @@ After the budget: the final test (:func:`hfrl.evaluate.final_test`) → ``test.j
 Reported returns are always raw env returns; the reward scale only enters the critic target
 (R⁽ⁿ⁾·scale). No host synchronisation in the hot loop except what the env/agent do internally (the env's
 amortised action check; with ``sampling="uniform"`` the hypernetwork's group counts once per batch —
-``sampling="stratified"`` removes that too, tested by counting host reads); scalars (losses, returns) are accumulated on the device and read
-once per evaluation. Exact resume: the checkpoint holds agent, targets, optimisers, schedulers, normalisers,
+``sampling="stratified"`` removes that too, tested by counting host reads); scalars (losses, returns) are
+accumulated on the device and read once per evaluation. Exact resume: the checkpoint holds agent, targets, optimisers, schedulers, normalisers,
 replay buffer, env state, every RNG state and the counters, so on CPU a resumed run reproduces an
 uninterrupted one bit for bit.
 """

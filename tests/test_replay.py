@@ -120,3 +120,23 @@ def test_state_dict_round_trip_gives_identical_samples():
     sa, sb = a.sample(64, torch.Generator().manual_seed(9)), b.sample(64, torch.Generator().manual_seed(9))
     for k in sa:
         assert torch.equal(sa[k], sb[k]), k
+
+
+def test_sample_with_given_envs_draws_exactly_those_envs():
+    """Stratified sampling (issue 6): ``envs`` fixes each sample's env; windows stay uniform within it."""
+    E = 5
+    buf = NStepReplay(16, E, obs_dim=2, act_dim=1, n_step=2, gamma=0.9)
+    env_id = torch.arange(E, dtype=torch.float32)
+    for t in range(10):  # obs[:, 0] = env index, obs[:, 1] = step; mu = env index / 10
+        obs = torch.stack([env_id, torch.full((E,), float(t))], 1)
+        buf.add(obs, torch.zeros(E, 1), torch.zeros(E), obs, torch.zeros(E, dtype=torch.bool),
+                torch.zeros(E, dtype=torch.bool), env_id / 10)
+    envs = torch.tensor([3, 3, 0, 4, 4, 4])
+    s = buf.sample(6, torch.Generator().manual_seed(1), envs=envs)
+    assert torch.equal(s["obs"][:, 0].long(), envs) and torch.allclose(s["mu"], envs / 10)
+    steps = buf.sample(600, torch.Generator().manual_seed(2), envs=torch.full((600,), 2))["obs"][:, 1]
+    assert set(steps.long().tolist()) == set(range(9))  # every complete 2-step window of env 2 is drawn
+    with pytest.raises(ValueError, match="envs must be a torch.long tensor"):
+        buf.sample(6, envs=envs.float())
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        buf.sample(4, envs=envs)
