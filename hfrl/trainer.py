@@ -11,9 +11,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
    keeps the actor's effective feedback gain from drifting as the controlled states shrink);
 4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows; generate the *target* actor and critic
-   weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between); u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target
-   (pool both target critics' 25 atoms, sort, drop the top 5) or the TD3 min-target; generate the online
-   critic weights once, quantile-Huber (or MSE) loss, AdamW step, cosine LR step; every ``policy_delay``-th
+   weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between);
+   u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
+   sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once, quantile-Huber (or MSE) loss, AdamW step, cosine LR step; every ``policy_delay``-th
    gradient step generate the online actor weights once, maximise critic 1's mean quantile (critic weights
    reused, detached), AdamW step, and Polyak-average (τ) all target hypernetworks;
 5. every ``eval_every`` env steps: periodic evaluation (:func:`hfrl.evaluate.periodic_eval`, deterministic
@@ -25,9 +25,9 @@ Reported returns are always raw env returns; the reward scale only enters the cr
 (R⁽ⁿ⁾·scale). No host synchronisation in the hot loop except what the env/agent do internally (the env's
 amortised action check; with ``sampling="uniform"`` the hypernetwork's group counts once per batch —
 ``sampling="stratified"`` removes that too, tested by counting host reads); scalars (losses, returns) are
-accumulated on the device and read once per evaluation. Exact resume: the checkpoint holds agent, targets, optimisers, schedulers, normalisers,
-replay buffer, env state, every RNG state and the counters, so on CPU a resumed run reproduces an
-uninterrupted one bit for bit.
+accumulated on the device and read once per evaluation. Exact resume: the checkpoint holds agent, targets,
+optimisers, schedulers, normalisers, replay buffer, env state, every RNG state and the counters, so on CPU a
+resumed run reproduces an uninterrupted one bit for bit.
 """
 
 from __future__ import annotations
