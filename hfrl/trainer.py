@@ -13,9 +13,10 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
 4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows; generate the *target* actor and critic
    weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
-   sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once, quantile-Huber (or MSE) loss, AdamW step, cosine LR step; every ``policy_delay``-th
-   gradient step generate the online actor weights once, maximise critic 1's mean quantile (critic weights
-   reused, detached), AdamW step, and Polyak-average (τ) all target hypernetworks;
+   sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
+   quantile-Huber (or MSE) loss, AdamW step, cosine LR step; every ``policy_delay``-th gradient step generate
+   the online actor weights once, maximise critic 1's mean quantile (critic weights reused, detached), AdamW
+   step, and Polyak-average (τ) all target hypernetworks;
 5. every ``eval_every`` env steps: periodic evaluation (:func:`hfrl.evaluate.periodic_eval`, deterministic
    actor, the same obs normaliser), a ``metrics.csv`` row and a checkpoint (:mod:`hfrl.runs`).
 
