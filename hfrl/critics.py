@@ -157,12 +157,20 @@ class _QuantileHuber(torch.autograd.Function):
 
 
 def smoothed_target_action(action: torch.Tensor, noise_std: float = 0.2, noise_clip: float = 0.5,
-                           generator: Optional[torch.Generator] = None) -> torch.Tensor:
-    """ũ = clip(π⁻(s′) + clip(N(0, σ²), −c, c), −1, 1) (§2.2 target policy smoothing)."""
+                           generator: Optional[torch.Generator] = None,
+                           noise: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """ũ = clip(π⁻(s′) + clip(N(0, σ²), −c, c), −1, 1) (§2.2 target policy smoothing).
+
+    ``noise``: standard-normal draws of the action's shape, drawn by the caller (a compiled update draws them
+    outside the graph: a ``torch.Generator`` inside it is a graph break); otherwise drawn here from
+    ``generator``."""
     _check("noise_std", noise_std >= 0, ">= 0", noise_std)
     _check("noise_clip", noise_clip >= 0, ">= 0", noise_clip)
-    noise = torch.randn(action.shape, generator=generator, dtype=action.dtype, device=action.device) * noise_std
-    return (action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+    if noise is None:
+        noise = torch.randn(action.shape, generator=generator, dtype=action.dtype, device=action.device)
+    elif noise.shape != action.shape:
+        raise ValueError(f"noise must have the action's shape {tuple(action.shape)}, got {tuple(noise.shape)}")
+    return (action + (noise * noise_std).clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
 
 
 def _scalar_q(q: torch.Tensor, name: str) -> torch.Tensor:

@@ -222,7 +222,8 @@ class SNLinear(nn.Module):
         v = self._sn_v.to(x.dtype)
         xa = torch.cat([x, v[None]], 0)
         if (self.weight.numel() >= _BIG_HEAD and self.weight.device.type == "cpu" and self.weight.requires_grad
-                and torch.is_grad_enabled()):  # CUDA's caching allocator has no page-fault problem
+                and torch.is_grad_enabled()  # CUDA's caching allocator has no page-fault problem
+                and not torch.compiler.is_compiling()):  # its backward writes .grad itself: not traceable
             y = _MatmulIntoGrad.apply(xa, self.weight, self)  # (U+1, m): last row is W v
         else:
             y = xa @ self.weight.t()
@@ -520,6 +521,7 @@ class _Groups:
     that arrives sorted by group — the trainer's stratified sampling — skips the gather/scatter."""
 
     def __init__(self, idx: torch.Tensor, n_groups: int):
+        self.batch = idx.numel()
         self.single = n_groups == 1
         if self.single:
             return
@@ -580,13 +582,28 @@ def _groups_for(mu_tilde: torch.Tensor, weights: GroupedWeights) -> _Groups:
 
 
 def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[GroupedWeights],
-                    acts: Sequence[str]) -> List[torch.Tensor]:
-    """Apply one or more generated networks (same grouping) to x (B, in); returns a list of (B, out)."""
+                    acts: Sequence[str], groups: Optional["_Groups"] = None) -> List[torch.Tensor]:
+    """Apply one or more generated networks (same grouping) to x (B, in); returns a list of (B, out).
+
+    ``groups``: the batch's grouping from :func:`batch_groups`, for a caller whose batches always have the
+    same μ̃ layout (the trainer's stratified sampling); it skips the cache lookup, whose identity and version
+    checks are graph breaks under ``torch.compile``. Without it the grouping comes from the cache."""
     for w in weights[1:]:
         if w.mu is not weights[0].mu and not torch.equal(w.mu, weights[0].mu):
             raise ValueError("all weights passed together must be generated for the same mu values")
-    groups = _groups_for(mu_tilde, weights[0])
+    if groups is None:
+        groups = _groups_for(mu_tilde, weights[0])
+    elif groups.batch != x.shape[0]:
+        raise ValueError(f"groups were built for a batch of {groups.batch} samples, got {x.shape[0]}")
     return groups.apply(x, [_net_fn(w, acts) for w in weights])
+
+
+def batch_groups(mu_tilde: torch.Tensor, mu_unique: torch.Tensor) -> "_Groups":
+    """The grouping of a batch with per-sample μ̃ ``mu_tilde`` under weights generated for the sorted unique
+    ``mu_unique`` (one host read), to pass as ``groups=`` to ``act``/``q_values``/``q1`` of every later batch
+    with the same μ̃ layout."""
+    mu_unique = mu_unique.reshape(-1)
+    return _Groups(GroupedWeights(mu_unique, []).index_of(mu_tilde), mu_unique.numel())
 
 
 def _check_batch(name: str, x: torch.Tensor, width: int, batch: Optional[int] = None):
@@ -668,28 +685,32 @@ class HyperAgent(nn.Module):
         return [h(mu) for h in self.critic_hypers]
 
     # generated-network evaluation
-    def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None) -> torch.Tensor:
+    # ``groups`` (all three): the batch's grouping from :func:`batch_groups` (see :func:`apply_generated`)
+    def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None, groups=None) -> torch.Tensor:
         cfg = self.config
         _check_batch("obs", obs, cfg.obs_dim)
         mu = _mu_vector(mu_tilde, obs.shape[0])
         if weights is None:
             weights = self.actor_weights(mu)
-        return apply_generated(obs, mu, [_unwrap(weights)], [a for _, _, a in cfg.actor_layers])[0]
+        return apply_generated(obs, mu, [_unwrap(weights)], [a for _, _, a in cfg.actor_layers], groups)[0]
 
-    def q_values(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None) -> torch.Tensor:
+    def q_values(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
+                 groups=None) -> torch.Tensor:
         """(2, B, M) quantiles (TQC, M = n_quantiles) or (2, B, 1) values (TD3)."""
         x, mu = self._critic_input(obs, actions, mu_tilde)
         if weights is None:
             weights = self.critic_weights(mu)
         if len(weights) != 2:
             raise ValueError("weights must be the list of 2 critic GroupedWeights from critic_weights()")
-        return torch.stack(apply_generated(x, mu, list(weights), [a for _, _, a in self.config.critic_layers]))
+        return torch.stack(apply_generated(x, mu, list(weights), [a for _, _, a in self.config.critic_layers],
+                                           groups))
 
-    def q1(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None) -> torch.Tensor:
+    def q1(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
+           groups=None) -> torch.Tensor:
         """Critic 1 only, (B, M): the actor objective needs no critic-2 evaluation."""
         x, mu = self._critic_input(obs, actions, mu_tilde)
         w = self.critic_hypers[0](_unique_sorted(mu)) if weights is None else weights[0]
-        return apply_generated(x, mu, [w], [a for _, _, a in self.config.critic_layers])[0]
+        return apply_generated(x, mu, [w], [a for _, _, a in self.config.critic_layers], groups)[0]
 
     def _critic_input(self, obs, actions, mu_tilde):
         cfg = self.config
@@ -753,17 +774,18 @@ class ConcatAgent(nn.Module):
         (measured: plain TD3 test mean −1.00 with raw μ̃ against −0.56 with μ̃/10, README "Networks")."""
         return (_mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype) * self.config.concat_mu_scale)[:, None]
 
-    def act(self, obs, mu_tilde, weights=None):
+    # ``weights`` and ``groups`` are accepted for a uniform interface and ignored (nothing is generated)
+    def act(self, obs, mu_tilde, weights=None, groups=None):
         _check_batch("obs", obs, self.config.obs_dim)
         return self.actor_net(torch.cat([obs, self._mu_column(mu_tilde, obs)], 1))
 
-    def q_values(self, obs, actions, mu_tilde, weights=None):
+    def q_values(self, obs, actions, mu_tilde, weights=None, groups=None):
         _check_batch("obs", obs, self.config.obs_dim)
         _check_batch("actions", actions, self.config.act_dim, obs.shape[0])
         x = torch.cat([obs, actions, self._mu_column(mu_tilde, obs)], 1)
         return torch.stack([net(x) for net in self.critic_nets])
 
-    def q1(self, obs, actions, mu_tilde, weights=None):
+    def q1(self, obs, actions, mu_tilde, weights=None, groups=None):
         return self.critic_nets[0](torch.cat([obs, actions, self._mu_column(mu_tilde, obs)], 1))
 
     def policy_for(self, mu_tilde_per_env):

@@ -45,7 +45,7 @@ from . import critics as C
 from . import runs
 from .config import TrainConfig
 from .env import KSControlEnv
-from .hypernet import build_agent, polyak_update
+from .hypernet import GroupedWeights, batch_groups, build_agent, polyak_update
 from .normalizers import RewardScaler, RunningMeanStd
 from .replay import NStepReplay
 
@@ -138,6 +138,11 @@ class Trainer:
                                  **cfg.agent_kwargs)
         self.target = copy.deepcopy(self.agent)
         self.target.requires_grad_(False)
+        # the stratified batches' grouping of the generated networks: fixed for the run, computed once here
+        self._groups = None
+        if self._strat_mu is not None and cfg.encoder != "concat":
+            self._groups = batch_groups(self._strat_mu, self.mu_all.to(self.dtype))
+        self._build_loss_fns()
         self.opt_actor = adamw(self.agent.actor_parameters(), cfg.actor_lr, cfg.weight_decay)
         self.opt_critic = adamw(self.agent.critic_parameters(), cfg.critic_lr, cfg.weight_decay)
         n_updates = max(1, (cfg.vector_steps - cfg.learning_starts_steps + 1) * cfg.gs)
@@ -251,29 +256,68 @@ class Trainer:
                                       self.target.critic_weights(self.mu_all, presorted=True))
         return self._target_cache[1], self._target_cache[2]
 
-    def critic_loss(self, o, o2, act, mu, r, discount):
-        """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online
-        critic weights generated once; returns (loss, online quantiles, online critic weights). Losses run in the run's dtype."""
-        cfg, agent, target, mu_u = self.cfg, self.agent, self.target, self.mu_all
+    def _build_loss_fns(self) -> None:
+        """The update's two loss functions, eager or (``compile_update``) ``torch.compile``\ d whole: fullgraph,
+        so a graph break is an error instead of a silent slowdown, and static shapes (fixed batch layout)."""
+        self._critic_fn, self._actor_fn = self._critic_core, self._actor_core
+        mode = self.cfg.compile_update
+        if mode != "none":
+            kw = dict(fullgraph=True, dynamic=False, backend=self.cfg.compile_backend)
+            if self.cfg.compile_backend == "inductor":
+                kw["mode"] = mode
+            self._critic_fn = torch.compile(self._critic_core, **kw)
+            self._actor_fn = torch.compile(self._actor_core, **kw)
+
+    def _weights(self, layers):
+        """GroupedWeights on the run's μ̃ from plain layer lists (``None``: nothing generated, ``concat``)."""
+        return None if layers is None else GroupedWeights(self.mu_all, layers)
+
+    def _critic_core(self, o, o2, act, mu, r, discount, noise, tw_a, tw_c):
+        """Critic loss on one batch from plain tensors (compilable): ``noise`` the target smoothing's standard
+        normal draws, ``tw_a``/``tw_c`` the target actor's / critics' weight layers. Returns (loss, online
+        quantiles, online critic weight layers)."""
+        cfg, agent, target, g = self.cfg, self.agent, self.target, self._groups
         with torch.no_grad(), self._autocast():
-            tw_a, tw_c = self.target_weights()
-            a2 = C.smoothed_target_action(target.act(o2, mu, tw_a).to(self.dtype), cfg.policy_noise, cfg.noise_clip, self.gen)
-            nq = target.q_values(o2, a2, mu, tw_c).to(self.dtype)
+            a2 = target.act(o2, mu, self._weights(tw_a), groups=g).to(self.dtype)
+            a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
+            nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
         y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
         with self._autocast():
-            cw = agent.critic_weights(mu_u, presorted=True)  # online critics: generated once
-            q = agent.q_values(o, act, mu, cw)
+            cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
+            q = agent.q_values(o, act, mu, cw, groups=g)
         q = q.to(self.dtype)
         loss = C.quantile_huber_loss(q, y, target_sorted=True) if cfg.critic == "tqc" else C.td3_loss(q, y)
-        return loss, q, cw
+        return loss, q, [None if w is None else w.layers for w in cw]
+
+    def _actor_core(self, o, mu, cw):
+        """Actor loss (compilable): actor weights generated once, critic 1 with the given (detached) layers."""
+        agent, g = self.agent, self._groups
+        with self._autocast():
+            aw = agent.actor_weights(self.mu_all, presorted=True)
+            q1 = agent.q1(o, agent.act(o, mu, aw, groups=g), mu, [self._weights(w) for w in cw], groups=g)
+        return C.actor_loss(q1.to(self.dtype))
+
+    def critic_loss(self, o, o2, act, mu, r, discount):
+        """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online
+        critic weights generated once; returns (loss, online quantiles, online critic weights). Losses run in
+        the run's dtype. The smoothing noise is drawn here, outside the (possibly compiled) loss function."""
+        noise = torch.randn((o2.shape[0], self.env.n_actuators), generator=self.gen, device=self.device,
+                            dtype=self.dtype)
+        tw_a, tw_c = self.target_weights()
+        loss, q, cw = self._critic_fn(o, o2, act, mu, r, discount, noise, None if tw_a is None else tw_a.layers,
+                                      [None if w is None else w.layers for w in tw_c])
+        if self.cfg.compile_update == "reduce-overhead":  # CUDA-graph outputs are overwritten by the next replay
+            cw = [None if w is None else [tuple(t.clone() for t in lay) for lay in w] for w in cw]
+        return loss, q, [self._weights(w) for w in cw]
 
     def update(self) -> None:
         cfg, agent, target = self.cfg, self.agent, self.target
+        if cfg.compile_update == "reduce-overhead":
+            torch.compiler.cudagraph_mark_step_begin()  # a new iteration: earlier CUDA-graph outputs are consumed
         b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
-        mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values; the constant one keeps the grouping
+        mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run
         r = self.critic_rewards(b["reward_n"])
-        mu_u = self.mu_all  # superset of the batch's unique μ̃ (fixed per env): no torch.unique host sync
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         self._optimise(loss_c, self.opt_critic, self.sched_critic, agent.critic_parameters)
         self.grad_steps += 1
@@ -281,14 +325,10 @@ class Trainer:
         self.acc["critic_n"] += 1
         self.acc["q_mean"] += q.detach().mean().to(torch.float64)
         if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
-            with self._autocast():
-                aw = agent.actor_weights(mu_u, presorted=True)
-                # Algorithm 1 generates the current networks once per gradient step, so the actor sees the
-                # critic weights from before this step's critic update; `concat` has no generated weights and
-                # sees its updated critic (a one-step difference, noted in README).
-                cwd = [w.detach() if w is not None else None for w in cw]
-                q1 = agent.q1(o, agent.act(o, mu, aw), mu, cwd)
-            loss_a = C.actor_loss(q1.to(self.dtype))
+            # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
+            # weights from before this step's critic update; `concat` has no generated weights and sees its
+            # updated critic (a one-step difference, noted in README).
+            loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw])
             self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
             polyak_update(target, agent, cfg.tau)
             self._target_cache = None

@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from hfrl.hypernet import (HyperConfig, GroupedWeights, SNLinear, build_agent, count_parameters, naive_per_sample,
+from hfrl.hypernet import (HyperConfig, GroupedWeights, SNLinear, batch_groups, build_agent, count_parameters, naive_per_sample,
                            polyak_update)
 
 SMALL = dict(widths=(16, 32), blocks_per_stage=1, hidden=32, fourier_features=16, kan_basis=4)
@@ -215,6 +215,14 @@ def test_grouped_equals_per_sample_float64(enc, critic, order):
     torch.testing.assert_close(a, ref_a, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(q, ref_q, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(agent.q1(obs, act, mu), ref_q[0], rtol=1e-10, atol=1e-12)
+    # the same through an explicit grouping built once (the trainer's stratified / compiled path)
+    g = batch_groups(mu, torch.unique(mu))
+    assert g.presorted == (order == "grouped")
+    torch.testing.assert_close(agent.act(obs, mu, groups=g), ref_a, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(agent.q_values(obs, act, mu, groups=g), ref_q, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(agent.q1(obs, act, mu, groups=g), ref_q[0], rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="groups were built for a batch of 23"):
+        agent.act(obs[:-1], mu[:-1], groups=g)
 
 
 @pytest.mark.parametrize("enc", HYPER_ENCODERS)
