@@ -257,8 +257,9 @@ class Trainer:
         return self._target_cache[1], self._target_cache[2]
 
     def _build_loss_fns(self) -> None:
-        """The update's two loss functions, eager or (``compile_update``) ``torch.compile``\ d whole: fullgraph,
-        so a graph break is an error instead of a silent slowdown, and static shapes (fixed batch layout)."""
+        """The update's two loss functions, eager or (``compile_update``) compiled whole by ``torch.compile``:
+        fullgraph, so a graph break is an error instead of a silent slowdown, and static shapes (fixed batch
+        layout)."""
         self._critic_fn, self._actor_fn = self._critic_core, self._actor_core
         mode = self.cfg.compile_update
         if mode != "none":
