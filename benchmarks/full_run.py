@@ -5,7 +5,9 @@ step includes GS updates) and attributes the time to: env (KS solver + resets), 
 hypernet (weight generation, online and target), target nets (applying generated actor/critic weights),
 losses (TQC/TD3 targets and losses), backward, optimiser (AdamW + cosine LR + Polyak), other. Timers are
 exclusive (a component's time excludes the components called inside it); on CUDA each timer
-synchronises, which costs a little but makes the split meaningful.
+synchronises, which costs a little but makes the split meaningful. With ``--set compile_agent=...`` the
+functions inside the compiled losses cannot be timed one by one (a timer is a graph break): their time, the
+compiled forward passes, shows as "other" (the first warm-up updates pay the compile).
 
     .venv/bin/python benchmarks/full_run.py --profile cpu --encoder mlp --steps 50 [--set gs=4 ...]
 """
@@ -51,17 +53,19 @@ def timed(category, fn):
     return wrapper
 
 
-def instrument():
+def instrument(inside_losses: bool = True):
     KSControlEnv.step = timed("env", KSControlEnv.step)
     replay.NStepReplay.add = timed("replay", replay.NStepReplay.add)
     replay.NStepReplay.sample = timed("replay", replay.NStepReplay.sample)
-    A = hypernet.HyperAgent if hasattr(hypernet, "HyperAgent") else type(hypernet.build_agent("concat"))
-    for name in ("actor_weights", "critic_weights"):
-        setattr(A, name, timed("hypernet", getattr(A, name)))
-    for name in ("act", "q_values", "q1"):
-        setattr(A, name, timed("target nets", getattr(A, name)))
-    for name in ("tqc_target", "quantile_huber_loss", "td3_target", "td3_loss", "actor_loss", "smoothed_target_action"):
-        setattr(critics, name, timed("losses", getattr(critics, name)))
+    if inside_losses:
+        A = hypernet.HyperAgent if hasattr(hypernet, "HyperAgent") else type(hypernet.build_agent("concat"))
+        for name in ("actor_weights", "critic_weights"):
+            setattr(A, name, timed("hypernet", getattr(A, name)))
+        for name in ("act", "q_values", "q1"):
+            setattr(A, name, timed("target nets", getattr(A, name)))
+        for name in ("tqc_target", "quantile_huber_loss", "td3_target", "td3_loss", "actor_loss",
+                     "smoothed_target_action"):
+            setattr(critics, name, timed("losses", getattr(critics, name)))
     torch.Tensor.backward = timed("backward", torch.Tensor.backward)
     torch.optim.AdamW.step = timed("optimiser", torch.optim.AdamW.step)
     import hfrl.trainer as T
@@ -84,7 +88,7 @@ def main():
     cfg = make_config(a.profile, encoder=a.encoder, critic=a.critic, **over)
     from hfrl.trainer import Trainer
 
-    instrument()
+    instrument(inside_losses=cfg.compile_agent == "none")
     tr = Trainer(cfg)
     _SYNC[0] = tr.device.type == "cuda"
     # Fill the buffer and leave the random phase quickly: jump the step counter past it.
@@ -100,7 +104,8 @@ def main():
     total = _now() - t0
     dev = torch.cuda.get_device_name(tr.device) if tr.device.type == "cuda" else (platform.processor() or platform.machine())
     print(f"{cfg.encoder}/{cfg.critic} profile={a.profile} device={tr.device} ({dev}) threads={torch.get_num_threads()} "
-          f"envs={cfg.num_envs} batch={cfg.batch_size} gs={cfg.gs}")
+          f"envs={cfg.num_envs} batch={cfg.batch_size} gs={cfg.gs} sampling={cfg.sampling} "
+          f"compile={cfg.compile_agent}")
     n_env, n_grad = a.steps * cfg.num_envs, a.steps * cfg.gs
     print(f"{a.steps} vector steps in {total:.2f} s: {n_env / total:,.0f} env-steps/s, {n_grad / total:.2f} grad-steps/s")
     print(f"extrapolated {cfg.total_env_steps:,} env steps: {cfg.total_env_steps / (n_env / total) / 60:.1f} min")

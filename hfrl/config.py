@@ -181,11 +181,12 @@ class TrainConfig:
     # times, grouped by μ — the same distribution over envs with less variance, and fixed per-μ group sizes, so
     # the generated networks need no per-batch grouping (no host sync on CUDA; needs batch_size % num_envs == 0)
     sampling: str = "uniform"
-    # torch.compile of the update's critic and actor losses (forward + backward; the optimiser step, replay
-    # sampling and Polyak stay eager): "none" | "default" | "reduce-overhead" (CUDA graphs on a GPU) |
-    # "max-autotune". Traced whole (fullgraph), so it needs fixed shapes: the hypernetwork encoders need
-    # sampling="stratified" (uniform batches change the per-μ group sizes every batch)
-    compile_update: str = "none"
+    # torch.compile of the agent's work per env step — the acting policy (weight generation + actor) and the
+    # update's critic and actor losses (forward + backward); the optimiser step, replay sampling and Polyak
+    # stay eager: "none" | "default" | "reduce-overhead" (CUDA graphs on a GPU) | "max-autotune". Traced
+    # whole (fullgraph), so it needs fixed shapes: the hypernetwork encoders need sampling="stratified"
+    # (uniform batches change the per-μ group sizes every batch)
+    compile_agent: str = "none"
     compile_backend: str = "inductor"  # torch.compile backend ("aot_eager": trace only, for debugging/tests)
 
     # ------------------------------------------------------------------ derived quantities
@@ -261,10 +262,10 @@ class TrainConfig:
             bad("autocast", f"one of {AUTOCAST}")
         if self.sampling not in SAMPLING:
             bad("sampling", f"one of {SAMPLING}")
-        if self.compile_update not in COMPILE_MODES:
-            bad("compile_update", f"one of {COMPILE_MODES}")
-        if self.compile_update != "none" and self.encoder != "concat" and self.sampling != "stratified":
-            bad("compile_update", "'none' unless sampling='stratified' (or encoder='concat'): with uniform sampling "
+        if self.compile_agent not in COMPILE_MODES:
+            bad("compile_agent", f"one of {COMPILE_MODES}")
+        if self.compile_agent != "none" and self.encoder != "concat" and self.sampling != "stratified":
+            bad("compile_agent", "'none' unless sampling='stratified' (or encoder='concat'): with uniform sampling "
                                   "the per-μ group sizes change every batch and every batch would recompile")
         if not isinstance(self.compile_backend, str) or not self.compile_backend:
             bad("compile_backend", "a torch.compile backend name such as 'inductor' or 'aot_eager'")
@@ -415,7 +416,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
     for k, v in overrides.items():
         if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling",
-                                                 "compile_update", "compile_backend"):
+                                                 "compile_agent", "compile_backend"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

@@ -191,11 +191,16 @@ class Trainer:
         cfg, E, A = self.cfg, self.cfg.num_envs, self.env.n_actuators
         if self.step < cfg.random_steps:
             return torch.rand(E, A, generator=self.gen, device=self.device, dtype=self.dtype) * 2 - 1
-        if self.policy is None:
+        if self._act_fn is not None:  # compiled: θ_π ← H_φ(μ̃) and the actor in one graph
+            if cfg.compile_agent == "reduce-overhead":
+                torch.compiler.cudagraph_mark_step_begin()
+            u = self._act_fn(self.normalize(obs))
+        elif self.policy is None:
             self.policy = self.agent.policy_for(self.env.mu_tilde)
+            u = self.policy(self.normalize(obs))
         else:
             self.policy.refresh()  # θ_π ← H_φ(μ̃): the actor changed during the last updates
-        u = self.policy(self.normalize(obs))
+            u = self.policy(self.normalize(obs))
         noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * cfg.explore_noise
         return (u + noise).clamp(-1.0, 1.0)
 
@@ -257,17 +262,27 @@ class Trainer:
         return self._target_cache[1], self._target_cache[2]
 
     def _build_loss_fns(self) -> None:
-        """The update's two loss functions, eager or (``compile_update``) compiled whole by ``torch.compile``:
-        fullgraph, so a graph break is an error instead of a silent slowdown, and static shapes (fixed batch
-        layout)."""
-        self._critic_fn, self._actor_fn = self._critic_core, self._actor_core
-        mode = self.cfg.compile_update
+        """The update's two loss functions and the acting policy, eager or (``compile_agent``) compiled whole by
+        ``torch.compile``: fullgraph, so a graph break is an error instead of a silent slowdown, and static
+        shapes (fixed batch layout). Eager acting goes through :class:`~hfrl.hypernet.CachedPolicy`."""
+        self._critic_fn, self._actor_fn, self._act_fn = self._critic_core, self._actor_core, None
+        mode = self.cfg.compile_agent
         if mode != "none":
             kw = dict(fullgraph=True, dynamic=False, backend=self.cfg.compile_backend)
             if self.cfg.compile_backend == "inductor":
                 kw["mode"] = mode
             self._critic_fn = torch.compile(self._critic_core, **kw)
             self._actor_fn = torch.compile(self._actor_core, **kw)
+            # the acting policy: the envs' μ̃ never change, so their grouping is fixed for the run too
+            self._env_mu = self.env.mu_tilde.to(self.dtype)
+            self._env_groups = None if self.cfg.encoder == "concat" else batch_groups(self._env_mu, self.mu_all.to(self.dtype))
+            self._act_fn = torch.compile(self._act_core, **kw)
+
+    @torch.no_grad()
+    def _act_core(self, obs):
+        """Deterministic training policy (compilable): actor weights on the run's μ̃, applied per env."""
+        aw = self.agent.actor_weights(self.mu_all, presorted=True)
+        return self.agent.act(obs, self._env_mu, aw, groups=self._env_groups)
 
     def _weights(self, layers):
         """GroupedWeights on the run's μ̃ from plain layer lists (``None``: nothing generated, ``concat``)."""
@@ -307,13 +322,13 @@ class Trainer:
         tw_a, tw_c = self.target_weights()
         loss, q, cw = self._critic_fn(o, o2, act, mu, r, discount, noise, None if tw_a is None else tw_a.layers,
                                       [None if w is None else w.layers for w in tw_c])
-        if self.cfg.compile_update == "reduce-overhead":  # CUDA-graph outputs are overwritten by the next replay
+        if self.cfg.compile_agent == "reduce-overhead":  # CUDA-graph outputs are overwritten by the next replay
             cw = [None if w is None else [tuple(t.clone() for t in lay) for lay in w] for w in cw]
         return loss, q, [self._weights(w) for w in cw]
 
     def update(self) -> None:
         cfg, agent, target = self.cfg, self.agent, self.target
-        if cfg.compile_update == "reduce-overhead":
+        if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()  # a new iteration: earlier CUDA-graph outputs are consumed
         b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]

@@ -285,7 +285,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
 
     cfg = make_config("smoke")
     d = cfg.to_dict()
-    for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_update", "compile_backend"):
+    for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -293,7 +293,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     old_style = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:10]
     assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
     assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
-    assert config_hash(cfg.replace(encoder="concat", compile_update="default")) != config_hash(cfg.replace(encoder="concat"))
+    assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
 def test_run_from_an_older_results_version_is_not_reused(tmp_path):
