@@ -1,19 +1,22 @@
-"""Probe (issue 6): what ``torch.compile`` does to the trainer's critic loss, forward + backward.
+"""``torch.compile`` of the agent (issue 6, ``TrainConfig.compile_agent``): graphs, compile time and speed.
 
-Not wired into the trainer yet. On one fixed stratified batch of a real ``Trainer`` (buffer filled by its own
-random phase and a few updates), this prints the compile time, the number of graphs and graph breaks
-dynamo makes of ``Trainer.critic_loss`` (with the break reasons and where they happen), and the time per
-forward + backward, eager against compiled, in the same process. The same batch tensors are passed every
-call, so nothing recompiles here; a trainer would pass new batch tensors, and the grouping cache's identity
-checks are among the break reasons, so recompiles there are not ruled out by this probe.
+Two trainers of the same profile and seed, stratified sampling, are filled by their own random phase: one
+eager, one with ``compile_agent=MODE``. Printed, in the same process:
 
-    .venv/bin/python benchmarks/compile_probe.py --profile cpu --encoder mlp --calls 30
+* what dynamo makes of the critic loss (``Trainer._critic_core``) on one batch: graphs and graph breaks
+  (the trainer compiles with ``fullgraph=True``, so anything but 1 / 0 would already have raised);
+* the compile time (the first env steps of the compiled trainer, which compile the acting policy and both
+  losses);
+* seconds per critic-loss forward + backward on one fixed batch, eager against compiled;
+* seconds per vectorised env step of the real loop (act + env + GS updates), eager against compiled, both
+  trainers starting from the same state.
+
+    .venv/bin/python benchmarks/compile_probe.py --profile cpu --encoder mlp --steps 20 [--mode reduce-overhead --device cuda]
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import os
 import sys
 import time
@@ -28,57 +31,78 @@ from hfrl.trainer import Trainer  # noqa: E402
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--profile", default="cpu", help="smoke | cpu | paper")
+    p.add_argument("--profile", default="cpu", help="smoke | cpu (paper: only on a GPU, 4e6-transition buffer)")
     p.add_argument("--encoder", default="mlp", help="mlp | fourier | kan | concat")
-    p.add_argument("--calls", type=int, default=30, help="timed forward+backward calls per variant")
+    p.add_argument("--mode", default="default", help="compile_agent: default | reduce-overhead | max-autotune")
+    p.add_argument("--backend", default="inductor", help="compile_backend")
+    p.add_argument("--calls", type=int, default=30, help="timed critic-loss forward+backward calls per variant")
+    p.add_argument("--steps", type=int, default=20, help="timed vectorised env steps per trainer")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args()
-    if a.calls < 1:
-        p.error("--calls must be >= 1")
+    if a.calls < 1 or a.steps < 1:
+        p.error("--calls and --steps must be >= 1")
     torch.set_num_threads(a.threads)
     cfg = make_config(a.profile, encoder=a.encoder, sampling="stratified", device=a.device)
-    cfg = cfg.replace(total_env_steps=cfg.num_envs * (cfg.learning_starts_steps + 50))
-    tr = Trainer(cfg)
-    for _ in range(cfg.learning_starts_steps + 5):
-        tr.env_step()
-    b = tr.rb.sample(cfg.batch_size, tr.gen, envs=tr._strat_envs)
-    args = (tr.normalize(b["obs"]), tr.normalize(b["next_obs"]), b["action"], tr._strat_mu,
-            tr.critic_rewards(b["reward_n"]), b["discount"])
-    sync = torch.cuda.synchronize if tr.device.type == "cuda" else (lambda: None)
+    start = max(cfg.learning_starts_steps, cfg.random_steps)
+    cfg = cfg.replace(total_env_steps=cfg.num_envs * (start + a.steps + 50))
+    eager = Trainer(cfg)
+    comp = Trainer(cfg.replace(compile_agent=a.mode, compile_backend=a.backend))
+    sync = torch.cuda.synchronize if eager.device.type == "cuda" else (lambda: None)
+    for tr in (eager, comp):
+        while tr.step < start - 1:
+            tr.env_step()
 
-    def loss_fn(*x):
-        return tr.critic_loss(*x)[0]
+    # one fixed batch for the critic-loss timing
+    b = eager.rb.sample(cfg.batch_size, eager.gen, envs=eager._strat_envs)
+    tw_a, tw_c = eager.target_weights()
+    noise = torch.randn(cfg.batch_size, eager.env.n_actuators, device=eager.device)
+    args = (eager.normalize(b["obs"]), eager.normalize(b["next_obs"]), b["action"], eager._strat_mu,
+            eager.critic_rewards(b["reward_n"]), b["discount"], noise,
+            None if tw_a is None else tw_a.layers, [None if w is None else w.layers for w in tw_c])
+    explain = torch._dynamo.explain(eager._critic_core)(*args)
+    print(f"{a.profile}/{a.encoder} B={cfg.batch_size} envs={cfg.num_envs} gs={cfg.gs} device={eager.device} "
+          f"threads={a.threads} mode={a.mode} backend={a.backend}")
+    print(f"critic loss: {explain.graph_count} graph(s), {explain.graph_break_count} break(s)")
 
-    def step(fn):
-        fn(*args).backward()
-
-    explain = torch._dynamo.explain(loss_fn)(*args)
-    where = collections.Counter()
-    for r in explain.break_reasons:
-        fr = r.user_stack[-1] if r.user_stack else None
-        where[(r.reason.splitlines()[0][:80], f"{os.path.basename(fr.filename)}:{fr.lineno}" if fr else "?")] += 1
-    print(f"{a.profile}/{a.encoder} B={cfg.batch_size} device={tr.device}: {explain.graph_count} graphs, "
-          f"{explain.graph_break_count} breaks")
-    for (reason, loc), n in where.most_common():
-        print(f"  {n} x {loc}: {reason}")
-    compiled = torch.compile(loss_fn)
     t0 = time.perf_counter()
-    step(compiled)
+    for _ in range(2):  # acting policy + critic loss (+ actor loss at the second update)
+        comp.env_step()
     sync()
-    print(f"compile (first call): {time.perf_counter() - t0:.1f} s", flush=True)
+    print(f"compile (first 2 env steps of the compiled trainer): {time.perf_counter() - t0:.1f} s", flush=True)
+    for _ in range(2):
+        eager.env_step()
+
+    compiled_core = comp._critic_fn
     res = {}
-    for name, fn in (("eager", loss_fn), ("compiled", compiled)):
+    for name, fn in (("eager", eager._critic_core), ("compiled", compiled_core)):
         for _ in range(3):
-            step(fn)
+            fn(*args)[0].backward()
         sync()
         t0 = time.perf_counter()
         for _ in range(a.calls):
-            step(fn)
+            fn(*args)[0].backward()
         sync()
         res[name] = (time.perf_counter() - t0) / a.calls
-        print(f"{name:8s} {res[name] * 1e3:.2f} ms per critic-loss forward+backward", flush=True)
-    print(f"eager / compiled = {res['eager'] / res['compiled']:.2f}x  [load {os.getloadavg()[0]:.1f}]")
+    print(f"critic loss fwd+bwd: eager {res['eager'] * 1e3:.2f} ms, compiled {res['compiled'] * 1e3:.2f} ms, "
+          f"{res['eager'] / res['compiled']:.2f}x")
+    for tr in (eager, comp):  # the timing above accumulated gradients outside the optimisers
+        tr.opt_critic.zero_grad(set_to_none=True)
+        tr.opt_actor.zero_grad(set_to_none=True)
+
+    steps = {}
+    for name, tr in (("eager", eager), ("compiled", comp)):
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(a.steps):
+            tr.env_step()
+        sync()
+        steps[name] = (time.perf_counter() - t0) / a.steps
+    print(f"env step (act + env + {cfg.gs} update(s)): eager {steps['eager'] * 1e3:.1f} ms, compiled "
+          f"{steps['compiled'] * 1e3:.1f} ms, {steps['eager'] / steps['compiled']:.2f}x; "
+          f"{cfg.num_envs / steps['compiled']:,.0f} env-steps/s compiled")
+    print(f"[load {os.getloadavg()[0]:.1f}]  (eager-vs-compiled equality is tested in tests/test_compile.py; over many "
+          f"steps float rounding is amplified by the chaotic env)")
 
 
 if __name__ == "__main__":
