@@ -22,6 +22,8 @@ their actor without exploration noise).
   several episodes each, plus a dense sweep μ ∈ [−0.3, 0.3] for the generalisation curve, seeds
   :data:`TEST_SEED` / :data:`DENSE_SEED`. Returns a JSON-serialisable dict of plain floats and lists;
   a non-finite return raises ``RuntimeError`` (it never goes into a results file).
+* :func:`phase_returns` — the return of each phase of an episode (transient, decay, steady state) per μ, to
+  see where one policy gains or loses against another (e.g. against LQR).
 * :func:`record_rollout` — one long rollout for heatmaps: T_heat = 1000 control steps, u = 0 for the first
   ``control_from`` = 500 steps, then the policy (§2.4: "control activated after step 500").
 """
@@ -51,7 +53,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 #: number of periodic-evaluation episodes (paper: 10)
 N_EVAL_EPISODES: int = 10
 
-__all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu",
+__all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "PHASES",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "DENSE_MU", "N_EVAL_EPISODES"]
 
 
@@ -93,11 +95,13 @@ def _summary(returns: torch.Tensor) -> dict:
 
 def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence[float], episodes_per_mu: int = 1,
                     seed: int = EVAL_SEED, device: torch.device | str = "cpu", episode_steps: int = 250,
-                    env_kwargs: dict | None = None) -> dict:
+                    env_kwargs: dict | None = None, keep_rewards: bool = False) -> dict:
     """Run ``episodes_per_mu`` episodes at every μ in one batched env (see module docstring).
 
     Returns ``{"mu": [...], "returns": (len(mu), episodes) float64 CPU tensor, "lengths": same shape (int64),
-    "terminated": number of episodes ended by blow-up, "mean", "min", "max", "std": floats over all episodes}``.
+    "terminated": number of episodes ended by blow-up, "mean", "min", "max", "std": floats over all episodes}``,
+    and with ``keep_rewards=True`` also ``"rewards"``: (episode_steps, len(mu), episodes) float64 CPU tensor of
+    the per-step rewards (0 after a termination), whose sum over steps is ``returns``.
     ``env_kwargs`` go to :class:`~hfrl.env.KSControlEnv` (not num_envs, case, mu, device, seed, staggered,
     episode_steps).
     """
@@ -117,11 +121,15 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
     ret = torch.zeros(n, dtype=torch.float64, device=dev)
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     length = torch.zeros(n, dtype=torch.long, device=dev)
+    steps = []
     with torch.no_grad():
         for _ in range(T):
             actions = policy(obs)
             obs, r, term, _, _ = env.step(actions)
-            ret = ret + torch.where(alive, r.to(torch.float64), torch.zeros_like(ret))
+            r = torch.where(alive, r.to(torch.float64), torch.zeros_like(ret))
+            ret = ret + r
+            if keep_rewards:
+                steps.append(r)
             length = length + alive.long()
             alive = alive & ~term
     returns = ret.cpu().reshape(len(mus), E)
@@ -130,7 +138,36 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
     out = {"mu": mus, "returns": returns, "lengths": length.cpu().reshape(len(mus), E),
            "terminated": int((~alive).sum())}
     out.update(_summary(returns))
+    if keep_rewards:
+        out["rewards"] = torch.stack(steps).cpu().reshape(T, len(mus), E)
     return out
+
+
+#: episode phases of :func:`phase_returns` (control steps): the transient from the chaotic initial state, its
+#: decay, and the regulated steady state
+PHASES: tuple = ((0, 25), (25, 100), (100, 250))
+
+
+def phase_returns(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence[float] = MU_TEST,
+                  episodes_per_mu: int = 4, windows: Sequence[Sequence[int]] = PHASES, seed: int = TEST_SEED,
+                  device: torch.device | str = "cpu", episode_steps: int = 250, env_kwargs: dict | None = None) -> dict:
+    """The raw return collected in each window ``[a, b)`` of control steps, per μ (mean over episodes), from
+    the same initial states as :func:`final_test` by default — where in an episode one policy gains or loses
+    against another. Windows must lie in [0, episode_steps] and may not overlap; covering [0, episode_steps)
+    they add up to the episodic return. Returns plain lists: ``{"mu", "windows", "returns": [window][μ],
+    "total": [μ]}``."""
+    T = _check_int("episode_steps", episode_steps)
+    wins = [tuple(w) for w in windows]
+    if (not wins or any(len(w) != 2 or not all(isinstance(v, int) for v in w) for w in wins)
+            or any(not 0 <= a < b <= T for a, b in wins)
+            or any(w1[1] > w2[0] for w1, w2 in zip(sorted(wins), sorted(wins)[1:]))):
+        raise ValueError(f"windows must be non-overlapping (start, stop) int pairs with 0 <= start < stop <= "
+                         f"episode_steps={T}, got {windows!r}")
+    res = evaluate_policy(policy_for, case=case, mu_values=mu_values, episodes_per_mu=episodes_per_mu, seed=seed,
+                          device=device, episode_steps=T, env_kwargs=env_kwargs, keep_rewards=True)
+    R = res["rewards"]  # (T, n_mu, E)
+    return {"mu": res["mu"], "windows": [list(w) for w in wins],
+            "returns": [R[a:b].sum(0).mean(1).tolist() for a, b in wins], "total": res["returns"].mean(1).tolist()}
 
 
 def periodic_eval_mu(n_episodes: int = N_EVAL_EPISODES, mu_grid: Sequence[float] = MU_TRAIN) -> list[float]:

@@ -139,6 +139,31 @@ def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = F
     return ax
 
 
+def phase_gap(ax, phases: dict, reference: str = "lqr", title: str = ""):
+    """Grouped bars: per episode phase (:func:`hfrl.evaluate.phase_returns` windows), each policy's return minus
+    the ``reference`` entry's, averaged over μ (whiskers: min–max over μ; above 0 = better than the reference).
+
+    ``phases``: {label: phase_returns dict}, all at the same μ and windows, including ``reference``."""
+    ref = phases[reference]
+    labels = [k for k in phases if k != reference]
+    wins = ref["windows"]
+    width = 0.8 / max(len(labels), 1)
+    for i, label in enumerate(labels):
+        p = phases[label]
+        if p["windows"] != wins or not np.allclose(p["mu"], ref["mu"]):
+            raise ValueError(f"phases[{label!r}] must use the same windows and μ as phases[{reference!r}]")
+        d = np.asarray(p["returns"]) - np.asarray(ref["returns"])  # (window, μ)
+        x = np.arange(len(wins)) + (i - (len(labels) - 1) / 2) * width
+        m = d.mean(1)
+        ax.bar(x, m, width, yerr=[m - d.min(1), d.max(1) - m], capsize=2, label=label)
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xticks(np.arange(len(wins)), [f"steps {a}–{b}" for a, b in wins])
+    ax.set_ylabel(f"return − {reference} (per phase)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    return ax
+
+
 def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
     """A DataFrame as a GitHub markdown table (no tabulate dependency)."""
     cols = list(df.columns)

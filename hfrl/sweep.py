@@ -273,17 +273,38 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
     if path.is_file():
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
+    out = record_rollout(_policy_for(cfg, policy), cfg.case, mu=mu, T_heat=T, control_from=c0,
+                         reward_steps=cfg.episode_steps, env_kwargs=env_kwargs)
+    store.write_rollout(name, out)
+    return out
+
+
+def _policy_for(cfg: TrainConfig, policy: str):
+    """``policy_for`` of a completed run's final policy (``"trained"``) or of a baseline, on CPU."""
+    from .baselines import BASELINES
+
     if policy == "trained":
         from .trainer import load_trained
 
-        tr = load_trained(store.path, device="cpu")
-        policy_for = tr.policy_for()
-    else:
-        policy_for = BASELINES[policy]().policy_for
-    out = record_rollout(policy_for, cfg.case, mu=mu, T_heat=T, control_from=c0, reward_steps=cfg.episode_steps,
-                         env_kwargs=env_kwargs)
-    store.write_rollout(name, out)
-    return out
+        store = runs.RunStore(runs.run_dir_for(cfg))
+        if not store.is_complete():
+            raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
+        return load_trained(store.path, device="cpu").policy_for()
+    if policy not in BASELINES:
+        raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
+    return BASELINES[policy]().policy_for
+
+
+def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None) -> Dict[str, Any]:
+    """:func:`hfrl.evaluate.phase_returns` of the run's final policy or of a baseline (``policy="lqr"`` …) on the
+    run's test protocol (test μ, ``test_episodes``, the final test's seed and env settings): the return of the
+    transient, decay and steady-state phases per μ — where a policy gains or loses against LQR. Seconds per
+    policy, so not cached."""
+    from .evaluate import PHASES, phase_returns
+
+    return phase_returns(_policy_for(cfg, policy), case=cfg.case, episodes_per_mu=cfg.test_episodes,
+                         windows=PHASES if windows is None else windows, episode_steps=cfg.episode_steps,
+                         env_kwargs=cfg.env_settings)
 
 
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,

@@ -171,3 +171,24 @@ def test_evaluate_on_cuda():
     assert torch.equal(s1[0]["y0"], s2[0]["y0"])
     out = record_rollout(LQR().policy_for, mu=0.0, T_heat=20, control_from=10, device="cuda")
     assert np.all(out["actions"][:10] == 0) and np.isfinite(out["y"]).all()
+
+
+def test_phase_returns_split_the_episode_return():
+    """Windows that tile the episode add up to evaluate_policy's return (hand-rolled env above: the same
+    rewards); windows are validated; a stabilising controller (LQR) collects almost all its cost in the
+    transient — a physical check that the windows are taken in step order, not reversed or shuffled."""
+    kw = dict(case=1, mu_values=[0.0, 0.15], episodes_per_mu=2, seed=3, episode_steps=60)
+    res = evaluate_policy(LQR().policy_for, keep_rewards=True, **kw)
+    assert res["rewards"].shape == (60, 2, 2)
+    torch.testing.assert_close(res["rewards"].sum(0), res["returns"], rtol=0, atol=1e-12)
+    ph = ev.phase_returns(LQR().policy_for, windows=((0, 10), (10, 30), (30, 60)), **kw)
+    assert ph["windows"] == [[0, 10], [10, 30], [30, 60]] and ph["mu"] == [0.0, 0.15]
+    np.testing.assert_allclose(np.sum(ph["returns"], 0), ph["total"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ph["total"], res["returns"].mean(1).numpy(), rtol=0, atol=1e-12)
+    first, last = np.asarray(ph["returns"][0]), np.asarray(ph["returns"][2])
+    assert (first < 20 * last).all()  # returns are negative: the first 10 steps cost > 20× the last 30
+    part = ev.phase_returns(LQR().policy_for, windows=((30, 60),), **kw)
+    np.testing.assert_allclose(part["returns"][0], ph["returns"][2], rtol=0, atol=1e-12)
+    for bad in (((0, 70),), ((10, 5),), ((0, 30), (20, 60)), (), ((0.0, 10),)):
+        with pytest.raises(ValueError, match="windows"):
+            ev.phase_returns(LQR().policy_for, windows=bad, **kw)

@@ -28,3 +28,16 @@ def test_test_profile_relative_to_subtracts_the_reference_at_each_mu():
     with pytest.raises(ValueError, match="same μ"):
         plots.test_profile(ax, pol, relative_to=_test([0.1, -0.2, 0.05], [0, 0, 0]))
     plt.close(fig)
+
+
+def test_phase_gap_bars_are_mean_differences_to_the_reference():
+    wins = [[0, 25], [25, 250]]
+    ref = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-1.0, -2.0], [-0.1, -0.2]]}
+    pol = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-0.9, -2.3], [-0.3, -0.2]]}
+    fig, ax = plt.subplots()
+    plots.phase_gap(ax, {"lqr": ref, "mlp": pol})
+    heights = [b.get_height() for b in ax.patches]
+    np.testing.assert_allclose(heights, [(0.1 - 0.3) / 2, (-0.2 + 0.0) / 2])
+    with pytest.raises(ValueError, match="same windows"):
+        plots.phase_gap(ax, {"lqr": ref, "mlp": dict(pol, windows=[[0, 50], [50, 250]])})
+    plt.close(fig)

@@ -71,3 +71,18 @@ def test_mean_ci_beyond_the_table_uses_t_not_z():
     m, h = sweep.mean_ci(v)
     sd = float(__import__("numpy").std(v, ddof=1))
     assert abs(h / (sd / 12 ** 0.5) - 2.201) < 5e-3
+
+
+def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
+    """The phase split runs the final test's protocol (same μ, episodes, seed, env settings): its totals are
+    exactly the per-μ test means the run wrote, for the trained policy and for LQR's cached baseline."""
+    cfg = make_config("smoke", encoder="concat", **TINY)
+    sweep.run_sweep([cfg], executor="local", progress=False)
+    ph = sweep.phase_breakdown(cfg, windows=((0, 4), (4, cfg.episode_steps)))
+    assert ph["windows"] == [[0, 4], [4, cfg.episode_steps]]
+    assert ph["total"] == pytest.approx(sweep.load_test(cfg)["per_mu_mean"], rel=0, abs=1e-12)
+    lqr = sweep.phase_breakdown(cfg, policy="lqr", windows=((0, cfg.episode_steps),))
+    assert lqr["returns"][0] == pytest.approx(sweep.baseline_results(cfg, names=("lqr",))["lqr"]["per_mu_mean"],
+                                              rel=0, abs=1e-12)
+    with pytest.raises(ValueError, match="policy must be"):
+        sweep.phase_breakdown(cfg, policy="nope")
