@@ -357,7 +357,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
     "paper": dict(device="auto"),
     # Two CPU cores, one torch thread per run (2 threads on a shared 2-core machine were measured 50× slower:
-    # oversubscription), ≈ 4 min per run (mlp). Small hypernetworks (z of 64 entries, target hidden 128).
+    # oversubscription), ≈ 6.5 min per run (mlp). Small hypernetworks (z of 64 entries), the paper's target
+    # hidden width 256.
     # Measured departures from Table 4 (issue 4; README "What we tried", test means over the 9 test μ):
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
     #   (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
@@ -371,12 +372,16 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   quadratic Q of this regulator problem better (−0.570 vs −0.664 here; plain TD3 3 seeds −0.53 vs −0.68);
     # * 1-step returns, no observation normalisation, no weight decay, Polyak τ 0.005, exploration 0.1 — each
     #   within seed noise alone (−0.57 → −0.59 … −0.65 when put back one at a time), together they took the
-    #   mlp hypernetwork from −0.88 (3 seeds, old profile) to ≈ −0.56.
+    #   mlp hypernetwork from −0.88 (3 seeds, old profile) to ≈ −0.56;
+    # * tanh actor output instead of softsign: softsign(x) reaches ±0.99 only at |x| = 99, so the policy never
+    #   saturated (LQR is saturated 4.6 % of the time, in the first control steps) and lost ≈ 0.02 per episode
+    #   in the transient; with tanh it matches LQR there. Together with the paper's hidden width 256 (was
+    #   128): mlp −0.548 / −0.536 → −0.508 / −0.495 (s0 / s1), concat −0.575 / −0.621 → −0.507 / −0.518.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
                 tau=0.005, explore_noise=0.1,
-                agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=128, hidden_act="silu",
+                agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
                                   fourier_features=32, kan_basis=4)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
     "smoke": dict(num_envs=8, batch_size=32, buffer_size=4096, total_env_steps=8 * 40, eval_every=8 * 20,

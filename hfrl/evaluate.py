@@ -53,7 +53,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 #: number of periodic-evaluation episodes (paper: 10)
 N_EVAL_EPISODES: int = 10
 
-__all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "PHASES",
+__all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "DENSE_MU", "N_EVAL_EPISODES"]
 
 
@@ -143,21 +143,25 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
     return out
 
 
-#: episode phases of :func:`phase_returns` (control steps): the transient from the chaotic initial state, its
-#: decay, and the regulated steady state
-PHASES: tuple = ((0, 25), (25, 100), (100, 250))
+def phases_for(episode_steps: int = 250) -> tuple:
+    """Default episode phases of :func:`phase_returns` (control steps): the transient from the chaotic initial
+    state (first 10 %), its decay (to 40 %) and the regulated steady state — (0, 25), (25, 100), (100, 250)
+    for the paper's 250-step episodes."""
+    T = _check_int("episode_steps", episode_steps)
+    a, b = max(1, T // 10), max(2, 2 * T // 5)
+    return ((0, a), (a, b), (b, T)) if b < T else ((0, T),)
 
 
 def phase_returns(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence[float] = MU_TEST,
-                  episodes_per_mu: int = 4, windows: Sequence[Sequence[int]] = PHASES, seed: int = TEST_SEED,
+                  episodes_per_mu: int = 4, windows: Sequence[Sequence[int]] | None = None, seed: int = TEST_SEED,
                   device: torch.device | str = "cpu", episode_steps: int = 250, env_kwargs: dict | None = None) -> dict:
     """The raw return collected in each window ``[a, b)`` of control steps, per μ (mean over episodes), from
     the same initial states as :func:`final_test` by default — where in an episode one policy gains or loses
     against another. Windows must lie in [0, episode_steps] and may not overlap; covering [0, episode_steps)
-    they add up to the episodic return. Returns plain lists: ``{"mu", "windows", "returns": [window][μ],
-    "total": [μ]}``."""
+    they add up to the episodic return; ``None``: :func:`phases_for`. Returns plain lists: ``{"mu", "windows",
+    "returns": [window][μ], "total": [μ]}``."""
     T = _check_int("episode_steps", episode_steps)
-    wins = [tuple(w) for w in windows]
+    wins = [tuple(w) for w in (phases_for(T) if windows is None else windows)]
     if (not wins or any(len(w) != 2 or not all(isinstance(v, int) for v in w) for w in wins)
             or any(not 0 <= a < b <= T for a, b in wins)
             or any(w1[1] > w2[0] for w1, w2 in zip(sorted(wins), sorted(wins)[1:]))):

@@ -300,11 +300,10 @@ def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None) -> 
     run's test protocol (test μ, ``test_episodes``, the final test's seed and env settings): the return of the
     transient, decay and steady-state phases per μ — where a policy gains or loses against LQR. Seconds per
     policy, so not cached."""
-    from .evaluate import PHASES, phase_returns
+    from .evaluate import phase_returns
 
     return phase_returns(_policy_for(cfg, policy), case=cfg.case, episodes_per_mu=cfg.test_episodes,
-                         windows=PHASES if windows is None else windows, episode_steps=cfg.episode_steps,
-                         env_kwargs=cfg.env_settings)
+                         windows=windows, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
 
 
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,

@@ -37,7 +37,10 @@
 # 5 collapsed at the end). The generated networks use SiLU hidden layers (`hidden_act`), not ReLU. Last,
 # 1-step returns, no normalisation, no weight decay, τ = 0.005 and exploration noise 0.1: each of these was
 # within seed noise alone, but together they took the mlp hypernetwork from −0.88 (3 seeds, old profile)
-# to ≈ −0.56.
+# to ≈ −0.56. Finally the actor output is tanh, not softsign (`actor_out`): softsign reaches ±0.99 only at
+# an input of ±99, so those policies never saturated the actuators in the first control steps, where LQR
+# does; with tanh, and the paper's target hidden width 256 instead of 128, the mlp hypernetwork reached
+# −0.508 / −0.495 (seeds 0 / 1) against −0.548 / −0.536.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
@@ -152,3 +155,29 @@ from hfrl.runs import atomic_write
 from hfrl.config import figures_dir
 atomic_write(figures_dir() / f"03_verdict_case{case}_{profile}.md", text + "\n")
 print(text)
+
+# %% [markdown]
+# ## Where the gap to LQR comes from: the phases of an episode
+# The same test episodes (same μ, initial states and seeds as the table), split into the transient from
+# the chaotic initial state (control steps 0–25), its decay (25–100) and the regulated steady state
+# (100–250). Bars: each policy's return in that phase minus LQR's, averaged over the 9 test μ (whiskers:
+# min–max over μ); above 0 = better than LQR. A policy that saturates the actuators as LQR does matches it
+# in the transient; what is left is the steady state, where LQR holds the exact optimal offset of its linear
+# model and a learned policy settles slightly off it.
+
+# %%
+import numpy as np
+import pandas as pd
+
+first = {e: next(c for c in configs if c.encoder == e and c.gs == gs0) for e in encoders}
+phases = {e: sweep.phase_breakdown(c) for e, c in first.items()}
+phases["lqr"] = sweep.phase_breakdown(configs[0], policy="lqr")
+fig, ax = plt.subplots(figsize=(8, 4.2))
+plots.phase_gap(ax, phases, title=f"return − LQR's by episode phase, GS = {gs0}, seed {seeds[0]}, case {case}")
+ax.legend(fontsize=8)
+plots.save(fig, f"03_phase_gap_case{case}_{profile}")
+rows = [{"policy": name, "phase": f"{a}-{b}", "return_mean_over_mu": float(np.mean(p["returns"][i])),
+         "minus_lqr_mean": float(np.mean(np.subtract(p["returns"][i], phases["lqr"]["returns"][i]))),
+         "minus_lqr_worst_mu": float(np.min(np.subtract(p["returns"][i], phases["lqr"]["returns"][i])))}
+        for name, p in phases.items() for i, (a, b) in enumerate(p["windows"])]
+print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}"))

@@ -189,6 +189,10 @@ def test_phase_returns_split_the_episode_return():
     assert (first < 20 * last).all()  # returns are negative: the first 10 steps cost > 20× the last 30
     part = ev.phase_returns(LQR().policy_for, windows=((30, 60),), **kw)
     np.testing.assert_allclose(part["returns"][0], ph["returns"][2], rtol=0, atol=1e-12)
+    assert ev.phases_for(250) == ((0, 25), (25, 100), (100, 250))  # the paper's 250-step episodes
+    default = ev.phase_returns(LQR().policy_for, **kw)  # windows scale with the episode: 60 → 0–6–24–60
+    assert default["windows"] == [[0, 6], [6, 24], [24, 60]]
+    np.testing.assert_allclose(np.sum(default["returns"], 0), ph["total"], rtol=0, atol=1e-12)
     for bad in (((0, 70),), ((10, 5),), ((0, 30), (20, 60)), (), ((0.0, 10),)):
         with pytest.raises(ValueError, match="windows"):
             ev.phase_returns(LQR().policy_for, windows=bad, **kw)
