@@ -11,6 +11,7 @@ of all three target hypernetworks. Each configuration runs in its own subprocess
     python benchmarks/update_step.py --scale paper --optimizers   # AdamW default vs foreach vs fused
     python benchmarks/update_step.py --scale paper --trainer      # also the real Trainer.update, uniform and
                                                                   # stratified sampling (--trainer-only: just those)
+    python benchmarks/update_step.py --scale paper --trainer-only --compile default   # + compile_agent=default
 
 Each scale also prints a roofline lower bound for its big-batch update, from two rates measured in the same
 process: the update's FLOPs (:func:`update_flops`) at the measured fp32 GEMM rate, and the bytes the
@@ -203,26 +204,29 @@ def time_optimizers(scale, device, steps=3):
     return dict(params=sum(p.numel() for p in params), **out)
 
 
-def run_trainer(scale, batch, steps, device, sampling="uniform"):
+def run_trainer(scale, batch, steps, device, sampling="uniform", compile_mode="none"):
     """The real ``hfrl.trainer.Trainer.update`` (fused AdamW, target weights once per Polyak step, replay
     sampling and normalisation included) on a paper-profile trainer whose buffer was filled by its own random
     phase; reported per update as the mean over whole actor/critic pairs (the two kinds of update differ).
-    ``sampling`` is the TrainConfig field: "stratified" batches arrive grouped by μ̃ (no per-batch grouping)."""
+    ``sampling`` is the TrainConfig field: "stratified" batches arrive grouped by μ̃ (no per-batch grouping);
+    ``compile_mode`` is ``compile_agent`` (the two warm-up updates pay the compile of both losses)."""
     from hfrl.config import make_config
     from hfrl.trainer import Trainer
 
     envs = 1024
     per_env = -(-batch // envs) + 4  # just enough capacity for `batch` n-step windows when updates start
     cfg = make_config("paper", device=device, batch_size=batch, buffer_size=per_env * envs, num_envs=envs,
-                      agent_kwargs=SCALES[scale], sampling=sampling)
+                      agent_kwargs=SCALES[scale], sampling=sampling, compile_agent=compile_mode)
     torch.manual_seed(0)
     tr = Trainer(cfg)
     for _ in range(cfg.learning_starts_steps):  # random-action transitions; the last step runs the first
         tr.env_step()                            # GS updates (warm-up: optimiser state)
     sync = _sync_for(device)
+    t0 = time.perf_counter()
     tr.update()
     tr.update()  # one more warm-up pair
     sync()
+    warmup_s = time.perf_counter() - t0
     pairs = max(1, steps // 2)
     t0 = time.perf_counter()
     for _ in range(2 * pairs):
@@ -230,7 +234,8 @@ def run_trainer(scale, batch, steps, device, sampling="uniform"):
     sync()
     dt = (time.perf_counter() - t0) / (2 * pairs)
     peak = _peak_bytes(device)
-    return dict(scale=scale, variant="trainer", sampling=sampling, batch=batch, s_per_step=dt, peak_mem_gb=peak / 1e9,
+    return dict(scale=scale, variant="trainer", sampling=sampling, compile=compile_mode, warmup_s=warmup_s,
+                batch=batch, s_per_step=dt, peak_mem_gb=peak / 1e9,
                 gemm_gflops=gemm_gflops(device), loadavg=os.getloadavg()[0], threads=torch.get_num_threads(),
                 params=count_parameters(tr.agent)["trainable"])
 
@@ -286,6 +291,8 @@ def main():
                     help="also time the real Trainer.update (paper profile, buffer filled by its random phase)")
     ap.add_argument("--trainer-only", action="store_true",
                     help="time only the real Trainer.update rows (uniform and stratified sampling)")
+    ap.add_argument("--compile", default=None, metavar="MODE",
+                    help="with --trainer/--trainer-only: also time the stratified Trainer.update with compile_agent=MODE")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.steps < 1 or args.batch < 1 or args.naive_batch < 1:
@@ -298,8 +305,8 @@ def main():
         if variant == "optimizers":
             print(json.dumps(time_optimizers(scale, args.device, args.steps)))
         elif variant.startswith("trainer"):
-            sampling = variant.partition("-")[2] or "uniform"
-            print(json.dumps(run_trainer(scale, int(batch), args.steps, args.device, sampling)))
+            sampling, _, mode = (variant.partition("-")[2] or "uniform").partition("+")
+            print(json.dumps(run_trainer(scale, int(batch), args.steps, args.device, sampling, mode or "none")))
         else:
             print(json.dumps(run_one(scale, variant, int(batch), args.steps, args.device, dtype)))
         return
@@ -328,13 +335,17 @@ def main():
                   f"(fused {o['default'] / o['fused']:.1f}x faster than the default)", flush=True)
         if args.trainer or args.trainer_only:
             ts = {}
-            for sampling in ("uniform", "stratified"):
+            for sampling in ("uniform", "stratified") + ((f"stratified+{args.compile}",) if args.compile else ()):
                 t = ts[sampling] = child(scale, f"trainer-{sampling}", args.batch)
                 print(f"{scale:5s} Trainer.update sampling={sampling:10s} B={args.batch:6d} params={t['params']:,} "
                       f"{t['s_per_step']:.4f} s/update (mean over actor+critic pairs) peak {t['peak_mem_gb']:.2f} GB "
-                      f"threads={t['threads']} [GEMM {t['gemm_gflops']:.0f} GFLOP/s, load {t['loadavg']:.1f}]", flush=True)
+                      f"threads={t['threads']} warm-up {t['warmup_s']:.1f} s "
+                      f"[GEMM {t['gemm_gflops']:.0f} GFLOP/s, load {t['loadavg']:.1f}]", flush=True)
             print(f"{scale:5s} stratified / uniform: "
                   f"{ts['stratified']['s_per_step'] / ts['uniform']['s_per_step']:.3f}", flush=True)
+            if args.compile:
+                print(f"{scale:5s} compiled ({args.compile}) / stratified eager: "
+                      f"{ts['stratified+' + args.compile]['s_per_step'] / ts['stratified']['s_per_step']:.3f}", flush=True)
             if args.trainer_only:
                 continue
         variants = [("grouped", args.batch)] + ([("grouped-bf16", args.batch)] if args.bf16 else [])

@@ -186,11 +186,11 @@ def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
     return "\n".join(out)
 
 
-def save_table(df, name: str) -> str:
+def save_table(df, name: str, floatfmt: str = "{:.2f}") -> str:
     """Write figures/<name>.csv and figures/<name>.md (atomically) and return the markdown."""
     from .runs import atomic_write
 
-    md = table_markdown(df)
+    md = table_markdown(df, floatfmt)
     atomic_write(figures_dir() / f"{name}.csv", df.to_csv(index=False))
     atomic_write(figures_dir() / f"{name}.md", md + "\n")
     return md

@@ -180,4 +180,4 @@ rows = [{"policy": name, "phase": f"{a}-{b}", "return_mean_over_mu": float(np.me
          "minus_lqr_mean": float(np.mean(np.subtract(p["returns"][i], phases["lqr"]["returns"][i]))),
          "minus_lqr_worst_mu": float(np.min(np.subtract(p["returns"][i], phases["lqr"]["returns"][i])))}
         for name, p in phases.items() for i, (a, b) in enumerate(p["windows"])]
-print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}"))
+print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
