@@ -233,16 +233,11 @@ class TrainConfig:
         def is_num(v):
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-        if self.case not in CASES:
-            bad("case", f"one of {CASES}")
-        if self.encoder not in ENCODERS:
-            bad("encoder", f"one of {ENCODERS}")
-        if self.critic not in CRITICS:
-            bad("critic", f"one of {CRITICS}")
-        if self.dtype not in DTYPES:
-            bad("dtype", f"one of {DTYPES}")
-        if self.reward_scale not in REWARD_SCALES:
-            bad("reward_scale", f"one of {REWARD_SCALES}")
+        for name, allowed in (("case", CASES), ("encoder", ENCODERS), ("critic", CRITICS), ("dtype", DTYPES),
+                              ("reward_scale", REWARD_SCALES), ("autocast", AUTOCAST), ("sampling", SAMPLING),
+                              ("compile_agent", COMPILE_MODES)):
+            if getattr(self, name) not in allowed:
+                bad(name, f"one of {allowed}")
         if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
             bad("mu_grid", "a non-empty tuple of finite numbers")
         for name in ("num_envs", "episode_steps", "gs", "batch_size", "buffer_size", "n_step", "policy_delay",
@@ -258,12 +253,6 @@ class TrainConfig:
             bad("rollout_steps", "an int >= 1")
         if not is_int(self.rollout_control_from) or not 0 <= self.rollout_control_from <= self.rollout_steps:
             bad("rollout_control_from", f"an int in [0, rollout_steps={self.rollout_steps}]")
-        if self.autocast not in AUTOCAST:
-            bad("autocast", f"one of {AUTOCAST}")
-        if self.sampling not in SAMPLING:
-            bad("sampling", f"one of {SAMPLING}")
-        if self.compile_agent not in COMPILE_MODES:
-            bad("compile_agent", f"one of {COMPILE_MODES}")
         if self.compile_agent != "none" and self.encoder != "concat" and self.sampling != "stratified":
             bad("compile_agent", "'none' unless sampling='stratified' (or encoder='concat'): with uniform sampling "
                                   "the per-μ group sizes change every batch and every batch would recompile")
