@@ -161,9 +161,10 @@ print(text)
 # The same test episodes (same μ, initial states and seeds as the table), split into the transient from
 # the chaotic initial state (control steps 0–25), its decay (25–100) and the regulated steady state
 # (100–250). Bars: each policy's return in that phase minus LQR's, averaged over the 9 test μ (whiskers:
-# min–max over μ); above 0 = better than LQR. A policy that saturates the actuators as LQR does matches it
-# in the transient; what is left is the steady state, where LQR holds the exact optimal offset of its linear
-# model and a learned policy settles slightly off it.
+# min–max over μ); above 0 = better than LQR. In the `cpu` profile's runs (README) the tanh-output policies,
+# which saturate the actuators as LQR does, match it in the transient; what is left is the decay and the
+# steady state, where LQR holds the exact optimal offset of its linear model and a learned policy settles
+# slightly off it.
 
 # %%
 import numpy as np
