@@ -138,10 +138,14 @@ class Trainer:
                                  **cfg.agent_kwargs)
         self.target = copy.deepcopy(self.agent)
         self.target.requires_grad_(False)
-        # the stratified batches' grouping of the generated networks: fixed for the run, computed once here
-        self._groups = None
-        if self._strat_mu is not None and cfg.encoder != "concat":
-            self._groups = batch_groups(self._strat_mu, self.mu_all.to(self.dtype))
+        # groupings of the generated networks, fixed for the run and computed once here: the envs' μ̃ never
+        # change (acting), and stratified batches always have the same μ̃ layout (updates)
+        self._env_mu = self.env.mu_tilde
+        self._env_groups = self._groups = None
+        if cfg.encoder != "concat":
+            self._env_groups = batch_groups(self._env_mu, self.mu_all)
+            if self._strat_mu is not None:
+                self._groups = batch_groups(self._strat_mu, self.mu_all)
         self._build_loss_fns()
         self.opt_actor = adamw(self.agent.actor_parameters(), cfg.actor_lr, cfg.weight_decay)
         self.opt_critic = adamw(self.agent.critic_parameters(), cfg.critic_lr, cfg.weight_decay)
@@ -157,7 +161,6 @@ class Trainer:
         self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(cfg.seed + 1_000_003)
-        self.policy = None  # CachedPolicy for the training envs (built when the random phase ends)
         self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
@@ -191,16 +194,9 @@ class Trainer:
         cfg, E, A = self.cfg, self.cfg.num_envs, self.env.n_actuators
         if self.step < cfg.random_steps:
             return torch.rand(E, A, generator=self.gen, device=self.device, dtype=self.dtype) * 2 - 1
-        if self._act_fn is not None:  # compiled: θ_π ← H_φ(μ̃) and the actor in one graph
-            if cfg.compile_agent == "reduce-overhead":
-                torch.compiler.cudagraph_mark_step_begin()
-            u = self._act_fn(self.normalize(obs))
-        elif self.policy is None:
-            self.policy = self.agent.policy_for(self.env.mu_tilde)
-            u = self.policy(self.normalize(obs))
-        else:
-            self.policy.refresh()  # θ_π ← H_φ(μ̃): the actor changed during the last updates
-            u = self.policy(self.normalize(obs))
+        if cfg.compile_agent == "reduce-overhead":
+            torch.compiler.cudagraph_mark_step_begin()
+        u = self._act_fn(self.normalize(obs))  # θ_π ← H_φ(μ̃) (the actor changed in the last updates), then π
         noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * cfg.explore_noise
         return (u + noise).clamp(-1.0, 1.0)
 
@@ -264,8 +260,8 @@ class Trainer:
     def _build_loss_fns(self) -> None:
         """The update's two loss functions and the acting policy, eager or (``compile_agent``) compiled whole by
         ``torch.compile``: fullgraph, so a graph break is an error instead of a silent slowdown, and static
-        shapes (fixed batch layout). Eager acting goes through :class:`~hfrl.hypernet.CachedPolicy`."""
-        self._critic_fn, self._actor_fn, self._act_fn = self._critic_core, self._actor_core, None
+        shapes (fixed batch layout)."""
+        self._critic_fn, self._actor_fn, self._act_fn = self._critic_core, self._actor_core, self._act_core
         mode = self.cfg.compile_agent
         if mode != "none":
             kw = dict(fullgraph=True, dynamic=False, backend=self.cfg.compile_backend)
@@ -273,9 +269,6 @@ class Trainer:
                 kw["mode"] = mode
             self._critic_fn = torch.compile(self._critic_core, **kw)
             self._actor_fn = torch.compile(self._actor_core, **kw)
-            # the acting policy: the envs' μ̃ never change, so their grouping is fixed for the run too
-            self._env_mu = self.env.mu_tilde.to(self.dtype)
-            self._env_groups = None if self.cfg.encoder == "concat" else batch_groups(self._env_mu, self.mu_all.to(self.dtype))
             self._act_fn = torch.compile(self._act_core, **kw)
 
     @torch.no_grad()
@@ -404,7 +397,7 @@ class Trainer:
               "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
               "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else None,
               "rew_scaler": self.rew_scaler.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
-              "rng": rng, "acc": dict(self.acc), "policy_built": self.policy is not None,
+              "rng": rng, "acc": dict(self.acc),
               "counters": {"step": self.step, "grad_steps": self.grad_steps, "actor_steps": self.actor_steps,
                            "n_evals": self.n_evals, "wall_s": self.wall_s},
               "buffer": self.rb.state_dict() if with_buffer and self.rb is not None else None}
@@ -441,7 +434,6 @@ class Trainer:
         c = sd["counters"]
         self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
         self.n_evals, self.wall_s = int(c["n_evals"]), float(c["wall_s"])
-        self.policy = self.agent.policy_for(self.env.mu_tilde) if sd["policy_built"] else None
 
 
 def _progress_bar(cfg: TrainConfig, enabled: bool, initial: int):
