@@ -132,7 +132,7 @@ def main():
     for B in a.sizes:
         steps = a.steps if B <= 4096 else max(5, a.steps // 4)
         r = measure_throughput(B, steps, a.device)
-        print(f"hfrl KSControlEnv B={B:>6}: {r:>12,.0f} control-steps/s   ({r / base:,.0f}x baseline)")
+        print(f"hfrl KSControlEnv B={B:>6}: {r:>12,.0f} control-steps/s   ({r / base:,.1f}x baseline)")
         if a.compile:
             rc = measure_throughput(B, steps, a.device, compile=True)
             print(f"  with torch.compile'd solver:  {rc:>12,.0f} control-steps/s   ({rc / r:.2f}x eager)")

@@ -9,7 +9,12 @@ synchronises, which costs a little but makes the split meaningful. With ``--set 
 functions inside the compiled losses cannot be timed one by one (a timer is a graph break): their time, the
 compiled forward passes, shows as "other" (the first warm-up updates pay the compile).
 
+``--torch-profile K`` then runs K more env steps under ``torch.profiler`` (CPU, and CUDA kernels on a GPU)
+and prints the operators with the largest self time — the op-level view behind the component split;
+``--trace PATH`` also writes a Chrome trace (open it in chrome://tracing or Perfetto).
+
     .venv/bin/python benchmarks/full_run.py --profile cpu --encoder mlp --steps 50 [--set gs=4 ...]
+    .venv/bin/python benchmarks/full_run.py --profile cpu --steps 20 --torch-profile 5 [--trace /tmp/t.json]
 """
 
 from __future__ import annotations
@@ -81,7 +86,15 @@ def main():
     p.add_argument("--steps", type=int, default=50, help="vectorised env steps to time (after warm-up)")
     p.add_argument("--device", default=None, help="torch device (default: the profile's)")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="TrainConfig overrides")
+    p.add_argument("--torch-profile", type=int, default=0, metavar="K",
+                   help="afterwards, K env steps under torch.profiler: top operators by self time")
+    p.add_argument("--rows", type=int, default=15, help="operators listed by --torch-profile")
+    p.add_argument("--trace", default=None, metavar="PATH", help="with --torch-profile: write a Chrome trace")
     a = p.parse_args()
+    if a.torch_profile < 0:
+        p.error(f"--torch-profile must be >= 0, got {a.torch_profile}")
+    if a.trace and not a.torch_profile:
+        p.error("--trace needs --torch-profile K (K >= 1)")
     over = dict(kv.split("=", 1) for kv in a.set)
     if a.device:
         over["device"] = a.device
@@ -112,6 +125,27 @@ def main():
     other = total - sum(TIMES.values())
     for k, v in sorted(list(TIMES.items()) + [("other", other)], key=lambda kv: -kv[1]):
         print(f"  {k:<12} {v:8.3f} s  {100 * v / total:5.1f} %")
+    if a.torch_profile:
+        torch_profile(tr, a.torch_profile, a.rows, a.trace)
+
+
+def torch_profile(tr, k: int, rows: int, trace=None):
+    """``k`` env steps of ``tr`` under torch.profiler; prints the top ``rows`` operators by self time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = tr.device.type == "cuda"
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=acts) as prof:
+        for _ in range(k):
+            tr.env_step()
+        if cuda:
+            torch.cuda.synchronize()
+    key = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    print(f"\ntorch.profiler, {k} env steps, top {rows} operators by {key}:")
+    print(prof.key_averages().table(sort_by=key, row_limit=rows))
+    if trace:
+        prof.export_chrome_trace(trace)
+        print(f"Chrome trace written to {trace}")
 
 
 if __name__ == "__main__":
