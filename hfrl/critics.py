@@ -11,15 +11,6 @@
 * TD3 baseline: smoothed target action, y = r + γ min_i Q_i⁻(s′, ũ′), MSE per critic (§2.2).
 * Actor objective: maximise the mean of critic 1's quantiles at (s, π(s)) (Algorithm 1), so the loss is its
   negative; for TD3 the mean of Q1.
-* Optional value transform (not in the paper; ``TrainConfig.value_transform``): the critics predict
-  h(Z) with h(x) = −log(1 − x/ε) instead of the return Z ≤ 0 (rewards here are costs, never positive), the
-  transformed Bellman operator of Pohlen et al. (2018, "Observe and Look Further") with a log instead of
-  their square root: targets are Y = h(R⁽ⁿ⁾ + discount · h⁻¹(Z⁻)), h⁻¹(q) = −ε(e^{−q} − 1). For the
-  quantile critics this is exact, not an approximation: quantiles commute with a monotone map, so the
-  quantiles of h(Z) are h of the quantiles of Z, and sorting / dropping the top atoms is unchanged. The
-  actor maximises the mean of h⁻¹(q) — the expected return, as without the transform. Why: a regulator's
-  returns span −10² (chaotic start) to −10⁻³ (held at the target); fitting Z directly resolves the small
-  ones only to the critic's absolute error, fitting log-cost resolves all of them to the same relative error.
 """
 
 from __future__ import annotations
@@ -76,38 +67,6 @@ def tqc_target(next_quantiles: torch.Tensor, rewards_n: torch.Tensor, discount_n
         pooled = next_quantiles.permute(1, 0, 2).reshape(B, 2 * M)
         kept = torch.sort(pooled, dim=1).values[:, : 2 * M - top_drop]
         return rewards_n[:, None] + discount_n[:, None] * kept
-
-
-def value_to_log(x: torch.Tensor, eps: float) -> torch.Tensor:
-    """h(x) = −log(1 − x/ε) of returns x ≤ 0 (x is clamped at 0 — costs are never negative — so h ≤ 0 and is
-    always finite); ε > 0 sets where it turns from linear (|x| ≪ ε) to logarithmic (|x| ≫ ε)."""
-    return -torch.log1p(-x.clamp(max=0.0) / eps)
-
-
-def log_to_value(q: torch.Tensor, eps: float) -> torch.Tensor:
-    """h⁻¹(q) = −ε(e^{−q} − 1), the inverse of :func:`value_to_log` (defined, monotone, for every q)."""
-    return -eps * torch.expm1(-q)
-
-
-VALUE_TRANSFORMS = ("none", "log")
-
-
-def bellman_target(next_q: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor, critic: str = "tqc",
-                   top_drop: int = 5, value_transform: str = "none", value_eps: float = 0.01) -> torch.Tensor:
-    """The critic's regression target from the target critics' outputs ``next_q`` (2, B, M): :func:`tqc_target`
-    or :func:`td3_target`; with ``value_transform="log"`` the outputs are h(Z), so they are mapped back to
-    returns, the target formed there and mapped to h again (see the module docstring)."""
-    _check("critic", critic in ("tqc", "td3"), "'tqc' or 'td3'", critic)
-    _check("value_transform", value_transform in VALUE_TRANSFORMS, f"one of {VALUE_TRANSFORMS}", value_transform)
-    if value_transform == "log":
-        next_q = log_to_value(next_q, value_eps)
-    y = tqc_target(next_q, rewards_n, discount_n, top_drop) if critic == "tqc" else td3_target(next_q, rewards_n, discount_n)
-    return value_to_log(y, value_eps) if value_transform == "log" else y
-
-
-def expected_value(q: torch.Tensor, value_transform: str = "none", value_eps: float = 0.01) -> torch.Tensor:
-    """Critic outputs in return units: ``q`` itself, or h⁻¹(q) under ``value_transform="log"``."""
-    return log_to_value(q, value_eps) if value_transform == "log" else q
 
 
 def huber(delta: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:

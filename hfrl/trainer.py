@@ -290,7 +290,7 @@ class Trainer:
             a2 = target.act(o2, mu, self._weights(tw_a), groups=g).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
-        y = C.bellman_target(nq, r, discount, cfg.critic, cfg.top_drop, cfg.value_transform, cfg.value_eps)
+        y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
         with self._autocast():
             cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
             q = agent.q_values(o, act, mu, cw, groups=g)
@@ -300,12 +300,11 @@ class Trainer:
 
     def _actor_core(self, o, mu, cw):
         """Actor loss (compilable): actor weights generated once, critic 1 with the given (detached) layers."""
-        cfg, agent, g = self.cfg, self.agent, self._groups
+        agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
             q1 = agent.q1(o, agent.act(o, mu, aw, groups=g), mu, [self._weights(w) for w in cw], groups=g)
-        q1 = q1.to(self.dtype)
-        return C.actor_loss(C.expected_value(q1, cfg.value_transform, cfg.value_eps))
+        return C.actor_loss(q1.to(self.dtype))
 
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online
@@ -333,8 +332,7 @@ class Trainer:
         self.grad_steps += 1
         self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
         self.acc["critic_n"] += 1
-        q = C.expected_value(q.detach(), cfg.value_transform, cfg.value_eps)  # critic reward units, return space
-        self.acc["q_mean"] += q.mean().to(torch.float64)
+        self.acc["q_mean"] += q.detach().mean().to(torch.float64)
         if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
             # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
             # weights from before this step's critic update; `concat` has no generated weights and sees its

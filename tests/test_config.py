@@ -45,13 +45,6 @@ def test_validation_errors_name_the_field(field, value):
         make_config("smoke", **{field: value})
 
 
-def test_config_choice_tuples_match_their_modules():
-    # config.py duplicates them to stay torch-free at import; they must not drift
-    from hfrl import config, critics
-
-    assert config.VALUE_TRANSFORMS == critics.VALUE_TRANSFORMS
-
-
 def test_batch_larger_than_buffer_content_at_start():
     with pytest.raises(ValueError, match="batch_size.*(buffer content|updates start)"):
         make_config("smoke", buffer_size=8 * 6, batch_size=40)  # 6 slots/env → at most 4·8 windows

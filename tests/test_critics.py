@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.critics import (actor_loss, bellman_target, expected_value, huber, log_to_value, nstep_returns,
-                          quantile_huber_loss, smoothed_target_action, td3_loss, td3_target, tqc_target, value_to_log)
+from hfrl.critics import (actor_loss, huber, nstep_returns, quantile_huber_loss, smoothed_target_action, td3_loss,
+                          td3_target, tqc_target)
 
 
 def test_tqc_target_pools_sorts_and_drops_top_d():
@@ -188,47 +188,3 @@ def test_quantile_huber_float32_wide_targets():
     p2 = pred.double().requires_grad_(True)
     _dense_reference(p2, target.double()).backward()
     torch.testing.assert_close(p.grad.double(), p2.grad, rtol=1e-4, atol=1e-5)
-
-
-# ---------------------------------------------------------------------------------------- log value transform
-def test_log_value_transform_round_trip_and_shape():
-    x = -torch.logspace(-6, 3, 40, dtype=torch.float64)
-    for eps in (1e-3, 0.01, 1.0):
-        h = value_to_log(x, eps)
-        assert torch.allclose(log_to_value(h, eps), x, rtol=1e-9, atol=1e-12)
-        assert (h.diff() < 0).all()  # monotone: more cost, lower h
-    # linear for |x| ≪ ε (slope 1/ε), logarithmic for |x| ≫ ε: h(−1000) = −log(1 + 1000/ε)
-    assert value_to_log(torch.tensor([-1e-6]), 0.01).item() == pytest.approx(-1e-4, rel=1e-3)
-    assert value_to_log(torch.tensor([-1000.0]), 0.01).item() == pytest.approx(-np.log1p(1e5), rel=1e-6)
-    # positive returns cannot occur (rewards are costs); they are clamped to 0, never NaN
-    assert value_to_log(torch.tensor([0.0, 5.0]), 0.01).tolist() == [0.0, 0.0]
-
-
-def test_bellman_target_log_is_h_of_the_return_target():
-    """Quantiles commute with the monotone h: the log target is h of the plain target computed on h⁻¹ of the
-    atoms, element by element, sorted and truncated the same way."""
-    torch.manual_seed(0)
-    eps = 0.05
-    z = -torch.rand(2, 5, 4, dtype=torch.float64) * 30  # next-state return atoms
-    r, d = -torch.rand(5, dtype=torch.float64), torch.tensor([0.99, 0.0, 0.99, 0.97, 0.99], dtype=torch.float64)
-    plain = tqc_target(z, r, d, top_drop=2)
-    logged = bellman_target(value_to_log(z, eps), r, d, "tqc", 2, "log", eps)
-    assert torch.allclose(logged, value_to_log(plain, eps), atol=1e-12)
-    assert (logged.diff(dim=1) >= 0).all()  # still sorted: quantile_huber_loss(target_sorted=True) holds
-    z1 = z[..., :1]  # TD3: one value per critic; the min commutes with h as well
-    assert torch.allclose(bellman_target(value_to_log(z1, eps), r, d, "td3", value_transform="log", value_eps=eps),
-                          value_to_log(td3_target(z1, r, d), eps), atol=1e-12)
-    with pytest.raises(ValueError, match="value_transform"):
-        bellman_target(z, r, d, value_transform="sqrt")
-
-
-def test_log_bellman_iteration_converges_to_the_discounted_return():
-    """Fixed point of the transformed operator q ← h(r + γ h⁻¹(q)) on a chain with constant cost: h⁻¹(q*) is
-    the plain return r/(1−γ) — the transform changes what the critic fits, not what it estimates."""
-    r, gamma, eps = torch.tensor([-0.3]), 0.9, 0.01
-    q = torch.zeros(2, 1, 3)
-    for _ in range(400):
-        y = bellman_target(q, r, torch.tensor([gamma]), "tqc", 0, "log", eps)  # (1, 6) atoms, all equal
-        q = y[:, :3].expand(2, 1, 3).clone()
-    assert expected_value(q, "log", eps).mean().item() == pytest.approx(-0.3 / (1 - gamma), rel=1e-5)
-    assert expected_value(q, "none").equal(q)
