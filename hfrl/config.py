@@ -155,10 +155,6 @@ class TrainConfig:
     n_quantiles: int = 25
     top_drop: int = 5
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
-    # potential-based reward shaping for the critics (Ng et al. 1999; not in the paper): r' = r + γⁿΦ(s') − Φ(s)
-    # with Φ(s) = −potential_shaping · Δx Σ (y − y_ref)² / (2 T_max), i.e. k steps of the state cost. It leaves
-    # the optimal policy unchanged and takes ≈ −Φ(s) out of what the critics must fit; 0 = off (the paper)
-    potential_shaping: float = 0.0
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
     reward_gain: float = 1.0  # constant factor on the critic's rewards after reward_scale (1 = the paper)
@@ -280,7 +276,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
                 bad(name, "a finite number > 0")
-        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm", "potential_shaping"):
+        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
             v = getattr(self, name)
             if not is_num(v) or v < 0:
                 bad(name, "a finite number >= 0")
@@ -394,7 +390,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "potential_shaping") and isinstance(v, int) \
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

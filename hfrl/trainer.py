@@ -242,16 +242,8 @@ class Trainer:
         opt.step()
         sched.step()
 
-    def critic_rewards(self, reward_n: torch.Tensor, batch: Optional[Dict[str, torch.Tensor]] = None) -> torch.Tensor:
-        """The n-step rewards as the critics see them: plus the potential-shaping term γⁿΦ(s') − Φ(s) (if
-        ``potential_shaping`` > 0; needs the sampled ``batch``), × the reward scaler's factor × ``reward_gain``."""
-        k = self.cfg.potential_shaping
-        if k > 0:
-            if batch is None:
-                raise ValueError("critic_rewards needs the sampled batch when potential_shaping > 0")
-            env = self.env
-            phi = lambda y: -k * env.dx * ((y - env.reference) ** 2).sum(-1) / (2 * env.episode_steps)  # noqa: E731
-            reward_n = reward_n + batch["discount"] * phi(batch["next_obs"]) - phi(batch["obs"])
+    def critic_rewards(self, reward_n: torch.Tensor) -> torch.Tensor:
+        """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain``."""
         return reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
 
     def target_weights(self):
@@ -334,7 +326,7 @@ class Trainer:
         b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
         mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run
-        r = self.critic_rewards(b["reward_n"], b)
+        r = self.critic_rewards(b["reward_n"])
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         self._optimise(loss_c, self.opt_critic, self.sched_critic, agent.critic_parameters)
         self.grad_steps += 1

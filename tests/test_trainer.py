@@ -205,32 +205,6 @@ def test_norm_freeze_stops_statistics_after_the_given_env_steps(tmp_path):
     assert float(res.trainer.rew_scaler.rms.count) == 8 * 10
 
 
-@pytest.mark.parametrize("case", [1, 3])
-def test_potential_shaping_telescopes_along_a_trajectory(case):
-    """Φ-shaped rewards summed with discounting along one trajectory equal the plain discounted return minus
-    Φ(s₀) plus γᵀΦ(s_T) — the property that makes the shaping policy-invariant (Ng et al. 1999); Φ is k steps
-    of the env's own state cost, so it is checked against env.reward with zero actions."""
-    cfg = _cfg(encoder="concat", case=case, potential_shaping=7.0, n_step=1, final_test=False)
-    tr = Trainer(cfg, replay=False)
-    env, g = tr.env, cfg.gamma
-    torch.manual_seed(0)
-    ys = [env.reference + torch.randn(3, env.N) for _ in range(6)]  # s_0 .. s_5 of 3 trajectories
-    r = [-torch.rand(3) for _ in range(5)]
-    phi = lambda y: 7.0 * env.reward(y, torch.zeros(3, env.n_actuators))  # noqa: E731  (Φ = −k · state cost)
-    shaped = [tr.critic_rewards(r[t], {"obs": ys[t], "next_obs": ys[t + 1], "discount": torch.full((3,), g)})
-              for t in range(5)]
-    lhs = sum(g ** t * shaped[t] for t in range(5))
-    rhs = sum(g ** t * r[t] for t in range(5)) - phi(ys[0]) + g ** 5 * phi(ys[5])
-    assert torch.allclose(lhs, rhs, atol=1e-5)
-    # a terminated step (discount 0) drops the next state's potential: r − Φ(s)
-    term = tr.critic_rewards(r[0], {"obs": ys[0], "next_obs": ys[1], "discount": torch.zeros(3)})
-    assert torch.allclose(term, r[0] - phi(ys[0]), atol=1e-6)
-    with pytest.raises(ValueError, match="needs the sampled batch"):
-        tr.critic_rewards(r[0])
-    with pytest.raises(ValueError, match="potential_shaping"):
-        cfg.replace(potential_shaping=-1.0)
-
-
 @pytest.mark.parametrize("scale", ["none", "return"])
 def test_critic_rewards_carry_the_scaler_factor_and_the_gain(scale):
     cfg = _cfg(encoder="concat", reward_scale=scale, reward_gain=10.0, final_test=False)
