@@ -2,7 +2,9 @@
 
 Prints hfrl's batched env for B = 1, 64, 1024, 16384 on the chosen device and, measured in the same run,
 a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline; with
-``--peers`` also exponax (jax.vmap) and controlgym (one numpy env) where installed.
+``--peers`` also exponax (jax.vmap) and controlgym (one numpy env) where installed, with hfrl's bare solver
+(no env bookkeeping) beside exponax as the like-for-like row. exponax is not a dependency: for the row in
+RESULTS.md it was installed aside, ``pip install --target /tmp/exg exponax`` and ``PYTHONPATH=/tmp/exg``.
 
     .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384] [--compile] [--peers]
 """
@@ -64,6 +66,25 @@ def numpy_loop_throughput(n_envs: int = 8, n_ctrl: int = 50, N: int = 64, L: flo
             _ = -(L / N) * (u_phys @ u_phys)
             states[i] = v
     return n_envs * n_ctrl / (time.perf_counter() - t)
+
+
+def solver_throughput(B: int, n_ctrl: int = 20, device="cpu"):
+    """hfrl's bare solver on exponax's terms: ``KuramotoSivashinsky.step_spectral``, unforced, 4 steps of
+    dt = 0.05 per control step, no env bookkeeping (no actuators, reward, resets or shadow states) — the
+    like-for-like row beside the exponax peer."""
+    from hfrl.ks import KuramotoSivashinsky, random_spectral
+
+    ks = KuramotoSivashinsky(22.0, 64, 0.05, device=device)
+    v = random_spectral(ks, B, generator=torch.Generator(device=ks.device).manual_seed(0))
+    sync = torch.cuda.synchronize if ks.device.type == "cuda" else (lambda: None)
+    v = ks.step_spectral(v, n_steps=4)
+    sync()
+    t = time.perf_counter()
+    for _ in range(n_ctrl):
+        v = ks.step_spectral(v, n_steps=4)
+    sync()
+    assert bool(torch.isfinite(v).all())
+    return B * n_ctrl / (time.perf_counter() - t)
 
 
 def exponax_throughput(B: int, n_ctrl: int = 20):
@@ -137,8 +158,11 @@ def main():
             rc = measure_throughput(B, steps, a.device, compile=True)
             print(f"  with torch.compile'd solver:  {rc:>12,.0f} control-steps/s   ({rc / r:.2f}x eager)")
         if a.peers:
+            rs = solver_throughput(B, device=a.device)
+            print(f"  hfrl bare solver (no env):     {rs:>12,.0f} control-steps/s")
             rx = exponax_throughput(B)
-            print(f"  peer exponax (vmap, 2/3 rule): " + ("not installed" if rx is None else f"{rx:>12,.0f} control-steps/s ({r / rx:.2f}x ours)"))
+            print(f"  peer exponax (vmap, 2/3 rule): " + ("not installed" if rx is None else
+                  f"{rx:>12,.0f} control-steps/s   (hfrl env / exponax {r / rx:.2f}, bare solver / exponax {rs / rx:.2f})"))
     if a.peers:
         rc = controlgym_throughput()
         if rc is None:

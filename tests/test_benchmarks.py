@@ -30,12 +30,14 @@ def _rate(pattern: str, text: str) -> float:
 
 
 def test_env_throughput_prints_rates_and_ratio():
-    out = run_script("benchmarks/env_throughput.py", "--sizes", "1", "8", "--steps", "2")
+    out = run_script("benchmarks/env_throughput.py", "--sizes", "1", "8", "--steps", "2", "--peers")
     base = _rate(r"numpy per-env loop \(baseline\): ([\d,]+)", out)
     for B in (1, 8):
         r = _rate(rf"B=\s*{B}: +([\d,]+) control-steps/s", out)
         ratio = _rate(rf"B=\s*{B}: +[\d,]+ control-steps/s +\(([\d,.]+)x baseline\)", out)
         assert abs(ratio - r / base) <= 0.06 + 0.001 * ratio  # the printed ratio is the printed rates' ratio
+    assert len(re.findall(r"hfrl bare solver \(no env\): +[\d,]+ control-steps/s", out)) == 2  # --peers: per B
+    assert "peer controlgym" in out
 
 
 def test_full_run_split_and_torch_profile(tmp_path):
