@@ -86,8 +86,6 @@ def main():
     p.add_argument("--steps", type=int, default=50, help="vectorised env steps to time (after warm-up)")
     p.add_argument("--device", default=None, help="torch device (default: the profile's)")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="TrainConfig overrides")
-    p.add_argument("--no-bmm", action="store_true",
-                   help="apply generated networks group by group (hypernet.GROUPED_BMM = False), the pre-bmm path")
     p.add_argument("--torch-profile", type=int, default=0, metavar="K",
                    help="afterwards, K env steps under torch.profiler: top operators by self time")
     p.add_argument("--rows", type=int, default=15, help="operators listed by --torch-profile")
@@ -101,7 +99,6 @@ def main():
     if a.device:
         over["device"] = a.device
     cfg = make_config(a.profile, encoder=a.encoder, critic=a.critic, **over)
-    hypernet.GROUPED_BMM = not a.no_bmm
     from hfrl.trainer import Trainer
 
     instrument(inside_losses=cfg.compile_agent == "none")
@@ -121,7 +118,7 @@ def main():
     dev = torch.cuda.get_device_name(tr.device) if tr.device.type == "cuda" else (platform.processor() or platform.machine())
     print(f"{cfg.encoder}/{cfg.critic} profile={a.profile} device={tr.device} ({dev}) threads={torch.get_num_threads()} "
           f"envs={cfg.num_envs} batch={cfg.batch_size} gs={cfg.gs} sampling={cfg.sampling} "
-          f"compile={cfg.compile_agent} grouped_bmm={hypernet.GROUPED_BMM}")
+          f"compile={cfg.compile_agent}")
     n_env, n_grad = a.steps * cfg.num_envs, a.steps * cfg.gs
     print(f"{a.steps} vector steps in {total:.2f} s: {n_env / total:,.0f} env-steps/s, {n_grad / total:.2f} grad-steps/s")
     print(f"extrapolated {cfg.total_env_steps:,} env steps: {cfg.total_env_steps / (n_env / total) / 60:.1f} min")

@@ -293,8 +293,6 @@ def main():
                     help="time only the real Trainer.update rows (uniform and stratified sampling)")
     ap.add_argument("--compile", default=None, metavar="MODE",
                     help="with --trainer/--trainer-only: also time the stratified Trainer.update with compile_agent=MODE")
-    ap.add_argument("--no-bmm", action="store_true",
-                    help="real-trainer rows apply generated networks group by group (hypernet.GROUPED_BMM = False)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.steps < 1 or args.batch < 1 or args.naive_batch < 1:
@@ -303,10 +301,6 @@ def main():
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     if args.child:
-        if args.no_bmm:
-            from hfrl import hypernet
-
-            hypernet.GROUPED_BMM = False
         scale, variant, batch = args.child.split(":")
         if variant == "optimizers":
             print(json.dumps(time_optimizers(scale, args.device, args.steps)))
@@ -322,7 +316,7 @@ def main():
     def child(scale, variant, batch):
         cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{scale}:{variant}:{batch}",
                "--steps", str(args.steps), "--device", args.device, "--dtype", args.dtype,
-               "--threads", str(args.threads)] + (["--no-bmm"] if args.no_bmm else [])
+               "--threads", str(args.threads)]
         # passive OpenMP waiting: on a shared CPU, spinning workers of a descheduled team made every small
         # op wait for a time slice (2-thread runs became 3-10x slower than 1-thread ones under load)
         env = dict(os.environ)

@@ -514,28 +514,15 @@ def _act(name: str, x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-#: Apply a multi-group batch as one padded batched matmul per layer (``torch.baddbmm`` over the U groups)
-#: instead of one ``addmm`` per group and layer, when padding every group to the largest adds at most
-#: ``_PAD_LIMIT`` of the batch. Same values up to float rounding; at the cpu profile's sizes (B = 256 over 19 μ)
-#: the per-group loop is hundreds of tiny GEMMs and their Python dispatch. A module switch so that
-#: ``benchmarks/full_run.py --no-bmm`` can measure both paths in one run.
-GROUPED_BMM = True
-_PAD_LIMIT = 0.5
-
-
 class _Groups:
     """Sort order of a batch by group so each group is one contiguous slice (computed once per call).
 
     One host read per construction (the group sizes, and whether the batch is already grouped). A batch
-    that arrives sorted by group — the trainer's stratified sampling — skips the gather/scatter. With
-    :data:`GROUPED_BMM` the groups are laid out as a padded (U, c_max) block once here (``gather``: sample of
-    each slot, padding slots repeat sample 0; ``unpad``: slot of each sample), so a network is applied with
-    one batched matmul per layer; padding rows are computed and dropped (they receive no gradient)."""
+    that arrives sorted by group — the trainer's stratified sampling — skips the gather/scatter."""
 
     def __init__(self, idx: torch.Tensor, n_groups: int):
         self.batch = idx.numel()
         self.single = n_groups == 1
-        self.padded = False
         if self.single:
             return
         counts = torch.bincount(idx, minlength=n_groups)
@@ -546,30 +533,10 @@ class _Groups:
             self.order = torch.argsort(idx, stable=True)
             self.inverse = torch.empty_like(self.order)
             self.inverse[self.order] = torch.arange(idx.numel(), device=idx.device)
-        c_max = max(self.counts)
-        if GROUPED_BMM and n_groups * c_max <= (1 + _PAD_LIMIT) * self.batch:
-            self.padded, self.n_groups, self.c_max = True, n_groups, c_max
-            self.equal = self.presorted and all(c == c_max for c in self.counts)
-            if not self.equal:
-                dev = idx.device
-                order = torch.arange(self.batch, device=dev) if self.presorted else self.order
-                g_sorted = idx.index_select(0, order)
-                start = torch.cumsum(counts, 0) - counts  # first sorted position of each group
-                slot_sorted = g_sorted * c_max + torch.arange(self.batch, device=dev) - start.index_select(0, g_sorted)
-                self.gather = torch.zeros(n_groups * c_max, dtype=torch.long, device=dev)
-                self.gather[slot_sorted] = order
-                self.unpad = torch.empty_like(slot_sorted)
-                self.unpad[order] = slot_sorted
 
-    def apply(self, x: torch.Tensor, fns: List["_GeneratedNet"]):
+    def apply(self, x: torch.Tensor, fns: List[Callable[[torch.Tensor, int], torch.Tensor]]):
         if self.single:
             return [fn(x, 0) for fn in fns]
-        if self.padded:
-            U, c = self.n_groups, self.c_max
-            xp = (x if self.equal else x.index_select(0, self.gather)).reshape(U, c, x.shape[1])
-            outs = [fn.batched(xp) for fn in fns]
-            outs = [o.reshape(U * c, o.shape[2]) for o in outs]
-            return outs if self.equal else [o.index_select(0, self.unpad) for o in outs]
         segs = (x if self.presorted else x.index_select(0, self.order)).split(self.counts)
         outs = [[fn(seg, g) for g, seg in enumerate(segs) if seg.shape[0] > 0] for fn in fns]
         if self.presorted:
@@ -577,35 +544,19 @@ class _Groups:
         return [torch.cat(o, 0).index_select(0, self.inverse) for o in outs]
 
 
-class _GeneratedNet:
-    """One generated network: ``net(x, g)`` applies group g's weights to x (n, in); ``net.batched(xp)`` applies
-    every group's weights to its own rows of xp (U, c, in) at once."""
+def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
+    # fold the per-neuron scale into the rows of W once per call (U·P work instead of B·width), and unbind
+    # per group once: indexing W[g] per group would make autograd zero-fill a full (U, out, in) gradient
+    # per group (O(U²·P)); unbind's backward stacks the U slices once.
+    folded = [(list((W * s[:, :, None]).unbind(0)), list(b.unbind(0))) for W, b, s in weights.layers]
 
-    def __init__(self, weights: GroupedWeights, acts: Sequence[str]):
-        # fold the per-neuron scale into the rows of W once per call (U·P work instead of B·width)
-        self.folded = [(W * s[:, :, None], b) for W, b, s in weights.layers]
-        self.acts = list(acts)
-        self._per_group = None
-
-    def __call__(self, x, g):
-        if self._per_group is None:
-            # unbind per group once: indexing W[g] per group would make autograd zero-fill a full (U, out, in)
-            # gradient per group (O(U²·P)); unbind's backward stacks the U slices once.
-            self._per_group = [(list(W.unbind(0)), list(b.unbind(0))) for W, b in self.folded]
+    def fn(x, g):
         h = x
-        for (Ws, bs), a in zip(self._per_group, self.acts):
+        for (Ws, bs), a in zip(folded, acts):
             h = _act(a, torch.addmm(bs[g], h, Ws[g].t()))
         return h
 
-    def batched(self, xp):
-        h = xp
-        for (W, b), a in zip(self.folded, self.acts):
-            h = _act(a, torch.baddbmm(b[:, None, :], h, W.transpose(1, 2)))
-        return h
-
-
-def _net_fn(weights: GroupedWeights, acts: Sequence[str]) -> _GeneratedNet:
-    return _GeneratedNet(weights, acts)
+    return fn
 
 
 _GROUP_CACHE: dict = {}

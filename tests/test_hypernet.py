@@ -187,22 +187,10 @@ def _per_sample_reference(hyper, spec, x, mu):
     return torch.stack(outs)
 
 
-@pytest.fixture(params=["loop", "bmm"])
-def group_path(request, monkeypatch):
-    """Both ways of applying a multi-group batch: one addmm per group, or padded baddbmm (forced here by a
-    padding limit that admits any layout)."""
-    import hfrl.hypernet as H
-
-    monkeypatch.setattr(H, "GROUPED_BMM", request.param == "bmm")
-    monkeypatch.setattr(H, "_PAD_LIMIT", 100.0)
-    monkeypatch.setattr(H, "_GROUP_CACHE", {})
-    return request.param
-
-
 @pytest.mark.parametrize("enc", HYPER_ENCODERS)
 @pytest.mark.parametrize("critic", ["tqc", "td3"])
 @pytest.mark.parametrize("order", ["shuffled", "grouped"])
-def test_grouped_equals_per_sample_float64(enc, critic, order, group_path):
+def test_grouped_equals_per_sample_float64(enc, critic, order):
     from hfrl.hypernet import _groups_for
 
     torch.manual_seed(2)
@@ -229,7 +217,7 @@ def test_grouped_equals_per_sample_float64(enc, critic, order, group_path):
     torch.testing.assert_close(agent.q1(obs, act, mu), ref_q[0], rtol=1e-10, atol=1e-12)
     # the same through an explicit grouping built once (the trainer's stratified / compiled path)
     g = batch_groups(mu, torch.unique(mu))
-    assert g.presorted == (order == "grouped") and g.padded == (group_path == "bmm")
+    assert g.presorted == (order == "grouped")
     torch.testing.assert_close(agent.act(obs, mu, groups=g), ref_a, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(agent.q_values(obs, act, mu, groups=g), ref_q, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(agent.q1(obs, act, mu, groups=g), ref_q[0], rtol=1e-10, atol=1e-12)
@@ -238,17 +226,11 @@ def test_grouped_equals_per_sample_float64(enc, critic, order, group_path):
 
 
 @pytest.mark.parametrize("enc", HYPER_ENCODERS)
-@pytest.mark.parametrize("layout", ["mixed", "equal_sorted"])
-def test_grouped_gradients_equal_naive(enc, layout, group_path):
+def test_grouped_gradients_equal_naive(enc):
     torch.manual_seed(3)
     agent = build_agent(enc, dtype=torch.float64, **SMALL).eval()  # eval: SN vector fixed for both passes
-    if layout == "mixed":  # unsorted, unequal groups (3, 5, 8 … samples): the padded path gathers
-        mu = torch.tensor([1.0, -2.0, 1.0, 5.5] * 4 + [-2.0], dtype=torch.float64)
-    else:  # sorted with equal group sizes (the padded path reshapes without a gather)
-        mu = torch.tensor([-2.0, 1.0, 5.5], dtype=torch.float64).repeat_interleave(4)
-    B = mu.numel()
-    g = batch_groups(mu, torch.unique(mu))
-    assert g.padded == (group_path == "bmm") and (not g.padded or g.equal == (layout == "equal_sorted"))
+    B = 17
+    mu = torch.tensor([1.0, -2.0, 1.0, 5.5] * 4 + [-2.0], dtype=torch.float64)
     obs = torch.randn(B, 64, dtype=torch.float64)
     act = torch.rand(B, 8, dtype=torch.float64) * 2 - 1
 
@@ -263,15 +245,6 @@ def test_grouped_gradients_equal_naive(enc, layout, group_path):
     assert len(g1) == len(g2) > 0
     for a, b in zip(g1, g2):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10)
-
-
-def test_padded_groups_fall_back_to_the_loop_when_padding_would_dominate():
-    from hfrl import hypernet as H
-
-    skewed = torch.tensor([0] * 100 + [1])  # padding group 1 to 100 rows would double the batch
-    assert not H._Groups(skewed, 2).padded
-    near = torch.tensor([0] * 13 + [1] * 16 + [2] * 16)  # the cpu profile's kind of layout: 3 or 4 envs per μ
-    assert H._Groups(near, 3).padded == H.GROUPED_BMM
 
 
 def test_weights_reuse_and_validation():
