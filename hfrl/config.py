@@ -111,7 +111,6 @@ REWARD_SCALES = ("return", "reward", "none")
 AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
-OBS_TRANSFORMS = ("none", "symlog")
 
 
 @dataclass(frozen=True)
@@ -157,10 +156,6 @@ class TrainConfig:
     top_drop: int = 5
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
-    # observation transform before the (optional) z-score, for actor and critics alike (not in the paper):
-    # "none" | "symlog": sign(y)·log(1 + |y|/obs_scale) (hfrl.normalizers.symlog)
-    obs_transform: str = "none"
-    obs_scale: float = 0.1
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
     reward_gain: float = 1.0  # constant factor on the critic's rewards after reward_scale (1 = the paper)
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
@@ -240,8 +235,7 @@ class TrainConfig:
 
         for name, allowed in (("case", CASES), ("encoder", ENCODERS), ("critic", CRITICS), ("dtype", DTYPES),
                               ("reward_scale", REWARD_SCALES), ("autocast", AUTOCAST), ("sampling", SAMPLING),
-                              ("compile_agent", COMPILE_MODES),
-                              ("obs_transform", OBS_TRANSFORMS)):
+                              ("compile_agent", COMPILE_MODES)):
             if getattr(self, name) not in allowed:
                 bad(name, f"one of {allowed}")
         if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
@@ -278,7 +272,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or not 0.0 <= v <= 1.0:
                 bad(name, "a number in [0, 1]")
-        for name in ("actor_lr", "critic_lr", "reward_gain", "obs_scale"):
+        for name in ("actor_lr", "critic_lr", "reward_gain"):
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
                 bad(name, "a finite number > 0")
@@ -396,7 +390,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "obs_scale") and isinstance(v, int) \
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():
@@ -416,7 +410,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
     for k, v in overrides.items():
         if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling",
-                                                 "compile_agent", "compile_backend", "obs_transform"):
+                                                 "compile_agent", "compile_backend"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

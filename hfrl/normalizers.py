@@ -115,10 +115,3 @@ class RewardScaler:
     def load_state_dict(self, sd) -> None:
         self.rms.load_state_dict(sd["rms"])
         self.ret = sd["ret"].to(self.device, torch.float64)
-
-
-def symlog(x: torch.Tensor, scale: float) -> torch.Tensor:
-    """sign(x)·log(1 + |x|/scale): linear (slope 1/scale) for |x| ≪ scale, logarithmic beyond — an invertible
-    observation transform (so the control problem is unchanged) that gives fields near the target
-    (|y| ≈ 0.01–0.05 at steady state) input magnitudes of order 1 instead of 10⁻², as the chaotic fields have."""
-    return torch.sign(x) * torch.log1p(x.abs() / scale)

@@ -46,7 +46,7 @@ from . import runs
 from .config import TrainConfig
 from .env import KSControlEnv
 from .hypernet import GroupedWeights, batch_groups, build_agent, polyak_update
-from .normalizers import RewardScaler, RunningMeanStd, symlog
+from .normalizers import RewardScaler, RunningMeanStd
 from .replay import NStepReplay
 
 __all__ = ["Trainer", "RunResult", "train", "make_policy_for"]
@@ -67,10 +67,9 @@ def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
     return torch.optim.AdamW(list(params), lr=lr, weight_decay=weight_decay, fused=True)
 
 
-def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], obs_transform: Optional[Callable] = None):
+def make_policy_for(agent, obs_rms: Optional[RunningMeanStd]):
     """Deterministic ``policy_for(env)`` of :mod:`hfrl.evaluate`: actor weights generated once for the env's μ̃
-    (regenerated if the env was reset with other μ), applied to the observation after ``obs_transform`` (if
-    any) and the z-score (if ``obs_rms``) — the trainer's own preprocessing."""
+    (regenerated if the env was reset with other μ), applied to the z-scored observation."""
 
     def policy_for(env):
         state = {"mu": env.mu, "pol": agent.policy_for(env.mu_tilde)}
@@ -78,8 +77,7 @@ def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], obs_transform: Opt
         def policy(obs):
             if env.mu is not state["mu"]:
                 state["mu"], state["pol"] = env.mu, agent.policy_for(env.mu_tilde)
-            x = obs_transform(obs) if obs_transform is not None else obs
-            x = obs_rms.normalize(x) if obs_rms is not None else x
+            x = obs_rms.normalize(obs) if obs_rms is not None else obs
             return state["pol"](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
 
         return policy
@@ -179,18 +177,12 @@ class Trainer:
         self.acc = {"ret_sum": z(), "ret_n": z(), "critic_loss": z(), "critic_n": z(), "actor_loss": z(),
                     "actor_n": z(), "q_mean": z()}
 
-    def obs_transform(self, obs: torch.Tensor) -> torch.Tensor:
-        """``cfg.obs_transform`` of raw observations (identity for "none")."""
-        return symlog(obs, self.cfg.obs_scale) if self.cfg.obs_transform == "symlog" else obs
-
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
-        """What the networks see: the observation transform, then the z-score (if ``obs_norm``)."""
-        x = self.obs_transform(obs)
-        return self.obs_rms.normalize(x) if self.obs_rms is not None else x
+        return self.obs_rms.normalize(obs) if self.obs_rms is not None else obs
 
     def policy_for(self):
         """Deterministic evaluation policy factory (see :func:`make_policy_for`)."""
-        return make_policy_for(self.agent, self.obs_rms, self.obs_transform if self.cfg.obs_transform != "none" else None)
+        return make_policy_for(self.agent, self.obs_rms)
 
     @property
     def env_steps(self) -> int:
@@ -226,7 +218,7 @@ class Trainer:
         self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde)
         if cfg.norm_freeze_steps is None or self.env_steps < cfg.norm_freeze_steps:
             if self.obs_rms is not None:
-                self.obs_rms.update(self.obs_transform(obs))
+                self.obs_rms.update(obs)
             self.rew_scaler.update(reward, info["done"])
         self.acc["ret_sum"] += info["episode_return"].to(torch.float64).sum()
         self.acc["ret_n"] += info["done"].to(torch.float64).sum()
