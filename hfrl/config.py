@@ -155,10 +155,6 @@ class TrainConfig:
     n_quantiles: int = 25
     top_drop: int = 5
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
-    # relative critics (not in the paper): > 0 → the critics' outputs are Q/(E(s) + δ), E(s) = mean of the
-    # squared (normalised) observation, δ = this value; the quantile loss is taken on that scale and the actor
-    # maximises it (per-state positive scaling keeps each state's best action); 0 = off (the paper)
-    critic_energy_scale: float = 0.0
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
     reward_gain: float = 1.0  # constant factor on the critic's rewards after reward_scale (1 = the paper)
@@ -280,7 +276,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
                 bad(name, "a finite number > 0")
-        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm", "critic_energy_scale"):
+        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
             v = getattr(self, name)
             if not is_num(v) or v < 0:
                 bad(name, "a finite number >= 0")
@@ -394,7 +390,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "critic_energy_scale") and isinstance(v, int) \
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

@@ -290,12 +290,7 @@ class Trainer:
             a2 = target.act(o2, mu, self._weights(tw_a), groups=g).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
-        d = cfg.critic_energy_scale
-        if d > 0:  # relative critics: outputs are Q / (E(s) + δ); targets are formed on the Q scale
-            nq = nq * ((o2 * o2).mean(1) + d)[None, :, None]
         y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
-        if d > 0:
-            y = y / ((o * o).mean(1) + d)[:, None] if y.dim() == 2 else y / ((o * o).mean(1) + d)
         with self._autocast():
             cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
             q = agent.q_values(o, act, mu, cw, groups=g)
