@@ -25,8 +25,9 @@
 # Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
 # completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
 # GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
-# `executor = "slurm"`); `cpu` = 1 seed, GS = 1, B = 256, 3.84·10⁵ env steps, small hypernetworks, two runs
-# at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each);
+# `executor = "slurm"`); `cpu` = 2 seeds, GS = 1, B = 256, 3.84·10⁵ env steps, small hypernetworks, two runs
+# at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each;
+# seed-to-seed differences of ±0.02 in the test mean are common at this scale, hence two seeds, not one);
 # `smoke` = CI.
 #
 # The `cpu` profile departs from Table 4 in measured places (README "What we tried"; `hfrl/config.py` lists
@@ -68,7 +69,7 @@ from hfrl.paper import TABLE3
 
 profile = resolve_profile(profile)
 gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
-defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
+defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
 encoders = list(encoders or ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
 gs_list = list(gs_list or defaults["gs"])
 seeds = list(seeds or defaults["seeds"])
