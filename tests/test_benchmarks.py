@@ -60,10 +60,12 @@ def test_full_run_rejects_trace_without_profile():
 def test_update_step_cpu_scale():
     out = run_script("benchmarks/update_step.py", "--scale", "cpu", "--steps", "1", "--batch", "512",
                      "--naive-batch", "16", "--threads", "1")
-    grouped = _rate(r"cpu +grouped +B= +512 .* ([\d.]+) s/step", out)
-    _rate(r"cpu +naive +B= +16 .* ([\d.]+) s/step", out)
-    bound = _rate(r"lower bound max/sum [\d.]+/([\d.]+) s", out)
-    assert bound > 0 and grouped > 0  # both printed; which is larger is a measurement, not asserted
+    _rate(r"cpu +grouped +B= +512 .* ([\d.]+) s/step", out)
+    grouped16 = _rate(r"cpu +grouped +B= +16 .* ([\d.]+) s/step", out)
+    naive16 = _rate(r"cpu +naive +B= +16 .* ([\d.]+) s/step", out)
+    _rate(r"lower bound max/sum [\d.]+/([\d.]+) s", out)
+    ratio = _rate(r"naive/grouped at B=16: ([\d.]+)x", out)
+    assert abs(ratio - naive16 / grouped16) <= 0.06  # the printed ratio is the printed timings' ratio
 
 
 def test_env_soak_reports_no_nonfinite():
