@@ -14,9 +14,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_script(*args: str, timeout: float = 240) -> str:
+def _run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-    out = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def run_script(*args: str, timeout: float = 240) -> str:
+    out = _run(*args, timeout=timeout)
     assert out.returncode == 0, f"{args} exited {out.returncode}:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
     return out.stdout
 
@@ -52,8 +56,7 @@ def test_full_run_split_and_torch_profile(tmp_path):
 
 
 def test_full_run_rejects_trace_without_profile():
-    out = subprocess.run([sys.executable, "benchmarks/full_run.py", "--profile", "smoke", "--trace", "x.json"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = _run("benchmarks/full_run.py", "--profile", "smoke", "--trace", "x.json", timeout=120)
     assert out.returncode != 0 and "--trace needs --torch-profile" in out.stderr
 
 
