@@ -154,6 +154,8 @@ class TrainConfig:
     policy_delay: int = 2
     n_quantiles: int = 25
     top_drop: int = 5
+    actor_grad_balance: float = 0.0  # > 0: per-sample dQ/du normalised in the actor loss (δ of critics.balance_action_grad); 0 off
+    kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
@@ -272,11 +274,11 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or not 0.0 <= v <= 1.0:
                 bad(name, "a number in [0, 1]")
-        for name in ("actor_lr", "critic_lr", "reward_gain"):
+        for name in ("actor_lr", "critic_lr", "reward_gain", "kappa"):
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
                 bad(name, "a finite number > 0")
-        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
+        for name in ("actor_grad_balance", "weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
             v = getattr(self, name)
             if not is_num(v) or v < 0:
                 bad(name, "a finite number >= 0")
@@ -390,7 +392,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain") and isinstance(v, int) \
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "kappa", "actor_grad_balance") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

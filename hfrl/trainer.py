@@ -295,7 +295,7 @@ class Trainer:
             cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
             q = agent.q_values(o, act, mu, cw, groups=g)
         q = q.to(self.dtype)
-        loss = C.quantile_huber_loss(q, y, target_sorted=True) if cfg.critic == "tqc" else C.td3_loss(q, y)
+        loss = C.quantile_huber_loss(q, y, cfg.kappa, target_sorted=True) if cfg.critic == "tqc" else C.td3_loss(q, y)
         return loss, q, [None if w is None else w.layers for w in cw]
 
     def _actor_core(self, o, mu, cw):
@@ -303,7 +303,10 @@ class Trainer:
         agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
-            q1 = agent.q1(o, agent.act(o, mu, aw, groups=g), mu, [self._weights(w) for w in cw], groups=g)
+            a = agent.act(o, mu, aw, groups=g)
+            if self.cfg.actor_grad_balance > 0:
+                a = C.balance_action_grad(a, self.cfg.actor_grad_balance)
+            q1 = agent.q1(o, a, mu, [self._weights(w) for w in cw], groups=g)
         return C.actor_loss(q1.to(self.dtype))
 
     def critic_loss(self, o, o2, act, mu, r, discount):

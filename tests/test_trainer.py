@@ -285,7 +285,8 @@ def test_config_hash_ignores_later_fields_at_their_default():
 
     cfg = make_config("smoke")
     d = cfg.to_dict()
-    for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend"):
+    for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
+              "actor_grad_balance"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -365,3 +366,46 @@ def test_stratified_update_makes_no_host_sync(tmp_path):
         mp.setattr(torch.Tensor, "tolist", spy("tolist", torch.Tensor.tolist))
         tr_u.update()
     assert "tolist" in calls
+
+
+def test_kappa_and_actor_grad_balance_reach_the_losses():
+    """``kappa`` is the quantile-Huber threshold of the trainer's TQC loss (checked against the loss function
+    called directly on the same quantiles and targets); ``actor_grad_balance`` leaves the actor loss's value
+    alone and changes its gradient."""
+    import dataclasses
+
+    from hfrl import critics as C
+
+    cfg = make_config("smoke", encoder="concat")
+    tr = Trainer(cfg)
+    for _ in range(6):
+        obs, a = tr.obs, torch.rand(cfg.num_envs, 8, generator=tr.gen) * 2 - 1
+        nobs, r, te, trn, info = tr.env.step(a)
+        tr.rb.add(obs, a, r, info["final_obs"], te, trn, tr.env.mu_tilde)
+        tr.obs = nobs
+    b = tr.rb.sample(32, torch.Generator().manual_seed(0))
+    args = (b["obs"], b["next_obs"], b["action"], b["mu"], b["reward_n"] * 100, b["discount"])
+    state = tr.gen.get_state()
+    losses = {}
+    for kappa in (1.0, 0.01):
+        tr.cfg = dataclasses.replace(cfg, kappa=kappa)
+        tr.gen.set_state(state)
+        loss, q, _ = tr.critic_loss(*args)
+        tr.gen.set_state(state)  # the same smoothing noise → the same target, rebuilt here independently
+        noise = torch.randn((32, 8), generator=tr.gen)
+        with torch.no_grad():
+            a2 = C.smoothed_target_action(tr.target.act(args[1], args[3]), cfg.policy_noise, cfg.noise_clip, noise=noise)
+            y = C.tqc_target(tr.target.q_values(args[1], a2, args[3]), args[4], args[5], cfg.top_drop)
+        torch.testing.assert_close(loss, C.quantile_huber_loss(q, y, kappa=kappa))
+        losses[kappa] = loss.item()
+    assert losses[0.01] < 0.1 * losses[1.0]  # errors of order 1: the linear branch κ(|δ| − κ/2) is far smaller
+
+    def actor_grad(balance):
+        tr.cfg = dataclasses.replace(cfg, actor_grad_balance=balance)
+        tr.agent.zero_grad()
+        loss = tr._actor_core(args[0], args[3], [None, None])
+        loss.backward()
+        return loss.item(), torch.cat([p.grad.flatten() for p in tr.agent.actor_parameters()])
+
+    (l0, g0), (l1, g1) = actor_grad(0.0), actor_grad(0.01)
+    assert l0 == l1 and not torch.allclose(g0, g1)
