@@ -111,6 +111,7 @@ REWARD_SCALES = ("return", "reward", "none")
 AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
+SYMMETRIES = ("none", "augment", "equivariant")  # hfrl.symmetry
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,9 @@ class TrainConfig:
     top_drop: int = 5
     actor_grad_balance: float = 0.0  # > 0: per-sample dQ/du normalised in the actor loss (δ of critics.balance_action_grad); 0 off
     kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
+    # the case-1 symmetry group (hfrl.symmetry): "none" (the paper) | "augment" (each sampled transition moved
+    # by a random element) | "equivariant" (augment, and the actor averaged over the group wherever it is used)
+    symmetry: str = "none"
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
@@ -237,7 +241,7 @@ class TrainConfig:
 
         for name, allowed in (("case", CASES), ("encoder", ENCODERS), ("critic", CRITICS), ("dtype", DTYPES),
                               ("reward_scale", REWARD_SCALES), ("autocast", AUTOCAST), ("sampling", SAMPLING),
-                              ("compile_agent", COMPILE_MODES)):
+                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES)):
             if getattr(self, name) not in allowed:
                 bad(name, f"one of {allowed}")
         if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
@@ -258,6 +262,15 @@ class TrainConfig:
         if self.compile_agent != "none" and self.encoder != "concat" and self.sampling != "stratified":
             bad("compile_agent", "'none' unless sampling='stratified' (or encoder='concat'): with uniform sampling "
                                   "the per-μ group sizes change every batch and every batch would recompile")
+        if self.symmetry != "none":
+            if self.case != 1:
+                bad("symmetry", "'none' unless case=1 (the references of cases 2-3 break the symmetry)")
+            if self.symmetry == "equivariant" and self.obs_norm:
+                bad("symmetry", "'none' or 'augment' with obs_norm=True (the group average acts on raw fields)")
+            for key, default in (("N", 64), ("n_actuators", 8)):
+                n = self.env_kwargs.get(key, default)
+                if not isinstance(n, int) or n % 4:
+                    bad("symmetry", f"'none' unless env_kwargs {key} is a multiple of 4 (got {n!r})")
         if not isinstance(self.compile_backend, str) or not self.compile_backend:
             bad("compile_backend", "a torch.compile backend name such as 'inductor' or 'aot_eager'")
         for name in ("tf32", "compile_env"):
@@ -412,7 +425,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
     for k, v in overrides.items():
         if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling",
-                                                 "compile_agent", "compile_backend"):
+                                                 "compile_agent", "compile_backend", "symmetry"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

@@ -48,6 +48,7 @@ from .env import KSControlEnv
 from .hypernet import GroupedWeights, batch_groups, build_agent, polyak_update
 from .normalizers import RewardScaler, RunningMeanStd
 from .replay import NStepReplay
+from .symmetry import KSSymmetry
 
 __all__ = ["Trainer", "RunResult", "train", "make_policy_for"]
 
@@ -67,9 +68,10 @@ def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
     return torch.optim.AdamW(list(params), lr=lr, weight_decay=weight_decay, fused=True)
 
 
-def make_policy_for(agent, obs_rms: Optional[RunningMeanStd]):
+def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional[KSSymmetry] = None):
     """Deterministic ``policy_for(env)`` of :mod:`hfrl.evaluate`: actor weights generated once for the env's μ̃
-    (regenerated if the env was reset with other μ), applied to the z-scored observation."""
+    (regenerated if the env was reset with other μ), applied to the z-scored observation; averaged over
+    ``symmetry``'s group if given (the equivariant policy of :mod:`hfrl.symmetry`)."""
 
     def policy_for(env):
         state = {"mu": env.mu, "pol": agent.policy_for(env.mu_tilde)}
@@ -77,8 +79,11 @@ def make_policy_for(agent, obs_rms: Optional[RunningMeanStd]):
         def policy(obs):
             if env.mu is not state["mu"]:
                 state["mu"], state["pol"] = env.mu, agent.policy_for(env.mu_tilde)
-            x = obs_rms.normalize(obs) if obs_rms is not None else obs
-            return state["pol"](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
+            def pi(y):
+                x = obs_rms.normalize(y) if obs_rms is not None else y
+                return state["pol"](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
+
+            return pi(obs) if symmetry is None else symmetry.average(pi, obs)
 
         return policy
 
@@ -134,6 +139,9 @@ class Trainer:
             order = torch.argsort(self.env.mu_tilde, stable=True)
             self._strat_envs = order.repeat_interleave(cfg.batch_size // cfg.num_envs)
             self._strat_mu = self.env.mu_tilde[self._strat_envs].to(self.dtype)
+        # symmetry != "none": replay augmentation; "equivariant" also averages the actor (self._equi) over the group
+        self.sym = None if cfg.symmetry == "none" else KSSymmetry(self.env.N, self.env.n_actuators, dev)
+        self._equi = self.sym if cfg.symmetry == "equivariant" else None
         self.agent = build_agent(cfg.encoder, cfg.critic, device=dev, dtype=self.dtype, n_quantiles=cfg.n_quantiles,
                                  **cfg.agent_kwargs)
         self.target = copy.deepcopy(self.agent)
@@ -182,7 +190,7 @@ class Trainer:
 
     def policy_for(self):
         """Deterministic evaluation policy factory (see :func:`make_policy_for`)."""
-        return make_policy_for(self.agent, self.obs_rms)
+        return make_policy_for(self.agent, self.obs_rms, self._equi)
 
     @property
     def env_steps(self) -> int:
@@ -199,6 +207,10 @@ class Trainer:
         u = self._act_fn(self.normalize(obs))  # θ_π ← H_φ(μ̃) (the actor changed in the last updates), then π
         noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * cfg.explore_noise
         return (u + noise).clamp(-1.0, 1.0)
+
+    def _pi(self, actor: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+        """actor(obs), or its group average ¼ Σ_g g·actor(g·obs) with ``symmetry="equivariant"``."""
+        return actor(obs) if self._equi is None else self._equi.average(actor, obs)
 
     def env_step(self) -> None:
         cfg = self.cfg
@@ -273,9 +285,10 @@ class Trainer:
 
     @torch.no_grad()
     def _act_core(self, obs):
-        """Deterministic training policy (compilable): actor weights on the run's μ̃, applied per env."""
+        """Deterministic training policy (compilable): actor weights on the run's μ̃, applied per env (group-averaged
+        with ``symmetry="equivariant"``; that needs obs_norm off, so the normalised obs are the raw fields)."""
         aw = self.agent.actor_weights(self.mu_all, presorted=True)
-        return self.agent.act(obs, self._env_mu, aw, groups=self._env_groups)
+        return self._pi(lambda y: self.agent.act(y, self._env_mu, aw, groups=self._env_groups), obs)
 
     def _weights(self, layers):
         """GroupedWeights on the run's μ̃ from plain layer lists (``None``: nothing generated, ``concat``)."""
@@ -287,7 +300,7 @@ class Trainer:
         quantiles, online critic weight layers)."""
         cfg, agent, target, g = self.cfg, self.agent, self.target, self._groups
         with torch.no_grad(), self._autocast():
-            a2 = target.act(o2, mu, self._weights(tw_a), groups=g).to(self.dtype)
+            a2 = self._pi(lambda y: target.act(y, mu, self._weights(tw_a), groups=g), o2).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
         y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
@@ -303,7 +316,7 @@ class Trainer:
         agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
-            a = agent.act(o, mu, aw, groups=g)
+            a = self._pi(lambda y: agent.act(y, mu, aw, groups=g), o)
             if self.cfg.actor_grad_balance > 0:
                 a = C.balance_action_grad(a, self.cfg.actor_grad_balance)
             q1 = agent.q1(o, a, mu, [self._weights(w) for w in cw], groups=g)
@@ -327,6 +340,8 @@ class Trainer:
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()  # a new iteration: earlier CUDA-graph outputs are consumed
         b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
+        if self.sym is not None:  # each transition moved by a random element of the symmetry group (μ unchanged)
+            b = self.sym.augment(b, self.gen)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
         mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run
         r = self.critic_rewards(b["reward_n"])
