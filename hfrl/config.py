@@ -155,7 +155,6 @@ class TrainConfig:
     policy_delay: int = 2
     n_quantiles: int = 25
     top_drop: int = 5
-    actor_grad_balance: float = 0.0  # > 0: per-sample dQ/du normalised in the actor loss (δ of critics.balance_action_grad); 0 off
     kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
     # the case-1 symmetry group (hfrl.symmetry): "none" (the paper) | "augment" (each sampled transition moved
     # by a random element) | "equivariant" (augment, and the actor averaged over the group wherever it is used)
@@ -291,7 +290,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
                 bad(name, "a finite number > 0")
-        for name in ("actor_grad_balance", "weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
+        for name in ("weight_decay", "policy_noise", "noise_clip", "explore_noise", "max_grad_norm"):
             v = getattr(self, name)
             if not is_num(v) or v < 0:
                 bad(name, "a finite number >= 0")
@@ -405,7 +404,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "kappa", "actor_grad_balance") and isinstance(v, int) \
+                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "kappa") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

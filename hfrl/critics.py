@@ -204,27 +204,3 @@ def actor_loss(q: torch.Tensor) -> torch.Tensor:
         _check("q", q.shape[0] == 2, "a (2, B, M) tensor when 3-D", tuple(q.shape))
         q = q[0]
     return -q.mean()
-
-
-class _BalancedActionGrad(torch.autograd.Function):
-    """Identity forward; backward rescales each row's gradient g_b to ‖g‖_mean · g_b / (‖g_b‖ + δ‖g‖_mean)."""
-
-    @staticmethod
-    def forward(ctx, a, delta):
-        ctx.delta = delta
-        return a.view_as(a)
-
-    @staticmethod
-    def backward(ctx, g):
-        n = g.norm(dim=-1, keepdim=True)
-        m = n.mean()
-        return g * (m / (n + ctx.delta * m + torch.finfo(g.dtype).tiny)), None
-
-
-def balance_action_grad(actions: torch.Tensor, delta: float) -> torch.Tensor:
-    """``actions`` unchanged, but the actor-loss gradient reaching them is equalised per sample: every row's
-    dQ/du gets the batch's mean norm (rows below δ × that mean are scaled up less), so states where Q is flat
-    in u (near the target) steer the actor as much as the chaotic ones where it is steep."""
-    _check("delta", delta > 0, "> 0", delta)
-    return _BalancedActionGrad.apply(actions, float(delta))
-

@@ -316,10 +316,8 @@ class Trainer:
         agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
-            a = self._pi(lambda y: agent.act(y, mu, aw, groups=g), o)
-            if self.cfg.actor_grad_balance > 0:
-                a = C.balance_action_grad(a, self.cfg.actor_grad_balance)
-            q1 = agent.q1(o, a, mu, [self._weights(w) for w in cw], groups=g)
+            q1 = agent.q1(o, self._pi(lambda y: agent.act(y, mu, aw, groups=g), o), mu, [self._weights(w) for w in cw],
+                          groups=g)
         return C.actor_loss(q1.to(self.dtype))
 
     def critic_loss(self, o, o2, act, mu, r, discount):

@@ -188,19 +188,3 @@ def test_quantile_huber_float32_wide_targets():
     p2 = pred.double().requires_grad_(True)
     _dense_reference(p2, target.double()).backward()
     torch.testing.assert_close(p.grad.double(), p2.grad, rtol=1e-4, atol=1e-5)
-
-
-def test_balance_action_grad_equalises_row_norms_and_keeps_directions():
-    from hfrl.critics import balance_action_grad
-
-    a = torch.zeros(3, 2, requires_grad=True)
-    w = torch.tensor([[3.0, 4.0], [0.0, 0.5], [1e-6, 0.0]])  # dQ/du rows of norm 5, 0.5 and 1e-6
-    (balance_action_grad(a, 1e-12) * w).sum().backward()
-    m = (5.0 + 0.5 + 1e-6) / 3  # the batch's mean row norm
-    torch.testing.assert_close(a.grad, torch.tensor([[0.6, 0.8], [0.0, 1.0], [1.0, 0.0]]) * m, rtol=1e-5, atol=0)
-    a.grad = None
-    (balance_action_grad(a, 0.5) * w).sum().backward()  # δ: rows far below δ·mean get ≈ g / δ
-    torch.testing.assert_close(a.grad[2], torch.tensor([1e-6 / 0.5, 0.0]), rtol=1e-4, atol=0)
-    torch.testing.assert_close(a.grad[0], w[0] * m / (5.0 + 0.5 * m))
-    with pytest.raises(ValueError, match="delta"):
-        balance_action_grad(a, 0.0)

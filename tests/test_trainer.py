@@ -286,7 +286,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "actor_grad_balance", "symmetry"):
+              "symmetry"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -368,10 +368,9 @@ def test_stratified_update_makes_no_host_sync(tmp_path):
     assert "tolist" in calls
 
 
-def test_kappa_and_actor_grad_balance_reach_the_losses():
+def test_kappa_reaches_the_critic_loss():
     """``kappa`` is the quantile-Huber threshold of the trainer's TQC loss (checked against the loss function
-    called directly on the same quantiles and targets); ``actor_grad_balance`` leaves the actor loss's value
-    alone and changes its gradient."""
+    called directly on the same quantiles and targets)."""
     import dataclasses
 
     from hfrl import critics as C
@@ -399,13 +398,3 @@ def test_kappa_and_actor_grad_balance_reach_the_losses():
         torch.testing.assert_close(loss, C.quantile_huber_loss(q, y, kappa=kappa))
         losses[kappa] = loss.item()
     assert losses[0.01] < 0.1 * losses[1.0]  # errors of order 1: the linear branch κ(|δ| − κ/2) is far smaller
-
-    def actor_grad(balance):
-        tr.cfg = dataclasses.replace(cfg, actor_grad_balance=balance)
-        tr.agent.zero_grad()
-        loss = tr._actor_core(args[0], args[3], [None, None])
-        loss.backward()
-        return loss.item(), torch.cat([p.grad.flatten() for p in tr.agent.actor_parameters()])
-
-    (l0, g0), (l1, g1) = actor_grad(0.0), actor_grad(0.01)
-    assert l0 == l1 and not torch.allclose(g0, g1)
