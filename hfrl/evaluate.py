@@ -24,6 +24,8 @@ their actor without exploration noise).
   a non-finite return raises ``RuntimeError`` (it never goes into a results file).
 * :func:`phase_returns` — the return of each phase of an episode (transient, decay, steady state) per μ, to
   see where one policy gains or loses against another (e.g. against LQR).
+* :func:`action_value_check` — near the target, the true change of Q^π (by simulation) when one action moves,
+  against a critic's estimate of it: whether the critics can see what separates a policy from LQR.
 * :func:`record_rollout` — one long rollout for heatmaps: T_heat = 1000 control steps, u = 0 for the first
   ``control_from`` = 500 steps, then the policy (§2.4: "control activated after step 500").
 """
@@ -36,6 +38,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from .baselines import LQR
 from .env import MU_TEST, MU_TRAIN, KSControlEnv
 
 PolicyFor = Callable[[KSControlEnv], Callable[[torch.Tensor], torch.Tensor]]
@@ -54,6 +57,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 N_EVAL_EPISODES: int = 10
 
 __all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
+           "action_value_check",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "DENSE_MU", "N_EVAL_EPISODES"]
 
 
@@ -273,3 +277,71 @@ def record_rollout(policy_for: PolicyFor, case: int = 1, mu: float = 0.0, T_heat
             "terminated": torch.cat(terms).cpu().numpy(), "x": env.ks.x.numpy().astype(np.float32),
             "t": np.arange(T + 1) * env.dt_ctrl, "reference": env.reference.cpu().numpy().astype(np.float32),
             "mu": mu_f[0], "case": int(case), "control_from": c0, "dt_ctrl": float(env.dt_ctrl), "seed": int(seed)}
+
+
+def action_value_check(policy_for: PolicyFor, q_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+                       | None = None, *, case: int = 1, mu: float = 0.0, direction: torch.Tensor | None = None,
+                       eps: Sequence[float] = (0.02, -0.02, 0.1), gamma: float = 0.99, reward_factor: float = 1.0,
+                       settle_steps: int = 400, horizon: int = 600, seed: int = TEST_SEED, device="cpu",
+                       episode_steps: int = 250, env_kwargs: dict | None = None) -> dict:
+    """How well does a critic know the value of one action near the target? Ground truth by simulation.
+
+    The policy runs ``settle_steps`` control steps from a test initial state at μ, to the closed-loop steady
+    state s. From s, 1 + len(eps) copies of the env take the first action a₀ = π(s) or a₀ + ε·d (clipped to
+    [−1, 1]) and then follow π for ``horizon`` steps: the discounted sums are the true Q^π(s, ·), and
+    ``true_dq`` = Q^π(s, a₀ + εd) − Q^π(s, a₀). ``critic_dq`` is the same difference from ``q_fn(obs, actions,
+    mu_tilde) -> (n,)`` (the critic's estimate). Both are in the critic's units: raw rewards (per-step scale
+    of an ``episode_steps`` episode) × ``reward_factor``. ``direction`` d (unit-normalised): by default from
+    the policy's action towards LQR's (:class:`hfrl.baselines.LQR`) at s, so ε > 0 moves towards LQR.
+
+    Returns plain floats and lists: ``mu``, ``eps``, ``true_dq``, ``critic_dq`` (None without ``q_fn``),
+    ``q_true`` / ``q_critic`` at a₀, ``offset`` ‖u_LQR(s) − π(s)‖, ``state_rms`` (rms of s − y_ref).
+    """
+    _check_policy_for(policy_for)
+    mu_f = _check_mu_list("mu", mu)
+    if len(mu_f) != 1:
+        raise ValueError(f"mu must be a single number, got {mu!r}")
+    S, H = _check_int("settle_steps", settle_steps, lo=0), _check_int("horizon", horizon)
+    eps = [float(e) for e in eps]
+    if not eps or not all(math.isfinite(e) for e in eps):
+        raise ValueError(f"eps must be a non-empty sequence of finite numbers, got {eps!r}")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+    kw = _check_env_kwargs(env_kwargs)
+    T = _check_int("episode_steps", episode_steps)
+    long = S + H + 1  # one env clock for the whole check: it never truncates; rewards rescaled to T below
+    env = KSControlEnv(num_envs=1, case=case, mu=mu_f[0], device=device, seed=seed, staggered=False,
+                       episode_steps=long, **kw)
+    obs, _ = env.reset(seed=seed)
+    policy = policy_for(env)
+    with torch.no_grad():
+        for _ in range(S):
+            obs, *_ = env.step(policy(obs))
+        a0 = policy(obs)
+        u_lqr = LQR().policy_for(env)(obs)
+    d = (u_lqr - a0) if direction is None else torch.as_tensor(direction, dtype=a0.dtype, device=a0.device).reshape(1, -1)
+    if d.shape != a0.shape or not torch.isfinite(d).all() or float(d.norm()) == 0.0:
+        raise ValueError(f"direction must be a finite non-zero vector of {a0.shape[1]} actions, got {direction!r}")
+    d = d / d.norm()
+    first = torch.cat([a0] + [(a0 + e * d).clamp(-1.0, 1.0) for e in eps])
+    n = first.shape[0]
+    copies = KSControlEnv(num_envs=n, case=case, mu=mu_f[0], device=device, seed=seed, staggered=False,
+                          episode_steps=long, **kw)
+    copies.reset(seed=seed)
+    copies.v = env.v.repeat(n, 1)
+    o = obs.repeat(n, 1)
+    follow = policy_for(copies)
+    G = torch.zeros(n, dtype=torch.float64, device=copies.device)
+    with torch.no_grad():
+        for t in range(H):
+            o, r, *_ = copies.step(first if t == 0 else follow(o))
+            G += gamma ** t * r.to(torch.float64)
+    G = G * (long / T) * reward_factor
+    out = {"mu": mu_f[0], "eps": eps, "true_dq": (G[1:] - G[0]).tolist(), "q_true": float(G[0]),
+           "critic_dq": None, "q_critic": None, "offset": float((u_lqr - a0).norm()),
+           "state_rms": float((obs - env.reference).pow(2).mean().sqrt())}
+    if q_fn is not None:
+        with torch.no_grad():
+            q = q_fn(obs.repeat(n, 1), first, env.mu_tilde.repeat(n)).to(torch.float64).reshape(n)
+        out["critic_dq"], out["q_critic"] = (q[1:] - q[0]).tolist(), float(q[0])
+    return out

@@ -306,6 +306,18 @@ def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None) -> 
                          windows=windows, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
 
 
+def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any]:
+    """:meth:`hfrl.trainer.Trainer.action_value_check` of a completed run (CPU): at the policy's steady state
+    for μ, the true change of Q^π (by simulation) when the first action moves towards LQR's, against the run's
+    critics. Seconds per call, so not cached."""
+    from .trainer import load_trained
+
+    store = runs.RunStore(runs.run_dir_for(cfg))
+    if not store.is_complete():
+        raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
+    return load_trained(store.path, device="cpu").action_value_check(mu, **kw)
+
+
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,
                   paper: Optional[Mapping[Any, tuple]] = None):
     """Paper-style summary (Tables 2/3): per group — seeds, training time (summed over seeds, like Table 3),
@@ -392,4 +404,4 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "mean_ci", "summary_table", "verdict", "rollout"]
+           "baseline_results", "mean_ci", "summary_table", "verdict", "rollout", "phase_breakdown", "action_value_check"]

@@ -392,6 +392,22 @@ class Trainer:
         return evaluate.final_test(self.policy_for(), cfg.case, episodes_per_mu=cfg.test_episodes, device=self.device,
                                    episode_steps=cfg.episode_steps, env_kwargs=self.env_kwargs)
 
+    def action_value_check(self, mu: float = 0.0, **kw) -> Dict[str, Any]:
+        """:func:`hfrl.evaluate.action_value_check` of this run's policy against its own critics (mean over both
+        critics' quantiles, in the critics' reward units, discount γ)."""
+        from . import evaluate
+
+        agent = self.agent
+
+        def q_fn(obs, actions, mu_tilde):
+            dt = next(agent.parameters()).dtype
+            return agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt)).mean((0, 2))
+
+        factor = float(self.critic_rewards(torch.ones((), dtype=self.dtype, device=self.device)))
+        return evaluate.action_value_check(self.policy_for(), q_fn, case=self.cfg.case, mu=mu, gamma=self.cfg.gamma,
+                                           reward_factor=factor, device=self.device, episode_steps=self.cfg.episode_steps,
+                                           env_kwargs=self.env_kwargs, **kw)
+
     def rollouts(self) -> Dict[str, Dict[str, Any]]:
         from . import evaluate
 

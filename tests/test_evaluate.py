@@ -196,3 +196,28 @@ def test_phase_returns_split_the_episode_return():
     for bad in (((0, 70),), ((10, 5),), ((0, 30), (20, 60)), (), ((0.0, 10),)):
         with pytest.raises(ValueError, match="windows"):
             ev.phase_returns(LQR().policy_for, windows=bad, **kw)
+
+
+def test_action_value_check_against_lqr_optimality():
+    """Ground-truth bookkeeping of evaluate.action_value_check, from control theory: with LQR as the policy the
+    closed loop settles at the cost-optimal steady state (μ = 0: y = 0, u = 0), so moving the first action
+    either way along any direction lowers Q (dq < 0), symmetrically to first order (the linear term vanishes at
+    the optimum). A policy with a constant offset on top of LQR gains by moving the first action back towards
+    LQR (the default direction), and loses by moving it further out."""
+    lqr = LQR().policy_for
+    alt = torch.tensor([(-1.0) ** i for i in range(8)]) / 8 ** 0.5  # the alternating (mode-4) actuator pattern
+    q = lambda o, a, m: -(a * a).sum(1)  # a stand-in critic, to check the critic bookkeeping too
+    r = ev.action_value_check(lqr, q, mu=0.0, direction=alt, eps=(0.05, -0.05), settle_steps=200, horizon=150)
+    d1, d2 = r["true_dq"]
+    assert d1 < 0 and d2 < 0 and abs(d1 - d2) < 0.05 * abs(d1), r
+    assert r["state_rms"] < 1e-4 and r["offset"] < 1e-4
+    torch.testing.assert_close(torch.tensor(r["critic_dq"]), torch.tensor([-0.0025, -0.0025]), rtol=1e-5, atol=1e-7)
+
+    def biased(env):
+        base = lqr(env)
+        return lambda obs: base(obs) + 0.05 * alt.to(obs.dtype)
+
+    b = ev.action_value_check(biased, mu=0.0, eps=(0.02, -0.02), settle_steps=200, horizon=150)
+    assert b["true_dq"][0] > 0 > b["true_dq"][1] and b["critic_dq"] is None, b
+    with pytest.raises(ValueError, match="direction"):
+        ev.action_value_check(lqr, mu=0.0, direction=torch.zeros(8), settle_steps=1, horizon=1)
