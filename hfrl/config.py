@@ -380,10 +380,18 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   saturated (LQR is saturated 4.6 % of the time, in the first control steps) and lost ≈ 0.02 per episode
     #   in the transient; with tanh it matches LQR there. Together with the paper's hidden width 256 (was
     #   128): mlp −0.548 / −0.536 → −0.508 / −0.495 (s0 / s1), concat −0.575 / −0.621 → −0.507 / −0.518.
+    # * quantile-Huber κ = 0.01 instead of 1 (critic units, i.e. 10⁻³ raw): with κ = 1 the chaotic states' TD
+    #   errors (≈ 0.1–1) drove the critics' updates and the near-target errors (≈ 10⁻³) barely moved them;
+    #   κ = 0.01 makes every error above 0.01 pull with the same force. concat 4 seeds −0.524 → −0.498, mlp
+    #   s0 −0.508 → −0.497 (κ = 0.001: as 0.01);
+    # * symmetry "equivariant" (hfrl.symmetry): replay augmentation with the 4-element symmetry group of case 1
+    #   and the group-averaged actor; concat with κ 0.01, 4 seeds −0.498 → −0.491, seed spread 0.011 → 0.006;
+    # * exploration noise 0.3 instead of 0.1: larger action contrasts for the critics to fit near the target;
+    #   concat (κ 0.01, equivariant) s0 / s1 −0.495 / −0.489 → −0.488 / −0.486 (0.2) → −0.485 / −0.485 (0.3).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
-                tau=0.005, explore_noise=0.1,
+                tau=0.005, explore_noise=0.3, kappa=0.01, symmetry="equivariant",
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
                                   fourier_features=32, kan_basis=4)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.

@@ -42,6 +42,15 @@
 # an input of ±99, so those policies never saturated the actuators in the first control steps, where LQR
 # does; with tanh, and the paper's target hidden width 256 instead of 128, the mlp hypernetwork reached
 # −0.508 / −0.495 (seeds 0 / 1) against −0.548 / −0.536.
+# Session 6 added three more, all aimed at the last gap to LQR (the steady state, where the critics could not
+# resolve what one action changes; the last section of this notebook measures it). The quantile-Huber
+# threshold κ is 0.01 instead of 1 (`kappa`): with κ = 1 the large TD errors of the chaotic states drove the
+# critic updates and the near-target errors of ≈ 10⁻³ barely moved them. The KS problem of case 1 has a
+# 4-element symmetry group at fixed μ (half-domain shift; reflection y(x) → −y(−x) after a quarter shift);
+# `symmetry="equivariant"` augments every replay sample with a random element and averages the actor over
+# the group, so the policy is exactly equivariant (`hfrl/symmetry.py`, checked against the solver). And
+# the exploration noise is larger (`explore_noise`), which gives the critics larger action contrasts to fit.
+# On `concat` (4 seeds) κ took the test mean from −0.524 to −0.498, the symmetry to −0.491.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
@@ -183,3 +192,23 @@ rows = [{"policy": name, "phase": f"{a}-{b}", "return_mean_over_mu": float(np.me
          "minus_lqr_worst_mu": float(np.min(np.subtract(p["returns"][i], phases["lqr"]["returns"][i])))}
         for name, p in phases.items() for i, (a, b) in enumerate(p["windows"])]
 print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
+
+# %% [markdown]
+# ## Can the critics see what separates a policy from LQR?
+# At the closed-loop steady state s that a policy reaches at μ (400 control steps from a test initial
+# state), its first action is moved by ε towards LQR's action at s, and the policy is followed afterwards.
+# `true dQ` is the resulting change of the discounted return, simulated (600 steps, γ of the run); `critic dQ`
+# is what the run's own critics predict for the same change (mean over both critics' quantiles). Both are in
+# the critics' reward units. With ε > 0 the true dQ is positive whenever LQR's action is the better one. Where
+# the critic's dQ is much smaller, or has the other sign, the actor, which climbs the critic, cannot find
+# LQR's action. This is the measurement behind README's diagnosis.
+
+# %%
+rows = []
+for e, c in first.items():
+    for m in (0.0, 0.225):
+        chk = sweep.action_value_check(c, m)
+        for eps, tq, cq in zip(chk["eps"], chk["true_dq"], chk["critic_dq"]):
+            rows.append({"policy": e, "mu": m, "state_rms": chk["state_rms"], "offset_to_lqr": chk["offset"],
+                         "eps": eps, "true_dQ": tq, "critic_dQ": cq})
+print(plots.save_table(pd.DataFrame(rows), f"03_action_value_case{case}_{profile}", floatfmt="{:.2e}"))
