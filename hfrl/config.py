@@ -423,7 +423,8 @@ def _coerce(name: str, value: str):
 def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     """The validated TrainConfig of ``profile`` (``"auto"`` resolves as :func:`resolve_profile`) with field
     ``overrides``. ``agent_kwargs``/``env_kwargs`` overrides are merged into the profile's dicts. String values
-    (from ``--set field=value``) are parsed as JSON where possible. Unknown fields raise ValueError."""
+    (from ``--set field=value``) are parsed as JSON where possible. Unknown fields raise ValueError. A profile's
+    ``symmetry`` holds for case 1 only: with another ``case`` it becomes "none" unless ``symmetry`` is given."""
     profile = resolve_profile(profile)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(overrides) - names)
@@ -441,4 +442,6 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     for key in ("mu_grid", "rollout_mu"):
         if isinstance(kw.get(key), list):
             kw[key] = tuple(kw[key])
+    if "symmetry" not in overrides and kw.get("case", 1) != 1:
+        kw["symmetry"] = "none"  # a profile's symmetry is case 1's (cases 2-3 have none); an explicit one is checked
     return TrainConfig(**kw).validate()

@@ -104,6 +104,8 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
     with pytest.raises(ValueError, match="symmetry"):
         make_config("smoke", symmetry="mirror")
     make_config("smoke", symmetry="augment", obs_norm=True)  # augmentation alone works on raw samples
+    # the cpu profile's symmetry applies to case 1 only; other cases get none unless it is asked for explicitly
+    assert make_config("cpu").symmetry == "equivariant" and make_config("cpu", case=2).symmetry == "none"
 
 
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
