@@ -16,8 +16,9 @@ def _threads():
     torch.set_num_threads(1)
 
 
-def _trainers(encoder, critic="tqc", **compile_kw):
-    cfg = make_config("smoke", encoder=encoder, critic=critic, sampling="stratified", agent_kwargs=SMALLEST)
+def _trainers(encoder, critic="tqc", symmetry="none", **compile_kw):
+    cfg = make_config("smoke", encoder=encoder, critic=critic, sampling="stratified", agent_kwargs=SMALLEST,
+                      symmetry=symmetry, obs_norm=symmetry != "equivariant")
     return Trainer(cfg), Trainer(cfg.replace(**compile_kw))
 
 
@@ -33,9 +34,9 @@ def _params(tr):
     return torch.cat([p.detach().flatten() for p in tr.agent.parameters()])
 
 
-@pytest.mark.parametrize("encoder", ENCODERS)
-def test_compiled_update_is_one_graph_each_and_trains_like_eager(encoder):
-    eager, comp = _trainers(encoder, compile_agent="default", compile_backend="aot_eager")
+@pytest.mark.parametrize("encoder,symmetry", [(e, "none") for e in ENCODERS] + [("mlp", "equivariant")])
+def test_compiled_update_is_one_graph_each_and_trains_like_eager(encoder, symmetry):
+    eager, comp = _trainers(encoder, symmetry=symmetry, compile_agent="default", compile_backend="aot_eager")
     graphs0 = counters["stats"]["unique_graphs"]
     _steps(eager, 1)
     _steps(comp, 1)  # one policy action; gs = 2 updates: a critic and an actor step
