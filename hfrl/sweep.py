@@ -279,17 +279,22 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
     return out
 
 
+def _load_completed(cfg: TrainConfig):
+    """The Trainer of a completed run's final state, on CPU (FileNotFoundError if the run is not complete)."""
+    from .trainer import load_trained
+
+    store = runs.RunStore(runs.run_dir_for(cfg))
+    if not store.is_complete():
+        raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
+    return load_trained(store.path, device="cpu")
+
+
 def _policy_for(cfg: TrainConfig, policy: str):
     """``policy_for`` of a completed run's final policy (``"trained"``) or of a baseline, on CPU."""
     from .baselines import BASELINES
 
     if policy == "trained":
-        from .trainer import load_trained
-
-        store = runs.RunStore(runs.run_dir_for(cfg))
-        if not store.is_complete():
-            raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
-        return load_trained(store.path, device="cpu").policy_for()
+        return _load_completed(cfg).policy_for()
     if policy not in BASELINES:
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
     return BASELINES[policy]().policy_for
@@ -310,12 +315,7 @@ def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any
     """:meth:`hfrl.trainer.Trainer.action_value_check` of a completed run (CPU): at the policy's steady state
     for μ, the true change of Q^π (by simulation) when the first action moves towards LQR's, against the run's
     critics. Seconds per call, so not cached."""
-    from .trainer import load_trained
-
-    store = runs.RunStore(runs.run_dir_for(cfg))
-    if not store.is_complete():
-        raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
-    return load_trained(store.path, device="cpu").action_value_check(mu, **kw)
+    return _load_completed(cfg).action_value_check(mu, **kw)
 
 
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,

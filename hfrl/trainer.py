@@ -14,9 +14,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
    sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
-   quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every ``policy_delay``-th gradient step generate
-   the online actor weights once, maximise critic 1's mean quantile (critic weights reused, detached), AdamW
-   step, and Polyak-average (τ) all target hypernetworks;
+   quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every
+   ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
+   (critic weights reused, detached), AdamW step, and Polyak-average (τ) all target hypernetworks.
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group; with "equivariant" the actor is averaged over the group
    wherever it acts (steps 1, 4 and 5), so the policy is exactly equivariant;
