@@ -150,6 +150,9 @@ class TrainConfig:
     policy_noise: float = 0.2
     noise_clip: float = 0.5
     explore_noise: float = 0.05
+    # None: every env explores with std explore_noise (the paper). A number: each env draws its own std from
+    # U[explore_noise_min, explore_noise] at every episode start (FastTD3's per-env noise scales)
+    explore_noise_min: Optional[float] = None
     random_fraction: float = 0.05  # share of total_env_steps taken with uniform random actions
     learning_starts: Optional[int] = None  # env steps before the first update; None → batch_size (at least)
     policy_delay: int = 2
@@ -294,6 +297,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or v < 0:
                 bad(name, "a finite number >= 0")
+        lo = self.explore_noise_min
+        if lo is not None and (not is_num(lo) or not 0.0 <= lo <= self.explore_noise):
+            bad("explore_noise_min", f"None or a number in [0, explore_noise] = [0, {self.explore_noise}]")
         if self.critic == "tqc" and self.top_drop >= 2 * self.n_quantiles:
             bad("top_drop", f"an int in [0, 2·n_quantiles) = [0, {2 * self.n_quantiles})")
         if not isinstance(self.env_kwargs, dict) or not isinstance(self.agent_kwargs, dict):
@@ -412,7 +418,8 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain", "kappa") and isinstance(v, int) \
+                "explore_noise", "explore_noise_min", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain",
+                "kappa") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

@@ -4,7 +4,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
 
 1. act: for the first ``random_fraction`` of the budget uniform random actions in [−1, 1]^8; afterwards the
    actor's weights are generated once from the envs' μ̃ (θ_π ← H_φ(μ̃)), u = softsign(π(ŷ; θ_π)) +
-   N(0, 0.05²), clipped to [−1, 1], where ŷ is the Welford z-scored observation;
+   N(0, 0.05²) (``explore_noise``; with ``explore_noise_min`` each env's std is drawn from
+   U[explore_noise_min, explore_noise] at each of its episode starts, as FastTD3 does), clipped to [−1, 1], where
+   ŷ is the Welford z-scored observation;
 2. step all N_env envs (same-step auto-reset, staggered clocks); store the raw transition — with the terminal
    observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.replay`);
 3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.normalizers`) —
@@ -172,6 +174,8 @@ class Trainer:
         self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(cfg.seed + 1_000_003)
+        # explore_noise_min set: per-env exploration std, redrawn at each env's episode start (FastTD3)
+        self._noise_std = self._draw_noise_std() if cfg.explore_noise_min is not None else None
         self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
@@ -208,8 +212,14 @@ class Trainer:
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()
         u = self._act_fn(self.normalize(obs))  # θ_π ← H_φ(μ̃) (the actor changed in the last updates), then π
-        noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * cfg.explore_noise
+        std = cfg.explore_noise if self._noise_std is None else self._noise_std[:, None].to(u.dtype)
+        noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * std
         return (u + noise).clamp(-1.0, 1.0)
+
+    def _draw_noise_std(self) -> torch.Tensor:
+        """One exploration std per env, uniform in [explore_noise_min, explore_noise]."""
+        lo, hi = self.cfg.explore_noise_min, self.cfg.explore_noise
+        return lo + (hi - lo) * torch.rand(self.cfg.num_envs, generator=self.gen, device=self.device, dtype=torch.float64)
 
     def _pi(self, actor: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
         """actor(obs), or its group average ¼ Σ_g g·actor(g·obs) with ``symmetry="equivariant"``."""
@@ -235,6 +245,8 @@ class Trainer:
             if self.obs_rms is not None:
                 self.obs_rms.update(obs)
             self.rew_scaler.update(reward, info["done"])
+        if self._noise_std is not None:  # a new episode gets a new std (drawn for all envs: no host sync)
+            self._noise_std = torch.where(info["done"], self._draw_noise_std(), self._noise_std)
         self.acc["ret_sum"] += info["episode_return"].to(torch.float64).sum()
         self.acc["ret_n"] += info["done"].to(torch.float64).sum()
         self.obs = next_obs
@@ -432,7 +444,7 @@ class Trainer:
               "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
               "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else None,
               "rew_scaler": self.rew_scaler.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
-              "rng": rng, "acc": dict(self.acc),
+              "rng": rng, "acc": dict(self.acc), "noise_std": self._noise_std,
               "counters": {"step": self.step, "grad_steps": self.grad_steps, "actor_steps": self.actor_steps,
                            "n_evals": self.n_evals, "wall_s": self.wall_s},
               "buffer": self.rb.state_dict() if with_buffer and self.rb is not None else None}
@@ -466,6 +478,8 @@ class Trainer:
         if "cuda" in sd["rng"] and self.device.type == "cuda":
             torch.cuda.set_rng_state(sd["rng"]["cuda"].cpu(), self.device)
         self.acc = {k: v.to(self.device) for k, v in sd["acc"].items()}
+        if self._noise_std is not None:
+            self._noise_std = sd["noise_std"].to(self.device)
         c = sd["counters"]
         self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
         self.n_evals, self.wall_s = int(c["n_evals"]), float(c["wall_s"])

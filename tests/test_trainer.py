@@ -80,8 +80,9 @@ class _Kill(Exception):
     pass
 
 
-def test_resume_after_kill_equals_uninterrupted(tmp_path):
-    cfg = _cfg(total_env_steps=8 * 60, eval_every=8 * 15, encoder="mlp")  # 4 evals
+@pytest.mark.parametrize("noise_min", [None, 0.01])  # 0.01: per-env exploration stds, part of the resumed state
+def test_resume_after_kill_equals_uninterrupted(tmp_path, noise_min):
+    cfg = _cfg(total_env_steps=8 * 60, eval_every=8 * 15, encoder="mlp", explore_noise_min=noise_min)  # 4 evals
     full = train(cfg, run_dir=tmp_path / "full", progress=False)
 
     def kill_after_two(tr, row):
@@ -286,7 +287,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry"):
+              "symmetry", "explore_noise_min"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -398,3 +399,36 @@ def test_kappa_reaches_the_critic_loss():
         torch.testing.assert_close(loss, C.quantile_huber_loss(q, y, kappa=kappa))
         losses[kappa] = loss.item()
     assert losses[0.01] < 0.1 * losses[1.0]  # errors of order 1: the linear branch κ(|δ| − κ/2) is far smaller
+
+
+def test_per_env_exploration_noise_is_drawn_per_episode_and_scales_each_env():
+    """``explore_noise_min``: every env's std lies in [min, explore_noise], is redrawn exactly when that env's
+    episode ends, and scales that env's exploration noise (rebuilt from the same generator state)."""
+    cfg = make_config("smoke", encoder="concat", explore_noise=0.4, explore_noise_min=0.1, random_fraction=0.0)
+    tr = Trainer(cfg)
+    std0 = tr._noise_std.clone()
+    assert std0.shape == (cfg.num_envs,) and bool(((std0 >= 0.1) & (std0 <= 0.4)).all())
+    assert std0.unique().numel() == cfg.num_envs  # drawn per env, not one value for all
+    tr.step = cfg.learning_starts_steps  # act with the policy, without updates in between
+    obs = tr.obs
+    state = tr.gen.get_state()
+    u = tr.act(obs)
+    tr.gen.set_state(state)
+    noise = torch.randn(u.shape, generator=tr.gen) * std0[:, None].float()
+    torch.testing.assert_close(u, (tr._act_fn(obs) + noise).clamp(-1, 1))
+    seen, env_step = {}, tr.env.step
+
+    def recording_step(a):
+        out = env_step(a)
+        seen["done"] = out[4]["done"].clone()
+        return out
+
+    tr.env.step, tr.update = recording_step, lambda: None  # the real env_step, without gradient steps
+    changed = torch.zeros(cfg.num_envs, dtype=torch.bool)
+    for _ in range(cfg.episode_steps + cfg.burn_in + 2):  # long enough for every staggered env to finish once
+        before = tr._noise_std.clone()
+        tr.env_step()
+        moved = tr._noise_std != before
+        assert torch.equal(moved, seen["done"])
+        changed |= moved
+    assert bool(changed.all()) and bool(((tr._noise_std >= 0.1) & (tr._noise_std <= 0.4)).all())
