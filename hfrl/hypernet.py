@@ -535,13 +535,20 @@ class _Groups:
             self.inverse[self.order] = torch.arange(idx.numel(), device=idx.device)
 
     def apply(self, x: torch.Tensor, fns: List[Callable[[torch.Tensor, int], torch.Tensor]]):
+        """Each ``fn(rows, g)`` on group g's rows of x: (B, in), or (k, B, in) for k images of one batch (the
+        symmetry group's, :meth:`hfrl.symmetry.KSSymmetry.average`), whose k·n rows of a group go through one
+        call — one GEMM per layer and group instead of k."""
+        xk = x if x.dim() == 3 else x[None]
+        k = xk.shape[0]
         if self.single:
-            return [fn(x, 0) for fn in fns]
-        segs = (x if self.presorted else x.index_select(0, self.order)).split(self.counts)
-        outs = [[fn(seg, g) for g, seg in enumerate(segs) if seg.shape[0] > 0] for fn in fns]
-        if self.presorted:
-            return [torch.cat(o, 0) for o in outs]
-        return [torch.cat(o, 0).index_select(0, self.inverse) for o in outs]
+            outs = [fn(xk.reshape(-1, xk.shape[-1]), 0).reshape(k, xk.shape[1], -1) for fn in fns]
+        else:
+            segs = (xk if self.presorted else xk.index_select(1, self.order)).split(self.counts, 1)
+            outs = [torch.cat([fn(seg.reshape(-1, seg.shape[-1]), g).reshape(k, seg.shape[1], -1)
+                               for g, seg in enumerate(segs) if seg.shape[1] > 0], 1) for fn in fns]
+            if not self.presorted:
+                outs = [o.index_select(1, self.inverse) for o in outs]
+        return outs if x.dim() == 3 else [o[0] for o in outs]
 
 
 def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
@@ -593,8 +600,8 @@ def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[G
             raise ValueError("all weights passed together must be generated for the same mu values")
     if groups is None:
         groups = _groups_for(mu_tilde, weights[0])
-    elif groups.batch != x.shape[0]:
-        raise ValueError(f"groups were built for a batch of {groups.batch} samples, got {x.shape[0]}")
+    elif groups.batch != x.shape[-2]:
+        raise ValueError(f"groups were built for a batch of {groups.batch} samples, got {x.shape[-2]}")
     return groups.apply(x, [_net_fn(w, acts) for w in weights])
 
 
@@ -606,10 +613,12 @@ def batch_groups(mu_tilde: torch.Tensor, mu_unique: torch.Tensor) -> "_Groups":
     return _Groups(GroupedWeights(mu_unique, []).index_of(mu_tilde), mu_unique.numel())
 
 
-def _check_batch(name: str, x: torch.Tensor, width: int, batch: Optional[int] = None):
-    if x.dim() != 2 or x.shape[1] != width or (batch is not None and x.shape[0] != batch):
+def _check_batch(name: str, x: torch.Tensor, width: int, batch: Optional[int] = None, images: bool = False):
+    """x must be (B, width) — or, with ``images``, also (k, B, width): k transformed copies of one batch."""
+    ok = x.dim() == 2 or (images and x.dim() == 3)
+    if not ok or x.shape[-1] != width or (batch is not None and x.shape[-2] != batch):
         want = f"({batch if batch is not None else 'B'}, {width})"
-        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+        raise ValueError(f"{name} must have shape {want}{' or (k, ' + want[1:] if images else ''}, got {tuple(x.shape)}")
 
 
 def _mu_vector(mu_tilde: torch.Tensor, batch: int) -> torch.Tensor:
@@ -651,7 +660,7 @@ class CachedPolicy:
 
     @torch.no_grad()
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
-        _check_batch("obs", obs, self.agent.config.obs_dim, self.mu.numel())
+        _check_batch("obs", obs, self.agent.config.obs_dim, self.mu.numel(), images=True)
         if self.weights is None:
             return self.agent.act(obs, self.mu)
         return self._groups.apply(obs, [self._fn])[0]
@@ -685,11 +694,12 @@ class HyperAgent(nn.Module):
         return [h(mu) for h in self.critic_hypers]
 
     # generated-network evaluation
-    # ``groups`` (all three): the batch's grouping from :func:`batch_groups` (see :func:`apply_generated`)
+    # ``groups`` (all three): the batch's grouping from :func:`batch_groups` (see :func:`apply_generated`);
+    # ``act`` also takes obs (k, B, obs_dim), k images of one batch (hfrl.symmetry), and returns (k, B, act_dim)
     def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None, groups=None) -> torch.Tensor:
         cfg = self.config
-        _check_batch("obs", obs, cfg.obs_dim)
-        mu = _mu_vector(mu_tilde, obs.shape[0])
+        _check_batch("obs", obs, cfg.obs_dim, images=True)
+        mu = _mu_vector(mu_tilde, obs.shape[-2])
         if weights is None:
             weights = self.actor_weights(mu)
         return apply_generated(obs, mu, [_unwrap(weights)], [a for _, _, a in cfg.actor_layers], groups)[0]
@@ -772,12 +782,13 @@ class ConcatAgent(nn.Module):
     def _mu_column(self, mu_tilde, obs):
         """μ̃ as an input column, scaled to unit std: raw μ̃ (|μ̃| ≤ 11) swamped the z-scored state inputs
         (measured: plain TD3 test mean −1.00 with raw μ̃ against −0.56 with μ̃/10, README "Networks")."""
-        return (_mu_vector(mu_tilde, obs.shape[0]).to(obs.dtype) * self.config.concat_mu_scale)[:, None]
+        return (_mu_vector(mu_tilde, obs.shape[-2]).to(obs.dtype) * self.config.concat_mu_scale)[:, None]
 
     # ``weights`` and ``groups`` are accepted for a uniform interface and ignored (nothing is generated)
     def act(self, obs, mu_tilde, weights=None, groups=None):
-        _check_batch("obs", obs, self.config.obs_dim)
-        return self.actor_net(torch.cat([obs, self._mu_column(mu_tilde, obs)], 1))
+        _check_batch("obs", obs, self.config.obs_dim, images=True)
+        mu = self._mu_column(mu_tilde, obs)
+        return self.actor_net(torch.cat([obs, mu if obs.dim() == 2 else mu.expand(obs.shape[0], -1, -1)], -1))
 
     def q_values(self, obs, actions, mu_tilde, weights=None, groups=None):
         _check_batch("obs", obs, self.config.obs_dim)

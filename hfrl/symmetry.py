@@ -97,5 +97,10 @@ class KSSymmetry:
         return out
 
     def average(self, policy: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor) -> torch.Tensor:
-        """The group-averaged (equivariant) policy ¼ Σ_g g·π(g·y) (each g is its own inverse)."""
-        return sum(self.action(policy(self.obs(y, g)), g) for g in range(self.order)) / self.order
+        """The group-averaged (equivariant) policy ¼ Σ_g g·π(g·y) (each g is its own inverse).
+
+        ``policy`` is called once, on the four images stacked as (4, B, N), and must return (4, B, n) — the
+        agents' ``act`` and policies accept such a leading image dimension and run each layer as one GEMM per
+        μ group over all images (a quarter of the calls of four separate passes)."""
+        out = policy(torch.stack([self.obs(y, g) for g in range(self.order)]))
+        return sum(self.action(out[g], g) for g in range(self.order)) / self.order

@@ -225,6 +225,35 @@ def test_grouped_equals_per_sample_float64(enc, critic, order):
         agent.act(obs[:-1], mu[:-1], groups=g)
 
 
+@pytest.mark.parametrize("enc", HYPER_ENCODERS + ["concat"])
+@pytest.mark.parametrize("order", ["shuffled", "grouped"])
+def test_stacked_images_equal_separate_batches(enc, order):
+    """obs (k, B, 64) — k images of one batch, as the symmetry group's average passes them — gives each image's
+    actions as a separate (B, 64) call would (and the per-sample reference), through ``act`` with and without
+    an explicit grouping and through the cached policy; a bad shape names the allowed ones."""
+    torch.manual_seed(4)
+    agent = build_agent(enc, dtype=torch.float64, **SMALL).eval()
+    B, k = 13, 3
+    mu = torch.linspace(-10, 10, 4, dtype=torch.float64)[torch.randint(0, 4, (B,))]
+    if order == "grouped":
+        mu = mu.sort().values
+    obs = torch.randn(k, B, 64, dtype=torch.float64)
+    separate = torch.stack([agent.act(obs[i], mu) for i in range(k)])
+    if enc != "concat":
+        with torch.no_grad():
+            ref = torch.stack([_per_sample_reference(agent.actor_hyper, agent.config.actor_layers, obs[i], mu)
+                               for i in range(k)])
+        torch.testing.assert_close(separate, ref, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(agent.act(obs, mu, groups=batch_groups(mu, torch.unique(mu))), separate,
+                                   rtol=1e-10, atol=1e-12)
+    out = agent.act(obs, mu)
+    assert out.shape == (k, B, 8)
+    torch.testing.assert_close(out, separate, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(agent.policy_for(mu)(obs), separate.detach(), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match=r"obs must have shape \(B, 64\) or \(k, B, 64\)"):
+        agent.act(obs[None], mu)
+
+
 @pytest.mark.parametrize("enc", HYPER_ENCODERS)
 def test_grouped_gradients_equal_naive(enc):
     torch.manual_seed(3)
