@@ -394,6 +394,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   and the group-averaged actor; concat with κ 0.01, 4 seeds −0.498 → −0.491, seed spread 0.011 → 0.006;
     # * exploration noise 0.3 instead of 0.1: larger action contrasts for the critics to fit near the target;
     #   concat (κ 0.01, equivariant) s0 / s1 −0.495 / −0.489 → −0.488 / −0.486 (0.2) → −0.485 / −0.485 (0.3).
+    #   Not higher (session 7): 0.5 helps concat (−0.4826 / −0.4825) but not the hypernetworks (s0: mlp −0.4904
+    #   → −0.4927, kan −0.4930 → −0.4957, slightly worse, within their seed spread); per-env stds U[0.05, 0.8]
+    #   (explore_noise_min) give concat −0.4835 / −0.4818 but mlp / kan s0 −0.508 / −0.510, the eval drifting late.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

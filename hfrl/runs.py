@@ -57,8 +57,9 @@ HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env", "reward_gain", "sampli
 
 
 #: Bumped when the same config would train differently (so cached runs are not silently reused): 2 = concat's
-#: μ̃ input scaled to unit std and fused AdamW.
-RESULTS_VERSION = 2
+#: μ̃ input scaled to unit std and fused AdamW; 3 = the equivariant actor's four images in one batched pass
+#: (hypernetwork GEMMs over 4× the rows round differently in the last bit).
+RESULTS_VERSION = 3
 
 
 def config_hash(cfg: TrainConfig, length: int = 10) -> str:
