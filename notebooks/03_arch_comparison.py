@@ -50,7 +50,9 @@
 # `symmetry="equivariant"` augments every replay sample with a random element and averages the actor over
 # the group, so the policy is exactly equivariant (`hfrl/symmetry.py`, checked against the solver). And
 # the exploration noise is larger (`explore_noise`), which gives the critics larger action contrasts to fit.
-# On `concat` (4 seeds) κ took the test mean from −0.524 to −0.498, the symmetry to −0.491.
+# On `concat` (4 seeds) κ took the test mean from −0.524 to −0.498, the symmetry to −0.491, exploration 0.3
+# (instead of 0.1) to −0.485. More exploration (0.5, or FastTD3-style per-env noise scales `explore_noise_min`)
+# helped `concat` a little more but not the hypernetworks, so the profile keeps 0.3 (README, session 7).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
