@@ -162,6 +162,9 @@ class TrainConfig:
     # the case-1 symmetry group (hfrl.symmetry): "none" (the paper) | "augment" (each sampled transition moved
     # by a random element) | "equivariant" (augment, and the actor averaged over the group wherever it is used)
     symmetry: str = "none"
+    # with symmetry != "none": also the four elements that map μ to −μ (T_{L/4}, R, …; the dihedral group D4),
+    # so every transition also teaches the policy at −μ; needs a mu_grid symmetric about 0, sampling "uniform"
+    mu_flip: bool = False
     max_grad_norm: float = 0.0  # 0 → no clipping (the paper does not clip)
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
@@ -273,6 +276,15 @@ class TrainConfig:
                 n = self.env_kwargs.get(key, default)
                 if not isinstance(n, int) or n % 4:
                     bad("symmetry", f"'none' unless env_kwargs {key} is a multiple of 4 (got {n!r})")
+        if not isinstance(self.mu_flip, bool):
+            bad("mu_flip", "True or False")
+        if self.mu_flip:
+            if self.symmetry == "none":
+                bad("mu_flip", "False unless symmetry is 'augment' or 'equivariant'")
+            if sorted(-m for m in self.mu_grid) != sorted(self.mu_grid):
+                bad("mu_flip", f"False unless mu_grid is symmetric about 0 (−μ of every μ in it; got {self.mu_grid})")
+            if self.sampling != "uniform":
+                bad("mu_flip", "False unless sampling='uniform' (the flipped rows change the per-μ group sizes)")
         if not isinstance(self.compile_backend, str) or not self.compile_backend:
             bad("compile_backend", "a torch.compile backend name such as 'inductor' or 'aot_eager'")
         for name in ("tf32", "compile_env"):

@@ -20,8 +20,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
    (critic weights reused, detached), AdamW step, and Polyak-average (τ) all target hypernetworks.
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
-   a random element of the problem's symmetry group; with "equivariant" the actor is averaged over the group
-   wherever it acts (steps 1, 4 and 5), so the policy is exactly equivariant;
+   a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
+   with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
+   is exactly equivariant;
 5. every ``eval_every`` env steps: periodic evaluation (:func:`hfrl.evaluate.periodic_eval`, deterministic
    actor, the same obs normaliser), a ``metrics.csv`` row and a checkpoint (:mod:`hfrl.runs`).
 
@@ -78,17 +79,25 @@ def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional
     (regenerated if the env was reset with other μ), applied to the z-scored observation; averaged over
     ``symmetry``'s group if given (the equivariant policy of :mod:`hfrl.symmetry`)."""
 
+    flip = symmetry is not None and symmetry.mu_flip
+
     def policy_for(env):
-        state = {"mu": env.mu, "pol": agent.policy_for(env.mu_tilde)}
+        def cached():  # the env's policy, and with mu_flip the same at −μ̃ (for the μ-flipping elements)
+            return {"mu": env.mu, "pol": agent.policy_for(env.mu_tilde),
+                    "flip": agent.policy_for(-env.mu_tilde) if flip else None}
+
+        state = cached()
 
         def policy(obs):
             if env.mu is not state["mu"]:
-                state["mu"], state["pol"] = env.mu, agent.policy_for(env.mu_tilde)
-            def pi(y):
+                state.update(cached())
+            def pi(y, key="pol"):
                 x = obs_rms.normalize(y) if obs_rms is not None else y
-                return state["pol"](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
+                return state[key](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
 
-            return pi(obs) if symmetry is None else symmetry.average(pi, obs)
+            if symmetry is None:
+                return pi(obs)
+            return symmetry.average(pi, obs, (lambda y: pi(y, "flip")) if flip else None)
 
         return policy
 
@@ -135,7 +144,9 @@ class Trainer:
         if env_hook is not None:
             env_hook(self.env)
         self.obs, _ = self.env.reset(seed=cfg.seed)
-        self.mu_all = torch.unique(self.env.mu_tilde)  # the envs' μ̃ never change (hfrl.env keeps μ per env)
+        # the envs' μ̃ never change (hfrl.env keeps μ per env); mu_flip also moves transitions to −μ̃
+        env_mu = self.env.mu_tilde
+        self.mu_all = torch.unique(torch.cat([env_mu, -env_mu]) if cfg.mu_flip else env_mu)
         # sampling="stratified": every env batch_size/num_envs times, envs ordered by μ̃, so the batch arrives
         # grouped by μ̃ with fixed group sizes; its μ̃ column is then one constant tensor, and the generated
         # networks' grouping (cached by tensor identity) is computed once per run instead of once per batch
@@ -145,7 +156,7 @@ class Trainer:
             self._strat_envs = order.repeat_interleave(cfg.batch_size // cfg.num_envs)
             self._strat_mu = self.env.mu_tilde[self._strat_envs].to(self.dtype)
         # symmetry != "none": replay augmentation; "equivariant" also averages the actor (self._equi) over the group
-        self.sym = None if cfg.symmetry == "none" else KSSymmetry(self.env.N, self.env.n_actuators, dev)
+        self.sym = None if cfg.symmetry == "none" else KSSymmetry(self.env.N, self.env.n_actuators, dev, cfg.mu_flip)
         self._equi = self.sym if cfg.symmetry == "equivariant" else None
         self.agent = build_agent(cfg.encoder, cfg.critic, device=dev, dtype=self.dtype, n_quantiles=cfg.n_quantiles,
                                  **cfg.agent_kwargs)
@@ -154,9 +165,11 @@ class Trainer:
         # groupings of the generated networks, fixed for the run and computed once here: the envs' μ̃ never
         # change (acting), and stratified batches always have the same μ̃ layout (updates)
         self._env_mu = self.env.mu_tilde
-        self._env_groups = self._groups = None
+        self._env_groups = self._env_groups_flip = self._groups = None
         if cfg.encoder != "concat":
             self._env_groups = batch_groups(self._env_mu, self.mu_all)
+            if cfg.mu_flip:
+                self._env_groups_flip = batch_groups(-self._env_mu, self.mu_all)
             if self._strat_mu is not None:
                 self._groups = batch_groups(self._strat_mu, self.mu_all)
         self._build_loss_fns()
@@ -221,9 +234,13 @@ class Trainer:
         lo, hi = self.cfg.explore_noise_min, self.cfg.explore_noise
         return lo + (hi - lo) * torch.rand(self.cfg.num_envs, generator=self.gen, device=self.device, dtype=torch.float64)
 
-    def _pi(self, actor: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-        """actor(obs), or its group average ¼ Σ_g g·actor(g·obs) with ``symmetry="equivariant"``."""
-        return actor(obs) if self._equi is None else self._equi.average(actor, obs)
+    def _pi(self, actor: Callable, obs: torch.Tensor, mu: torch.Tensor, groups=None, groups_flip=None) -> torch.Tensor:
+        """``actor(obs, mu, groups)``, or with ``symmetry="equivariant"`` its group average (1/|G|) Σ_g
+        g⁻¹·actor(g·obs, s_g μ) (:meth:`KSSymmetry.average`; ``groups_flip`` the grouping of −μ, if known)."""
+        if self._equi is None:
+            return actor(obs, mu, groups)
+        flipped = (lambda y: actor(y, -mu, groups_flip)) if self._equi.mu_flip else None
+        return self._equi.average(lambda y: actor(y, mu, groups), obs, flipped)
 
     def env_step(self) -> None:
         cfg = self.cfg
@@ -303,7 +320,8 @@ class Trainer:
         """Deterministic training policy (compilable): actor weights on the run's μ̃, applied per env (group-averaged
         with ``symmetry="equivariant"``; that needs obs_norm off, so the normalised obs are the raw fields)."""
         aw = self.agent.actor_weights(self.mu_all, presorted=True)
-        return self._pi(lambda y: self.agent.act(y, self._env_mu, aw, groups=self._env_groups), obs)
+        return self._pi(lambda y, m, g: self.agent.act(y, m, aw, groups=g), obs, self._env_mu, self._env_groups,
+                        self._env_groups_flip)
 
     def _weights(self, layers):
         """GroupedWeights on the run's μ̃ from plain layer lists (``None``: nothing generated, ``concat``)."""
@@ -315,7 +333,7 @@ class Trainer:
         quantiles, online critic weight layers)."""
         cfg, agent, target, g = self.cfg, self.agent, self.target, self._groups
         with torch.no_grad(), self._autocast():
-            a2 = self._pi(lambda y: target.act(y, mu, self._weights(tw_a), groups=g), o2).to(self.dtype)
+            a2 = self._pi(lambda y, m, gr: target.act(y, m, self._weights(tw_a), groups=gr), o2, mu, g).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
         y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
@@ -331,7 +349,8 @@ class Trainer:
         agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
-            q1 = agent.q1(o, self._pi(lambda y: agent.act(y, mu, aw, groups=g), o), mu, [self._weights(w) for w in cw],
+            q1 = agent.q1(o, self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g), mu,
+                          [self._weights(w) for w in cw],
                           groups=g)
         return C.actor_loss(q1.to(self.dtype))
 
@@ -353,7 +372,7 @@ class Trainer:
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()  # a new iteration: earlier CUDA-graph outputs are consumed
         b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
-        if self.sym is not None:  # each transition moved by a random element of the symmetry group (μ unchanged)
+        if self.sym is not None:  # each transition moved by a random element of the symmetry group (μ → ±μ)
             b = self.sym.augment(b, self.gen)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
         mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run

@@ -287,7 +287,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry", "explore_noise_min"):
+              "symmetry", "explore_noise_min", "mu_flip"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
