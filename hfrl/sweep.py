@@ -356,9 +356,51 @@ def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines:
     return pd.DataFrame(rows)
 
 
-def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder") -> str:
+def paired_lqr_gaps(tests: Mapping[str, Sequence[Mapping[str, Any]]], lqr: Mapping[str, Any], z: float = 2.0):
+    """Per policy and test μ, the test return minus LQR's *on the same episodes* (the final test's fixed seeds
+    give every policy and baseline the same initial states), with its standard error.
+
+    ``tests``: policy name → the ``test.json`` dicts of its seeds; ``lqr``: LQR's test dict. For each μ and
+    episode e the difference d_e = mean over seeds of R_s,e − L_e; ``gap`` = mean_e d_e, ``se`` = sd_e(d_e)/√E
+    (NaN for one episode). ``vs_lqr`` is "worse" / "better" where the gap lies more than ``z`` standard errors
+    below / above 0, else "level" (a difference the test episodes cannot resolve). Pairing removes the spread
+    of the initial states, which dominates the per-μ means: LQR's mean at μ = −0.225 is −0.789 over the 4
+    test states of the ``cpu`` profile and −0.610 over 16 others, while a policy's gap to LQR moved by
+    0.006–0.024 (session 8). ValueError if a test was not run on LQR's episodes. ``z`` is kept in
+    ``.attrs["z"]``.
+    """
+    import pandas as pd
+
+    if not np.isfinite(z) or z <= 0:
+        raise ValueError(f"z must be a positive number of standard errors, got {z!r}")
+    L = np.asarray(lqr["returns"], dtype=float)  # (μ, E)
+    rows = []
+    for name, seeds in tests.items():
+        seeds = [t for t in seeds if t is not None]
+        if not seeds:
+            continue
+        for t in seeds:
+            for key in ("test_mu", "episodes_per_mu", "seed"):
+                if t[key] != lqr[key]:
+                    raise ValueError(f"tests[{name!r}]: {key} {t[key]!r} differs from LQR's {lqr[key]!r}; a paired "
+                                     "comparison needs the same test episodes")
+        d = np.mean([np.asarray(t["returns"], dtype=float) for t in seeds], axis=0) - L  # (μ, E)
+        E = d.shape[1]
+        for m, dm in zip(lqr["test_mu"], d):
+            gap = float(dm.mean())
+            se = float(dm.std(ddof=1) / np.sqrt(E)) if E > 1 else float("nan")
+            cls = "n/a" if not np.isfinite(se) else ("worse" if gap < -z * se else "better" if gap > z * se else "level")
+            rows.append({"policy": name, "mu": float(m), "seeds": len(seeds), "episodes": E, "gap": gap, "se": se,
+                         "vs_lqr": cls})
+    out = pd.DataFrame(rows, columns=["policy", "mu", "seeds", "episodes", "gap", "se", "vs_lqr"])
+    out.attrs["z"] = float(z)
+    return out
+
+
+def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder", paired=None) -> str:
     """Plain-language comparison of every trained group with LQR (per test μ) and of the hypernetwork
-    encoders with the ``concat`` (no-hypernetwork) policy, from the numbers in ``table``."""
+    encoders with the ``concat`` (no-hypernetwork) policy, from the numbers in ``table``; with ``paired`` (the
+    :func:`paired_lqr_gaps` frame) also how many μ are worse / level / better beyond its standard errors."""
     mu_cols = [c for c in table.columns if c.startswith("test_mu_")]
     done = table[table["status"] == "complete"] if "status" in table else table
     if done.empty or "lqr" not in baselines:
@@ -374,7 +416,7 @@ def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder") ->
         gap = float((per_mu - np.array([lqr[c] for c in mu_cols])).mean())
         lines.append(f"- {name}: mean test return {means[name]:.3f} vs LQR {np.mean(list(lqr.values())):.3f}"
                      f"{'' if unc is None else f' (uncontrolled {unc:.3f})'}; at least as good as LQR at {wins}/{len(mu_cols)}"
-                     f" test μ (mean gap {gap:+.3f}).")
+                     f" test μ (mean gap {gap:+.3f}){_paired_counts(paired, name)}.")
     beat = [n for n in means if n != "concat" and means[n] >= np.mean(list(lqr.values()))]
     lines.append(f"- Encoders that match or beat LQR on the mean test return: {', '.join(beat) if beat else 'none'}.")
     if "concat" in means:
@@ -382,6 +424,17 @@ def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder") ->
         lines.append(f"- Hypernetwork encoders better than `concat` (no hypernetwork, {means['concat']:.3f}): "
                      f"{', '.join(better) if better else 'none'}.")
     return "\n".join(lines)
+
+
+def _paired_counts(paired, name) -> str:
+    if paired is None or paired.empty or name not in set(paired["policy"]):
+        return ""
+    v = paired.loc[paired["policy"] == name, "vs_lqr"]
+    if (v == "n/a").all():
+        return "; no standard error on one test episode"
+    z = paired.attrs.get("z", 2.0)
+    return (f"; on the same episodes worse than LQR beyond {z:g} SE at {(v == 'worse').sum()}, level at "
+            f"{(v == 'level').sum()}, better at {(v == 'better').sum()}")
 
 
 def mean_ci(values, confidence: float = 0.95):
@@ -404,4 +457,4 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "mean_ci", "summary_table", "verdict", "rollout", "phase_breakdown", "action_value_check"]
+           "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "verdict", "rollout", "phase_breakdown", "action_value_check"]

@@ -160,9 +160,25 @@ print(md)
 # Computed from the table above (not written by hand): does any encoder match or beat LQR, and does the
 # hypernetwork beat `concat`? On this task LQR is a hard bar — it knows the linear model exactly and the
 # flow is only weakly unstable (growth rates ≤ 0.22), so a saturated linear feedback suppresses the chaos.
+#
+# A per-μ mean over a few test episodes is noisy: it depends on which initial states were drawn far more
+# than on the policy. Every policy and LQR see the *same* test episodes, so the table below pairs them:
+# per μ, the return minus LQR's episode by episode (averaged over seeds), ± its standard error over the
+# episodes, and whether it lies more than 2 SE below ("worse") or above ("better") LQR or is within that
+# ("level": the test cannot tell them apart). The verdict counts these classes beside the raw per-μ count.
 
 # %%
-text = sweep.verdict(table, baselines)
+done_cfgs = [c for c in configs if sweep.load_test(c) is not None]
+paired = sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in done_cfgs if c.encoder == e] for e in encoders},
+                               baselines["lqr"])
+if not paired.empty:
+    wide = paired.assign(cell=[f"{g:+.4f} ± {se:.4f} ({v})" for g, se, v in zip(paired["gap"], paired["se"], paired["vs_lqr"])])
+    wide = wide.pivot(index="policy", columns="mu", values="cell").reindex([e for e in encoders if e in set(paired["policy"])])
+    wide.columns = [f"μ = {m:+.4f}" for m in wide.columns]
+    print(plots.save_table(wide.reset_index(), f"03_lqr_paired_case{case}_{profile}"))
+
+# %%
+text = sweep.verdict(table, baselines, paired=paired)
 from hfrl.runs import atomic_write
 from hfrl.config import figures_dir
 atomic_write(figures_dir() / f"03_verdict_case{case}_{profile}.md", text + "\n")

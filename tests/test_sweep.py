@@ -2,6 +2,7 @@
 
 import os
 
+import numpy as np
 import pytest
 
 from hfrl import sweep
@@ -86,3 +87,43 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
                                               rel=0, abs=1e-12)
     with pytest.raises(ValueError, match="policy must be"):
         sweep.phase_breakdown(cfg, policy="nope")
+
+
+def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
+    return {"test_mu": list(mu), "episodes_per_mu": len(returns[0]), "seed": seed, "returns": returns,
+            "per_mu_mean": [float(np.mean(r)) for r in returns]}
+
+
+def test_paired_lqr_gaps_hand_worked():
+    lqr = _lqr_test([[-1.0, -2.0, -3.0], [-1.0, -1.0, -1.0]])
+    s0 = _lqr_test([[-0.9, -1.9, -2.9], [-1.5, -1.2, -1.1]])
+    s1 = _lqr_test([[-0.9, -1.9, -2.9], [-1.5, -1.0, -1.1]])
+    df = sweep.paired_lqr_gaps({"mlp": [s0, s1]}, lqr)
+    r0, r1 = df.iloc[0], df.iloc[1]
+    # μ = 0: every episode 0.1 above LQR although the episodes' returns spread over 2 → resolved, "better"
+    assert r0["gap"] == pytest.approx(0.1) and r0["se"] == pytest.approx(0.0, abs=1e-12) and r0["vs_lqr"] == "better"
+    # μ = 0.1: seed means −1.5, −1.1, −1.1 → d = −0.5, −0.1, −0.1: gap −0.2333, se = sd/√3 = 0.1333 → within 2 SE
+    assert r1["gap"] == pytest.approx(-0.7 / 3) and r1["se"] == pytest.approx(np.sqrt(0.16 / 9))
+    assert r1["vs_lqr"] == "level" and (r1["seeds"], r1["episodes"]) == (2, 3)
+    assert sweep.paired_lqr_gaps({"mlp": [s0, s1]}, lqr, z=1.0).iloc[1]["vs_lqr"] == "worse"
+    one = sweep.paired_lqr_gaps({"x": [_lqr_test([[-1.0], [-2.0]])]}, _lqr_test([[-1.5], [-1.0]]))
+    assert list(one["vs_lqr"]) == ["n/a", "n/a"] and list(one["gap"]) == [0.5, -1.0]
+    with pytest.raises(ValueError, match="seed"):
+        sweep.paired_lqr_gaps({"mlp": [_lqr_test(s0["returns"], seed=6)]}, lqr)
+    with pytest.raises(ValueError, match="z"):
+        sweep.paired_lqr_gaps({"mlp": [s0]}, lqr, z=0)
+
+
+def test_verdict_counts_per_mu_and_paired_classes():
+    import pandas as pd
+
+    lqr = _lqr_test([[-1.0, -2.0, -3.0], [-1.0, -1.0, -1.0]])
+    runs_ = {"mlp": [_lqr_test([[-0.9, -1.9, -2.9], [-1.5, -1.1, -1.1]])],
+             "concat": [_lqr_test([[-1.1, -2.1, -3.1], [-1.0, -0.9, -0.8]])]}
+    table = pd.DataFrame([{"encoder": n, "status": "complete", "test_mu_+0.0000": float(np.mean(t[0]["returns"][0])),
+                           "test_mu_+0.1000": float(np.mean(t[0]["returns"][1]))} for n, t in runs_.items()])
+    text = sweep.verdict(table, {"lqr": lqr}, paired=sweep.paired_lqr_gaps(runs_, lqr))
+    mlp, concat = [line for line in text.splitlines() if line.startswith("- mlp")][0], text.splitlines()[1]
+    assert "at 1/2 test μ" in mlp and "worse than LQR beyond 2 SE at 0, level at 1, better at 1" in mlp
+    assert "at 1/2 test μ" in concat and "worse than LQR beyond 2 SE at 1, level at 1, better at 0" in concat
+    assert text.splitlines()[-1].endswith("(no hypernetwork, -1.500): none.")  # mlp's mean is −1.567
