@@ -28,7 +28,8 @@ per group and layer), so no per-sample weight tensor (B × 70k floats) is ever b
 Initialisation: spectral normalisation divides every head matrix by its top singular value, which overwrites
 the head's init scale (reference-facts "Initialisation warning"). Each head therefore carries a fixed,
 shape-derived gain so the generated weights start fan-in-correct: std(W_ℓ) ≈ 1/√fan_in, s_ℓ ≈ 1 ± 0.01,
-b_ℓ ≈ 0 ± 0.01 (head biases start at zero).
+b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (not in the paper) starts the W heads'
+biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -101,6 +102,12 @@ class HyperConfig:
     # problem coarsely (plain TD3 test means, 3 seeds: ReLU −0.68, SiLU −0.53; README "What we tried")
     hidden_act: str = "relu"
     concat_mu_scale: float = 1.0 / MU_TILDE_STD  # concat only: μ̃ enters its MLPs as μ̃ · this (unit std)
+    # share ρ of the generated W_ℓ's init std that depends on μ̃. 1 (paper): the W heads' biases start at 0, so
+    # every μ̃ gets its own random network (at init the networks of μ̃ = ±10 have cosine ≈ −0.5, mlp). ρ < 1:
+    # those biases start as one fan-in-correct random tensor shared by every μ̃ (std √(1−ρ²)/√fan_in) and the
+    # μ̃-dependent part A z at ρ × its scale — the hypernetwork starts as nearly one network for all μ̃ (as
+    # concat is) and Adam's steps on A move each μ̃'s weights ρ × as far
+    mu_dependent_init: float = 1.0
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -139,6 +146,9 @@ class HyperConfig:
         if not isinstance(self.concat_mu_scale, (int, float)) or isinstance(self.concat_mu_scale, bool) \
                 or not math.isfinite(self.concat_mu_scale) or self.concat_mu_scale <= 0:
             bad("concat_mu_scale", "a finite float > 0")
+        r = self.mu_dependent_init
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or not 0 < r <= 1:
+            bad("mu_dependent_init", "a float in (0, 1] (1: the paper's fully μ-dependent init)")
 
     @property
     def z_dim(self) -> int:
@@ -180,7 +190,7 @@ class SNLinear(nn.Module):
     """
 
     def __init__(self, fan_in: int, fan_out: int, gain: float = 1.0, sn: bool = True, init_iters: int = 10,
-                 out_std: Optional[float] = None, zero_bias: bool = False):
+                 out_std: Optional[float] = None, zero_bias: bool = False, bias_std: Optional[float] = None):
         super().__init__()
         self.fan_in, self.fan_out, self.sn = fan_in, fan_out, sn
         bound = 1.0 / math.sqrt(fan_in)  # torch's nn.Linear default (kaiming_uniform with a=√5) bounds
@@ -195,7 +205,11 @@ class SNLinear(nn.Module):
                 gain = 1.0
         self.gain = float(gain)
         self.weight = nn.Parameter(w)
-        self.bias = nn.Parameter(torch.zeros(fan_out) if zero_bias else torch.empty(fan_out).uniform_(-bound, bound))
+        if bias_std is not None:  # uniform entries of that std
+            bias = torch.empty(fan_out).uniform_(-math.sqrt(3.0) * bias_std, math.sqrt(3.0) * bias_std)
+        else:
+            bias = torch.zeros(fan_out) if zero_bias else torch.empty(fan_out).uniform_(-bound, bound)
+        self.bias = nn.Parameter(bias)
         if sn:
             v = F.normalize(torch.randn(fan_in), dim=0)
             self.register_buffer("_sn_v", v)
@@ -434,8 +448,11 @@ class AffineHeads(nn.Module):
         n, sn, it = cfg.z_dim, cfg.spectral_norm, cfg.sn_init_iters
         self.shapes = [(i, o) for i, o, _ in layers]
         self.heads = nn.ModuleList()
+        rho = cfg.mu_dependent_init
         for fi, fo, _ in layers:
-            self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=1.0 / math.sqrt(fi), zero_bias=True))
+            shared = None if rho == 1 else math.sqrt(1.0 - rho * rho) / math.sqrt(fi)  # std of the μ-shared part
+            self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho / math.sqrt(fi), zero_bias=True,
+                                       bias_std=shared))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.b_init_std, zero_bias=True))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.s_init_std, zero_bias=True))
 

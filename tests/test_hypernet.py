@@ -121,6 +121,33 @@ def test_init_fan_in_correct_small_width(enc):
     _check_init(build_agent(enc, widths=(32, 64, 128)))
 
 
+def _cos_far_mu(W):
+    v = F.normalize(W.flatten(1), dim=1)
+    return float(v[0] @ v[-1])  # μ̃ = −11.2 against +11.2
+
+
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+def test_mu_dependent_init_shares_one_network_across_mu(enc):
+    """ρ = 0.1: still fan-in-correct, the networks of the extreme μ̃ nearly equal (cosine of the generated W ≥
+    0.95, where ρ = 1 gives unrelated or anti-correlated ones), but still μ̃-dependent, and trainable through z."""
+    torch.manual_seed(1)
+    full = _check_init(build_agent(enc, widths=(32, 64)))
+    torch.manual_seed(1)
+    agent = build_agent(enc, widths=(32, 64), mu_dependent_init=0.1)
+    shared = _check_init(agent)
+    for w_full, w_sh in zip(full, shared):
+        for (W1, _, _), (W2, _, _) in zip(w_full.layers, w_sh.layers):
+            assert _cos_far_mu(W1) < 0.8 and _cos_far_mu(W2) > 0.95
+            assert (W2[0] - W2[-1]).std() > 0.01 * W2[0].std()
+    W = agent.actor_weights(MU_INIT).layers[0][0]
+    (W[-1] - W[0]).pow(2).sum().backward()  # the μ̃-dependent part gets gradient (ρ > 0)
+    head = agent.actor_hyper.heads.heads[0]
+    assert head.weight.grad.abs().sum() > 0
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="mu_dependent_init"):
+            build_agent(enc, widths=(32, 64), mu_dependent_init=bad)
+
+
 def test_spectral_norm_overwrites_scale_without_gain():
     """Without the gain the SN head output would not be fan-in-correct (the warning in reference-facts)."""
     torch.manual_seed(0)
