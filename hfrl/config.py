@@ -409,12 +409,18 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   Not higher (session 7): 0.5 helps concat (−0.4826 / −0.4825) but not the hypernetworks (s0: mlp −0.4904
     #   → −0.4927, kan −0.4930 → −0.4957, slightly worse, within their seed spread); per-env stds U[0.05, 0.8]
     #   (explore_noise_min) give concat −0.4835 / −0.4818 but mlp / kan s0 −0.508 / −0.510, the eval drifting late.
+    # * mu_flip (session 8): the D4 symmetry group, whose other four elements map μ to −μ, so each transition
+    #   also trains the policy at −μ and the actor is averaged over all 8 elements; together with
+    #   agent_kwargs.mu_dependent_init 0.1 (every μ's generated network starts from one shared network, the
+    #   μ-dependent part at 0.1 × its scale): s0 mlp −0.4904 → −0.4866, kan −0.4930 → −0.4873 (μ = −0.25:
+    #   −0.040 → −0.009); alone each gave 0.0006–0.0019 (mlp flip −0.4898, mlp / kan ρ 0.1 −0.4890 / −0.4911);
+    #   concat (no heads, flip only) −0.4852 → −0.4850.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
-                tau=0.005, explore_noise=0.3, kappa=0.01, symmetry="equivariant",
+                tau=0.005, explore_noise=0.3, kappa=0.01, symmetry="equivariant", mu_flip=True,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
-                                  fourier_features=32, kan_basis=4)),
+                                  fourier_features=32, kan_basis=4, mu_dependent_init=0.1)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
     "smoke": dict(num_envs=8, batch_size=32, buffer_size=4096, total_env_steps=8 * 40, eval_every=8 * 20,
                   random_fraction=0.25, episode_steps=16, burn_in=8, eval_episodes=2, test_episodes=1,
@@ -446,7 +452,8 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     """The validated TrainConfig of ``profile`` (``"auto"`` resolves as :func:`resolve_profile`) with field
     ``overrides``. ``agent_kwargs``/``env_kwargs`` overrides are merged into the profile's dicts. String values
     (from ``--set field=value``) are parsed as JSON where possible. Unknown fields raise ValueError. A profile's
-    ``symmetry`` holds for case 1 only: with another ``case`` it becomes "none" unless ``symmetry`` is given."""
+    ``symmetry`` holds for case 1 only: with another ``case`` it becomes "none" unless ``symmetry`` is given; its
+    ``mu_flip`` likewise becomes False without a symmetry or with ``sampling`` other than "uniform"."""
     profile = resolve_profile(profile)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(overrides) - names)
@@ -466,4 +473,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
             kw[key] = tuple(kw[key])
     if "symmetry" not in overrides and kw.get("case", 1) != 1:
         kw["symmetry"] = "none"  # a profile's symmetry is case 1's (cases 2-3 have none); an explicit one is checked
+    if "mu_flip" not in overrides and kw.get("mu_flip") and (kw.get("symmetry", "none") == "none"
+                                                            or kw.get("sampling", "uniform") != "uniform"):
+        kw["mu_flip"] = False  # a profile's mu_flip needs its symmetry and uniform sampling; an explicit one is checked
     return TrainConfig(**kw).validate()

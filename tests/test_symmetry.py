@@ -183,6 +183,11 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
     make_config("smoke", symmetry="augment", obs_norm=True)  # augmentation alone works on raw samples
     # the cpu profile's symmetry applies to case 1 only; other cases get none unless it is asked for explicitly
     assert make_config("cpu").symmetry == "equivariant" and make_config("cpu", case=2).symmetry == "none"
+    # and so does its μ flip (which also needs uniform sampling); an explicit mu_flip is checked, not dropped
+    assert make_config("cpu").mu_flip and not make_config("cpu", case=2).mu_flip
+    assert not make_config("cpu", symmetry="none").mu_flip and not make_config("cpu", sampling="stratified").mu_flip
+    with pytest.raises(ValueError, match="mu_flip"):
+        make_config("cpu", sampling="stratified", mu_flip=True)
 
 
 @pytest.mark.parametrize("encoder,mu_flip", [("mlp", False), ("concat", False), ("mlp", True), ("concat", True)])
