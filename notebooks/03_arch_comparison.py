@@ -53,6 +53,13 @@
 # On `concat` (4 seeds) κ took the test mean from −0.524 to −0.498, the symmetry to −0.491, exploration 0.3
 # (instead of 0.1) to −0.485. More exploration (0.5, or FastTD3-style per-env noise scales `explore_noise_min`)
 # helped `concat` a little more but not the hypernetworks, so the profile keeps 0.3 (README, session 7).
+# Session 8 added two aimed at the hypernetworks. `mu_flip`: the other four elements of the symmetry group
+# (quarter-domain shift, plain reflection, …) map the problem at μ to the one at −μ, so every transition
+# also trains the policy at −μ and the actor is averaged over all 8 elements (π(g·y; −μ) = g·π(y; μ)).
+# `agent_kwargs.mu_dependent_init = 0.1`: the W heads' biases start as one shared fan-in-correct network and
+# the μ-dependent part at a tenth of its usual scale, so every μ starts from nearly the same network, as
+# `concat` does (with the paper's init the networks of μ = ±0.225 start with cosine ≈ −0.5). Together
+# they took seed 0 from −0.4904 to −0.4866 (MLP) and from −0.4930 to −0.4873 (KAN).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]

@@ -130,36 +130,23 @@ def test_group_average_is_equivariant_and_per_row_elements_match_the_scalar_form
     torch.testing.assert_close(sym.obs(y, g), rows)
 
 
-def test_augment_moves_obs_action_and_next_obs_by_the_same_element():
-    sym = KSSymmetry(64, 8)
+@pytest.mark.parametrize("mu_flip", [False, True])
+def test_augment_moves_obs_action_and_next_obs_by_the_same_element(mu_flip):
+    """…and μ: unchanged (the very tensor) without the flip; negated exactly on the flipping elements with it."""
+    sym = KSSymmetry(64, 8, mu_flip=mu_flip)
     B = 400
     y, y2, u = torch.randn(B, 64), torch.randn(B, 64), torch.rand(B, 8) * 2 - 1
-    batch = {"obs": y, "next_obs": y2, "action": u, "reward_n": torch.randn(B), "mu": torch.randn(B)}
+    batch = {"obs": y, "next_obs": y2, "action": u, "reward_n": torch.randn(B), "mu": torch.rand(B) * 20 - 10}
     out = sym.augment(batch, torch.Generator().manual_seed(0))
-    assert out["reward_n"] is batch["reward_n"] and out["mu"] is batch["mu"]
+    assert out["reward_n"] is batch["reward_n"] and (mu_flip or out["mu"] is batch["mu"])
     seen = set()
     for i in range(B):
-        g = next(g for g in range(4) if torch.equal(sym.obs(y[i:i + 1], g), out["obs"][i:i + 1]))
+        g = next(g for g in range(sym.order) if torch.equal(sym.obs(y[i:i + 1], g), out["obs"][i:i + 1]))
         seen.add(g)
         assert torch.equal(sym.obs(y2[i:i + 1], g), out["next_obs"][i:i + 1])
         assert torch.equal(sym.action(u[i:i + 1], g), out["action"][i:i + 1])
-    assert seen == {0, 1, 2, 3}
-
-
-def test_augment_with_mu_flip_negates_mu_exactly_on_the_flipping_elements():
-    sym = KSSymmetry(64, 8, mu_flip=True)
-    B = 400
-    y, y2, u = torch.randn(B, 64), torch.randn(B, 64), torch.rand(B, 8) * 2 - 1
-    mu = torch.rand(B) * 20 - 10
-    out = sym.augment({"obs": y, "next_obs": y2, "action": u, "mu": mu}, torch.Generator().manual_seed(0))
-    seen = set()
-    for i in range(B):
-        g = next(g for g in range(8) if torch.equal(sym.obs(y[i:i + 1], g), out["obs"][i:i + 1]))
-        seen.add(g)
-        assert torch.equal(sym.obs(y2[i:i + 1], g), out["next_obs"][i:i + 1])
-        assert torch.equal(sym.action(u[i:i + 1], g), out["action"][i:i + 1])
-        assert out["mu"][i] == (mu[i] if g < 4 else -mu[i])
-    assert seen == set(range(8))
+        assert out["mu"][i] == (batch["mu"][i] if g < 4 else -batch["mu"][i])
+    assert seen == set(range(sym.order))
 
 
 def test_config_refuses_symmetry_where_it_does_not_hold():
