@@ -125,9 +125,9 @@ class KSSymmetry:
         one GEMM per μ group over all images (a quarter of the calls of four separate passes)."""
         if (flipped is not None) != self.mu_flip:
             raise ValueError("flipped: the policy at −μ is required with mu_flip=True and refused without it")
-        out = policy(torch.stack([self.obs(y, g) for g in range(4)]))
-        total = sum(self.action_inverse(out[g], g) for g in range(4))
-        if flipped is not None:
-            out = flipped(torch.stack([self.obs(y, g) for g in range(4, 8)]))
-            total = total + sum(self.action_inverse(out[g - 4], g) for g in range(4, 8))
+        halves = [(policy, range(4))] + ([(flipped, range(4, 8))] if flipped is not None else [])
+        total = 0
+        for pi, elements in halves:
+            out = pi(torch.stack([self.obs(y, g) for g in elements]))
+            total = total + sum(self.action_inverse(out[i], g) for i, g in enumerate(elements))
         return total / self.order
