@@ -60,6 +60,7 @@ import torch.nn.functional as F
 from .paper import TABLE5
 
 ENCODERS = ("mlp", "fourier", "kan", "concat")
+PLAIN_PARTS = ("none", "actor", "critics")
 CRITICS = ("tqc", "td3")
 ACTOR_OUT = ("softsign", "tanh")
 HIDDEN_ACT = ("relu", "silu")
@@ -108,6 +109,9 @@ class HyperConfig:
     # μ̃-dependent part A z at ρ × its scale — the hypernetwork starts as nearly one network for all μ̃ (as
     # concat is) and Adam's steps on A move each μ̃'s weights ρ × as far
     mu_dependent_init: float = 1.0
+    # ablation that locates a gap between the hypernetworks and concat: "actor" / "critics" makes that part
+    # concat's plain MLP on [obs, μ̃] / [obs, action, μ̃] while the other stays a hypernetwork; "none" (paper)
+    plain_part: str = "none"
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -149,6 +153,10 @@ class HyperConfig:
         r = self.mu_dependent_init
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or not 0 < r <= 1:
             bad("mu_dependent_init", "a float in (0, 1] (1: the paper's fully μ-dependent init)")
+        if self.plain_part not in PLAIN_PARTS:
+            bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
+        if self.encoder == "concat" and self.plain_part != "none":
+            bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
 
     @property
     def z_dim(self) -> int:
@@ -684,13 +692,18 @@ class CachedPolicy:
 
 
 class HyperAgent(nn.Module):
-    """Actor hypernetwork + two critic hypernetworks (no target copies; see :func:`polyak_update`)."""
+    """Actor hypernetwork + two critic hypernetworks (no target copies; see :func:`polyak_update`).
+
+    With ``cfg.plain_part`` "actor" / "critics" that part is concat's plain MLP instead (an ablation)."""
 
     def __init__(self, cfg: HyperConfig):
         super().__init__()
         self.config = cfg
-        self.actor_hyper = HyperNetwork(cfg.actor_layers, cfg)
-        self.critic_hypers = nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg) for _ in range(2))
+        self._plain_actor = cfg.plain_part == "actor"
+        self._plain_critics = cfg.plain_part == "critics"
+        self.actor_hyper = _plain_actor(cfg) if self._plain_actor else HyperNetwork(cfg.actor_layers, cfg)
+        self.critic_hypers = _plain_critics(cfg) if self._plain_critics else \
+            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg) for _ in range(2))
 
     # parameter groups for the two AdamW optimisers
     def actor_parameters(self) -> Iterator[nn.Parameter]:
@@ -700,13 +713,18 @@ class HyperAgent(nn.Module):
         return (p for p in self.critic_hypers.parameters() if p.requires_grad)
 
     # weight generation (run on unique μ̃ only)
-    def actor_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> GroupedWeights:
+    def actor_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> Optional[GroupedWeights]:
         """Actor weights for the μ̃ values given (deduplicated and sorted first unless ``presorted=True``, which
-        promises a 1-D ascending tensor without repeats and skips ``torch.unique``, a host sync on CUDA)."""
+        promises a 1-D ascending tensor without repeats and skips ``torch.unique``, a host sync on CUDA).
+        None for a plain actor (nothing to generate)."""
+        if self._plain_actor:
+            return None
         return self.actor_hyper(_unique_sorted(mu_tilde_unique, presorted))
 
-    def critic_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> List[GroupedWeights]:
-        """Both critics' weights (``presorted`` as in :meth:`actor_weights`)."""
+    def critic_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> List[Optional[GroupedWeights]]:
+        """Both critics' weights (``presorted`` as in :meth:`actor_weights`; [None, None] for plain critics)."""
+        if self._plain_critics:
+            return [None, None]
         mu = _unique_sorted(mu_tilde_unique, presorted)
         return [h(mu) for h in self.critic_hypers]
 
@@ -716,6 +734,8 @@ class HyperAgent(nn.Module):
     def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None, groups=None) -> torch.Tensor:
         cfg = self.config
         _check_batch("obs", obs, cfg.obs_dim, images=True)
+        if self._plain_actor:
+            return _plain_act(self.actor_hyper, cfg, obs, mu_tilde)
         mu = _mu_vector(mu_tilde, obs.shape[-2])
         if weights is None:
             weights = self.actor_weights(mu)
@@ -724,6 +744,8 @@ class HyperAgent(nn.Module):
     def q_values(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
                  groups=None) -> torch.Tensor:
         """(2, B, M) quantiles (TQC, M = n_quantiles) or (2, B, 1) values (TD3)."""
+        if self._plain_critics:
+            return torch.stack(_plain_q(self.critic_hypers, self.config, obs, actions, mu_tilde))
         x, mu = self._critic_input(obs, actions, mu_tilde)
         if weights is None:
             weights = self.critic_weights(mu)
@@ -735,6 +757,8 @@ class HyperAgent(nn.Module):
     def q1(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
            groups=None) -> torch.Tensor:
         """Critic 1 only, (B, M): the actor objective needs no critic-2 evaluation."""
+        if self._plain_critics:
+            return _plain_q(self.critic_hypers[:1], self.config, obs, actions, mu_tilde)[0]
         x, mu = self._critic_input(obs, actions, mu_tilde)
         w = self.critic_hypers[0](_unique_sorted(mu)) if weights is None else weights[0]
         return apply_generated(x, mu, [w], [a for _, _, a in self.config.critic_layers], groups)[0]
@@ -767,19 +791,46 @@ def _unique_sorted(mu: torch.Tensor, presorted: bool = False) -> torch.Tensor:
     return torch.unique(mu.reshape(-1))  # sorted; cheap no-op on already-unique input
 
 
+# plain MLPs on [input, μ̃]: concat's networks, and HyperAgent's plain part (cfg.plain_part)
+def _plain_actor(cfg: HyperConfig) -> nn.Sequential:
+    act = nn.ReLU if cfg.hidden_act == "relu" else nn.SiLU
+    return nn.Sequential(nn.Linear(cfg.obs_dim + 1, cfg.hidden), act(), nn.Linear(cfg.hidden, cfg.act_dim),
+                         nn.Softsign() if cfg.actor_out == "softsign" else nn.Tanh())
+
+
+def _plain_critics(cfg: HyperConfig) -> nn.ModuleList:
+    act = nn.ReLU if cfg.hidden_act == "relu" else nn.SiLU
+    return nn.ModuleList(nn.Sequential(nn.Linear(cfg.obs_dim + cfg.act_dim + 1, cfg.hidden), act(),
+                                       nn.Linear(cfg.hidden, cfg.critic_out)) for _ in range(2))
+
+
+def _mu_column(cfg: HyperConfig, mu_tilde, obs) -> torch.Tensor:
+    """μ̃ as an input column, scaled to unit std: raw μ̃ (|μ̃| ≤ 11) swamped the z-scored state inputs
+    (measured: plain TD3 test mean −1.00 with raw μ̃ against −0.56 with μ̃/10, README "Networks")."""
+    return (_mu_vector(mu_tilde, obs.shape[-2]).to(obs.dtype) * cfg.concat_mu_scale)[:, None]
+
+
+def _plain_act(net: nn.Module, cfg: HyperConfig, obs, mu_tilde) -> torch.Tensor:
+    """``obs`` (B, obs_dim) or (k, B, obs_dim) images of one batch."""
+    mu = _mu_column(cfg, mu_tilde, obs)
+    return net(torch.cat([obs, mu if obs.dim() == 2 else mu.expand(obs.shape[0], -1, -1)], -1))
+
+
+def _plain_q(nets, cfg: HyperConfig, obs, actions, mu_tilde) -> List[torch.Tensor]:
+    _check_batch("obs", obs, cfg.obs_dim)
+    _check_batch("actions", actions, cfg.act_dim, obs.shape[0])
+    x = torch.cat([obs, actions, _mu_column(cfg, mu_tilde, obs)], 1)
+    return [net(x) for net in nets]
+
+
 class ConcatAgent(nn.Module):
     """Non-hypernetwork baseline: plain MLPs on [obs, μ̃] (65→256→8) and [obs, action, μ̃] (73→256→M)."""
 
     def __init__(self, cfg: HyperConfig):
         super().__init__()
         self.config = cfg
-        h = cfg.hidden
-        act = nn.ReLU if cfg.hidden_act == "relu" else nn.SiLU
-        self.actor_net = nn.Sequential(nn.Linear(cfg.obs_dim + 1, h), act(), nn.Linear(h, cfg.act_dim),
-                                       nn.Softsign() if cfg.actor_out == "softsign" else nn.Tanh())
-        self.critic_nets = nn.ModuleList(
-            nn.Sequential(nn.Linear(cfg.obs_dim + cfg.act_dim + 1, h), act(), nn.Linear(h, cfg.critic_out))
-            for _ in range(2))
+        self.actor_net = _plain_actor(cfg)
+        self.critic_nets = _plain_critics(cfg)
         # attribute names shared with HyperAgent so trainer code can address the parts uniformly
         self.actor_hyper = self.actor_net
         self.critic_hypers = self.critic_nets
@@ -796,25 +847,16 @@ class ConcatAgent(nn.Module):
     def critic_weights(self, mu_tilde_unique, presorted=False):
         return [None, None]
 
-    def _mu_column(self, mu_tilde, obs):
-        """μ̃ as an input column, scaled to unit std: raw μ̃ (|μ̃| ≤ 11) swamped the z-scored state inputs
-        (measured: plain TD3 test mean −1.00 with raw μ̃ against −0.56 with μ̃/10, README "Networks")."""
-        return (_mu_vector(mu_tilde, obs.shape[-2]).to(obs.dtype) * self.config.concat_mu_scale)[:, None]
-
     # ``weights`` and ``groups`` are accepted for a uniform interface and ignored (nothing is generated)
     def act(self, obs, mu_tilde, weights=None, groups=None):
         _check_batch("obs", obs, self.config.obs_dim, images=True)
-        mu = self._mu_column(mu_tilde, obs)
-        return self.actor_net(torch.cat([obs, mu if obs.dim() == 2 else mu.expand(obs.shape[0], -1, -1)], -1))
+        return _plain_act(self.actor_net, self.config, obs, mu_tilde)
 
     def q_values(self, obs, actions, mu_tilde, weights=None, groups=None):
-        _check_batch("obs", obs, self.config.obs_dim)
-        _check_batch("actions", actions, self.config.act_dim, obs.shape[0])
-        x = torch.cat([obs, actions, self._mu_column(mu_tilde, obs)], 1)
-        return torch.stack([net(x) for net in self.critic_nets])
+        return torch.stack(_plain_q(self.critic_nets, self.config, obs, actions, mu_tilde))
 
     def q1(self, obs, actions, mu_tilde, weights=None, groups=None):
-        return self.critic_nets[0](torch.cat([obs, actions, self._mu_column(mu_tilde, obs)], 1))
+        return _plain_q(self.critic_nets[:1], self.config, obs, actions, mu_tilde)[0]
 
     def policy_for(self, mu_tilde_per_env):
         return CachedPolicy(self, mu_tilde_per_env)

@@ -360,6 +360,37 @@ def test_concat_agent_api():
     torch.testing.assert_close(agent.q1(obs, a, mu), q[0])
 
 
+@pytest.mark.parametrize("plain", ["actor", "critics"])
+def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
+    """plain_part swaps one part for concat's plain MLP: with concat's and a hypernetwork agent's weights copied
+    in, that part computes what concat computes and the other part what the hypernetwork agent computes."""
+    torch.manual_seed(8)
+    kw = dict(hidden=16, widths=(8, 16))
+    hyb, hyper, concat = build_agent("mlp", plain_part=plain, **kw), build_agent("mlp", **kw), build_agent("concat", **kw)
+    with torch.no_grad():
+        plain_src, plain_dst = (concat.actor_net, hyb.actor_hyper) if plain == "actor" else (concat.critic_nets, hyb.critic_hypers)
+        hyper_src, hyper_dst = (hyper.critic_hypers, hyb.critic_hypers) if plain == "actor" else (hyper.actor_hyper, hyb.actor_hyper)
+        plain_dst.load_state_dict(plain_src.state_dict())
+        hyper_dst.load_state_dict(hyper_src.state_dict())
+    obs, act, mu = torch.randn(6, 64), torch.rand(6, 8) * 2 - 1, torch.tensor([0.0, 1.0, 1.0, 2.0, 0.0, 3.0])
+    actor_ref, critic_ref = (concat, hyper) if plain == "actor" else (hyper, concat)
+    torch.testing.assert_close(hyb.act(obs, mu), actor_ref.act(obs, mu))
+    torch.testing.assert_close(hyb.q_values(obs, act, mu, hyb.critic_weights(mu)), critic_ref.q_values(obs, act, mu))
+    torch.testing.assert_close(hyb.q1(obs, act, mu), critic_ref.q1(obs, act, mu))
+    torch.testing.assert_close(hyb.policy_for(mu)(obs), actor_ref.act(obs, mu).detach())
+    assert (hyb.actor_weights(mu) is None) == (plain == "actor")
+    assert (hyb.critic_weights(mu)[0] is None) == (plain == "critics")
+    # the two parameter groups still partition the trainables, and the plain part gets gradient
+    ids_a, ids_c = {id(p) for p in hyb.actor_parameters()}, {id(p) for p in hyb.critic_parameters()}
+    assert not ids_a & ids_c and ids_a | ids_c == {id(p) for p in hyb.parameters() if p.requires_grad}
+    hyb.q_values(obs, hyb.act(obs, mu), mu).mean().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in plain_dst.parameters())
+    with pytest.raises(ValueError, match="plain_part"):
+        build_agent("mlp", plain_part="both")
+    with pytest.raises(ValueError, match="plain_part"):
+        build_agent("concat", plain_part=plain)
+
+
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
 def test_tanh_actor_output(encoder):
     torch.manual_seed(7)
