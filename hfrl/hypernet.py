@@ -112,6 +112,11 @@ class HyperConfig:
     # ablation that locates a gap between the hypernetworks and concat: "actor" / "critics" makes that part
     # concat's plain MLP on [obs, μ̃] / [obs, action, μ̃] while the other stays a hypernetwork; "none" (paper)
     plain_part: str = "none"
+    # learning-rate multiplier of the parameters through which the generated weights depend on μ̃ (encoder, head
+    # matrices A, KAN β and basis); the heads' biases c — the part every μ̃ shares — keep the full lr. 1 (paper):
+    # one lr for all. Adam moves every entry of A by ≈ lr per step, so each μ̃'s generated weights move
+    # gain/σ · lr · Σ|z| ≈ 10 × as far as a concat weight (session 8)
+    mu_dependent_lr: float = 1.0
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -153,6 +158,9 @@ class HyperConfig:
         r = self.mu_dependent_init
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or not 0 < r <= 1:
             bad("mu_dependent_init", "a float in (0, 1] (1: the paper's fully μ-dependent init)")
+        k = self.mu_dependent_lr
+        if not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k) or not 0 < k <= 1:
+            bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
         if self.plain_part not in PLAIN_PARTS:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
@@ -860,6 +868,25 @@ class ConcatAgent(nn.Module):
 
     def policy_for(self, mu_tilde_per_env):
         return CachedPolicy(self, mu_tilde_per_env)
+
+
+def optimiser_groups(agent: nn.Module, part: str, lr: float) -> List[dict]:
+    """AdamW parameter groups of ``part`` ("actor" | "critics") at learning rate ``lr``: one group, or with
+    ``config.mu_dependent_lr`` k < 1 two — the hypernetworks' head biases (shared by every μ̃) at ``lr`` and
+    everything else of the hypernetworks (encoder, head matrices, KAN β/basis) at k · ``lr``; plain parts
+    (concat, ``plain_part``) are all in the first group."""
+    if part not in ("actor", "critics"):
+        raise ValueError(f"part must be 'actor' or 'critics', got {part!r}")
+    params = list(agent.actor_parameters() if part == "actor" else agent.critic_parameters())
+    k = agent.config.mu_dependent_lr
+    if k == 1:
+        return [{"params": params, "lr": lr}]
+    root = agent.actor_hyper if part == "actor" else agent.critic_hypers
+    dependent = {id(p) for net in root.modules() if isinstance(net, HyperNetwork) for p in net.parameters()}
+    dependent -= {id(h.bias) for net in root.modules() if isinstance(net, HyperNetwork) for h in net.heads.heads}
+    groups = [{"params": [p for p in params if id(p) not in dependent], "lr": lr},
+              {"params": [p for p in params if id(p) in dependent], "lr": lr * k}]
+    return [g for g in groups if g["params"]]
 
 
 def build_agent(encoder: str = "mlp", critic: str = "tqc", device: Union[str, torch.device, None] = None,

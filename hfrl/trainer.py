@@ -51,7 +51,7 @@ from . import critics as C
 from . import runs
 from .config import TrainConfig
 from .env import KSControlEnv
-from .hypernet import GroupedWeights, batch_groups, build_agent, polyak_update
+from .hypernet import GroupedWeights, batch_groups, build_agent, optimiser_groups, polyak_update
 from .normalizers import RewardScaler, RunningMeanStd
 from .replay import NStepReplay
 from .symmetry import KSSymmetry
@@ -70,7 +70,7 @@ def resolve_device(device: str) -> torch.device:
 def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW with the fused kernel (one pass over all tensors; CPU and CUDA) — torch's default on CPU is a
     per-tensor loop, measured 4.1x slower over the paper-scale critics, 0.29 vs 0.07 s per step
-    (benchmarks/update_step.py --optimizers)."""
+    (benchmarks/update_step.py --optimizers). ``params``: tensors or param-group dicts (their own "lr")."""
     return torch.optim.AdamW(list(params), lr=lr, weight_decay=weight_decay, fused=True)
 
 
@@ -173,8 +173,10 @@ class Trainer:
             if self._strat_mu is not None:
                 self._groups = batch_groups(self._strat_mu, self.mu_all)
         self._build_loss_fns()
-        self.opt_actor = adamw(self.agent.actor_parameters(), cfg.actor_lr, cfg.weight_decay)
-        self.opt_critic = adamw(self.agent.critic_parameters(), cfg.critic_lr, cfg.weight_decay)
+        # agent_kwargs.mu_dependent_lr < 1: a second group at a lower lr (hypernet.optimiser_groups); with
+        # eta_min = lr_final_fraction = 0 (validated) the cosine schedule keeps the groups' lr ratio
+        self.opt_actor = adamw(optimiser_groups(self.agent, "actor", cfg.actor_lr), cfg.actor_lr, cfg.weight_decay)
+        self.opt_critic = adamw(optimiser_groups(self.agent, "critics", cfg.critic_lr), cfg.critic_lr, cfg.weight_decay)
         n_updates = max(1, (cfg.vector_steps - cfg.learning_starts_steps + 1) * cfg.gs)
         self.sched_critic = torch.optim.lr_scheduler.CosineAnnealingLR(
             self.opt_critic, T_max=n_updates, eta_min=cfg.critic_lr * cfg.lr_final_fraction)

@@ -391,6 +391,39 @@ def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
         build_agent("concat", plain_part=plain)
 
 
+@pytest.mark.parametrize("enc", ["mlp", "kan"])
+def test_mu_dependent_lr_groups(enc):
+    """optimiser_groups: the head biases (shared by every μ̃) at lr, all other hypernetwork parameters at k·lr;
+    Adam's first step moves every entry with a gradient by its group's lr (m̂/√v̂ = sign g), so the μ-dependent
+    parameters move k × as far."""
+    from hfrl.hypernet import optimiser_groups
+    torch.manual_seed(9)
+    agent = build_agent(enc, mu_dependent_lr=0.1, hidden=16, widths=(8, 16))
+    groups = optimiser_groups(agent, "actor", 1e-3)
+    shared = {id(h.bias) for h in agent.actor_hyper.heads.heads}
+    assert [g["lr"] for g in groups] == [1e-3, 1e-4]
+    assert {id(p) for p in groups[0]["params"]} == shared
+    assert {id(p) for g in groups for p in g["params"]} == {id(p) for p in agent.actor_parameters()}
+    assert {id(p) for p in agent.actor_hyper.encoder.parameters()} <= {id(p) for p in groups[1]["params"]}
+    before = [[p.detach().clone() for p in g["params"]] for g in groups]
+    opt = torch.optim.AdamW(groups, lr=1e-3, weight_decay=0.0)
+    obs, mu = torch.randn(6, 64), torch.tensor([0.0, 1.0, 1.0, 2.0, 0.0, 3.0])
+    agent.act(obs, mu).square().sum().backward()
+    opt.step()
+    for g, b in zip(groups, before):
+        for p, p0 in zip(g["params"], b):
+            moved = (p.detach() - p0).abs()[p.grad.abs() > 1e-6]
+            if moved.numel():
+                torch.testing.assert_close(moved, torch.full_like(moved, g["lr"]), rtol=1e-2, atol=1e-3 * g["lr"])
+    one = optimiser_groups(build_agent(enc, hidden=16, widths=(8, 16)), "critics", 1e-3)  # k = 1: one group
+    assert len(one) == 1 and one[0]["lr"] == 1e-3
+    assert len(optimiser_groups(build_agent("concat", mu_dependent_lr=0.1), "critics", 1e-3)) == 1
+    with pytest.raises(ValueError, match="mu_dependent_lr"):
+        build_agent(enc, mu_dependent_lr=0.0)
+    with pytest.raises(ValueError, match="part"):
+        optimiser_groups(agent, "critic", 1e-3)
+
+
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
 def test_tanh_actor_output(encoder):
     torch.manual_seed(7)
