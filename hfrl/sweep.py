@@ -169,10 +169,21 @@ def _tick(bar, record):
 
 
 # ---------------------------------------------------------------------------------------------- tables
+def policy_label(cfg: TrainConfig) -> str:
+    """Table/legend name of a run's policy: the encoder ("mlp", …, "concat"), or for the ``plain_part``
+    ablation which part is concat's plain MLP ("mlp actor + plain critics", "plain actor + mlp critics")."""
+    part = cfg.agent_kwargs.get("plain_part", "none")
+    if part == "critics":
+        return f"{cfg.encoder} actor + plain critics"
+    if part == "actor":
+        return f"plain actor + {cfg.encoder} critics"
+    return cfg.encoder
+
+
 def run_summary(cfg: TrainConfig) -> Dict[str, Any]:
     """One tidy row for a run: config columns, status, final train/eval returns, test statistics."""
     store = runs.RunStore(runs.run_dir_for(cfg))
-    row: Dict[str, Any] = {"encoder": cfg.encoder, "critic": cfg.critic, "gs": cfg.gs, "seed": cfg.seed,
+    row: Dict[str, Any] = {"policy": policy_label(cfg), "encoder": cfg.encoder, "critic": cfg.critic, "gs": cfg.gs, "seed": cfg.seed,
                            "case": cfg.case, "run_dir": str(store.path)}
     metrics = store.read_metrics() if store.path.exists() else []
     test = store.read_test() if store.is_complete() else None

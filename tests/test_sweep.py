@@ -28,6 +28,18 @@ def test_expand_grid_products_and_validates():
         sweep.expand_grid("smoke", {"encoder": "mlp"})
 
 
+def test_policy_label_names_the_plain_part():
+    assert sweep.policy_label(make_config("smoke", encoder="kan")) == "kan"
+    assert sweep.policy_label(make_config("smoke", encoder="concat")) == "concat"
+    assert sweep.policy_label(make_config("smoke", encoder="kan", agent_kwargs={"plain_part": "critics"})) \
+        == "kan actor + plain critics"
+    assert sweep.policy_label(make_config("smoke", encoder="mlp", agent_kwargs={"plain_part": "actor"})) \
+        == "plain actor + mlp critics"
+    # the table carries it, so results can be grouped by policy
+    assert sweep.run_summary(make_config("smoke", encoder="mlp", agent_kwargs={"plain_part": "actor"}))["policy"] \
+        == "plain actor + mlp critics"
+
+
 def test_local_sweep_trains_then_reuses_cache_and_isolates_failures(runs_dir):
     good = sweep.expand_grid("smoke", {"seed": [0, 1]}, encoder="concat", **TINY)
     bad = make_config("smoke", encoder="concat", env_kwargs={"no_such_env_option": 1}, **TINY)  # fails at run time
