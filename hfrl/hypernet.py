@@ -109,6 +109,9 @@ class HyperConfig:
     # μ̃-dependent part A z at ρ × its scale — the hypernetwork starts as nearly one network for all μ̃ (as
     # concat is) and Adam's steps on A move each μ̃'s weights ρ × as far
     mu_dependent_init: float = 1.0
+    # std of the generated W_ℓ at init in units of 1/√fan_in: 1 (fan-in-correct, reference-facts); 1/√3 is
+    # torch's nn.Linear default, which concat's plain MLPs use
+    init_gain: float = 1.0
     # ablation that locates a gap between the hypernetworks and concat: "actor" / "critics" makes that part
     # concat's plain MLP on [obs, μ̃] / [obs, action, μ̃] while the other stays a hypernetwork; "none" (paper)
     plain_part: str = "none"
@@ -158,6 +161,9 @@ class HyperConfig:
         r = self.mu_dependent_init
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or not 0 < r <= 1:
             bad("mu_dependent_init", "a float in (0, 1] (1: the paper's fully μ-dependent init)")
+        g = self.init_gain
+        if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g) or g <= 0:
+            bad("init_gain", "a finite float > 0 (1: fan-in-correct)")
         k = self.mu_dependent_lr
         if not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k) or not 0 < k <= 1:
             bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
@@ -466,8 +472,9 @@ class AffineHeads(nn.Module):
         self.heads = nn.ModuleList()
         rho = cfg.mu_dependent_init
         for fi, fo, _ in layers:
-            shared = None if rho == 1 else math.sqrt(1.0 - rho * rho) / math.sqrt(fi)  # std of the μ-shared part
-            self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho / math.sqrt(fi), zero_bias=True,
+            g = cfg.init_gain / math.sqrt(fi)  # std of the generated W
+            shared = None if rho == 1 else math.sqrt(1.0 - rho * rho) * g  # std of the μ-shared part
+            self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho * g, zero_bias=True,
                                        bias_std=shared))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.b_init_std, zero_bias=True))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.s_init_std, zero_bias=True))

@@ -95,12 +95,12 @@ def test_concat_and_td3_counts():
 MU_INIT = torch.linspace(-11.2, 11.2, 15)  # μ ∈ [-0.25, 0.25] scaled to μ̃
 
 
-def _check_init(agent):
+def _check_init(agent, gain=1.0):
     with torch.no_grad():
         nets = [agent.actor_weights(MU_INIT)] + agent.critic_weights(MU_INIT)
     for w in nets:
         for W, b, s in w.layers:
-            ratio = W.flatten(1).std(1) * math.sqrt(W.shape[-1])  # per μ̃: std(W) · √fan_in
+            ratio = W.flatten(1).std(1) * math.sqrt(W.shape[-1]) / gain  # per μ̃: std(W) · √fan_in / gain
             assert ratio.min() > 0.5 and ratio.max() < 2.0, ratio
             assert (s - 1).abs().max() < 0.1
             assert b.abs().max() < 0.1
@@ -119,6 +119,23 @@ def test_init_fan_in_correct_full_size(full_agents, enc):
 def test_init_fan_in_correct_small_width(enc):
     torch.manual_seed(1)
     _check_init(build_agent(enc, widths=(32, 64, 128)))
+
+
+@pytest.mark.parametrize("rho", [1.0, 0.1])
+def test_init_gain_scales_the_generated_weights(rho):
+    """init_gain g: std(W) = g/√fan_in, for the μ-dependent and the shared init alike, and exactly g × the
+    gain-1 weights of the same seed (only the heads' output scales change)."""
+    torch.manual_seed(1)
+    ref = _check_init(build_agent("mlp", widths=(32, 64), mu_dependent_init=rho))
+    torch.manual_seed(1)
+    low = _check_init(build_agent("mlp", widths=(32, 64), mu_dependent_init=rho, init_gain=3 ** -0.5), gain=3 ** -0.5)
+    for w_ref, w_low in zip(ref, low):
+        for (W1, b1, s1), (W2, b2, s2) in zip(w_ref.layers, w_low.layers):
+            torch.testing.assert_close(W2, W1 * 3 ** -0.5)
+            torch.testing.assert_close(b2, b1)
+            torch.testing.assert_close(s2, s1)
+    with pytest.raises(ValueError, match="init_gain"):
+        build_agent("mlp", init_gain=0.0)
 
 
 def _cos_far_mu(W):
