@@ -112,6 +112,9 @@ class HyperConfig:
     # std of the generated W_ℓ at init in units of 1/√fan_in: 1 (fan-in-correct, reference-facts); 1/√3 is
     # torch's nn.Linear default, which concat's plain MLPs use
     init_gain: float = 1.0
+    # the generated critics also take μ̃ (× concat_mu_scale) as an input, as concat's critics do: Q can then
+    # vary with μ̃ through one input column, not only through the generated weights (not in the paper)
+    critic_mu_input: bool = False
     # ablation that locates a gap between the hypernetworks and concat: "actor" / "critics" makes that part
     # concat's plain MLP on [obs, μ̃] / [obs, action, μ̃] while the other stays a hypernetwork; "none" (paper)
     plain_part: str = "none"
@@ -167,6 +170,8 @@ class HyperConfig:
         k = self.mu_dependent_lr
         if not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k) or not 0 < k <= 1:
             bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
+        if not isinstance(self.critic_mu_input, bool):
+            bad("critic_mu_input", "True or False")
         if self.plain_part not in PLAIN_PARTS:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
@@ -187,7 +192,8 @@ class HyperConfig:
 
     @property
     def critic_layers(self) -> List[Tuple[int, int, str]]:
-        return [(self.obs_dim + self.act_dim, self.hidden, self.hidden_act), (self.hidden, self.critic_out, "identity")]
+        fan_in = self.obs_dim + self.act_dim + int(self.critic_mu_input)
+        return [(fan_in, self.hidden, self.hidden_act), (self.hidden, self.critic_out, "identity")]
 
 
 def make_config(encoder: str = "mlp", critic: str = "tqc", **overrides) -> HyperConfig:
@@ -782,7 +788,8 @@ class HyperAgent(nn.Module):
         cfg = self.config
         _check_batch("obs", obs, cfg.obs_dim)
         _check_batch("actions", actions, cfg.act_dim, obs.shape[0])
-        return torch.cat([obs, actions], 1), _mu_vector(mu_tilde, obs.shape[0])
+        x = [obs, actions, _mu_column(cfg, mu_tilde, obs)] if cfg.critic_mu_input else [obs, actions]
+        return torch.cat(x, 1), _mu_vector(mu_tilde, obs.shape[0])
 
     def policy_for(self, mu_tilde_per_env: torch.Tensor) -> CachedPolicy:
         return CachedPolicy(self, mu_tilde_per_env)

@@ -377,6 +377,29 @@ def test_concat_agent_api():
     torch.testing.assert_close(agent.q1(obs, a, mu), q[0])
 
 
+def test_critic_mu_input_is_one_more_input_column():
+    """critic_mu_input: the generated critic's first layer takes [obs, action, μ̃ · concat_mu_scale] — checked
+    against the generated weights applied by hand — and its μ̃ column changes Q."""
+    torch.manual_seed(10)
+    agent = build_agent("mlp", critic_mu_input=True, hidden=16, widths=(8, 16), hidden_act="silu").eval()
+    obs, act, mu = torch.randn(5, 64), torch.rand(5, 8) * 2 - 1, torch.tensor([0.0, 1.0, 1.0, 2.0, 3.0])
+    w = agent.critic_weights(mu)[0]  # eval(): no power iteration, so every generation gives the same weights
+    assert w.layers[0][0].shape[-1] == 64 + 8 + 1
+    x = torch.cat([obs, act, mu[:, None] * agent.config.concat_mu_scale], 1)
+    idx = w.index_of(mu)
+    (W1, b1, s1), (W2, b2, s2) = w.layers
+    h = F.silu(s1[idx] * torch.einsum("boi,bi->bo", W1[idx], x) + b1[idx])
+    ref = s2[idx] * torch.einsum("boi,bi->bo", W2[idx], h) + b2[idx]
+    torch.testing.assert_close(agent.q1(obs, act, mu), ref)
+    with torch.no_grad():  # the μ̃ column's weights matter: zeroing them in the generated W changes Q
+        W1z = W1.clone()
+        W1z[..., -1] = 0
+    h0 = F.silu(s1[idx] * torch.einsum("boi,bi->bo", W1z[idx], x) + b1[idx])
+    assert not torch.allclose(s2[idx] * torch.einsum("boi,bi->bo", W2[idx], h0) + b2[idx], ref)
+    with pytest.raises(ValueError, match="critic_mu_input"):
+        build_agent("mlp", critic_mu_input=1)
+
+
 @pytest.mark.parametrize("plain", ["actor", "critics"])
 def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
     """plain_part swaps one part for concat's plain MLP: with concat's and a hypernetwork agent's weights copied
