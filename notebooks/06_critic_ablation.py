@@ -143,3 +143,24 @@ for e in encoders:
                  f"{pa - full:+.4f}.")
 atomic_write(figures_dir() / f"06_verdict_case{case}_{profile}.md", text + "\n")
 print(text)
+
+# %% [markdown]
+# ## How close does each variant's actor settle to LQR's action, and can its critics see the rest?
+# As in notebook 03's last section (`sweep.action_value_check`, first seed): at the closed-loop steady state
+# a policy reaches at μ, `offset_to_lqr` is the distance of its action from LQR's there. The action is then
+# moved by ε towards LQR's; `true_dQ` is the simulated change of the discounted return, `critic_dQ` the run's
+# own critics' prediction of it. An actor climbs its critic until the critic stops resolving the step, so a
+# finer critic leaves a smaller offset.
+
+# %%
+rows = []
+for name in labels:
+    cfg = next(c for c in configs if sweep.policy_label(c) == name and c.seed == seeds[0])
+    if sweep.load_test(cfg) is None:
+        continue
+    for m in (0.0, 0.225):
+        chk = sweep.action_value_check(cfg, m)
+        for eps, tq, cq in zip(chk["eps"], chk["true_dq"], chk["critic_dq"]):
+            rows.append({"policy": name, "mu": m, "offset_to_lqr": chk["offset"], "eps": eps, "true_dQ": tq,
+                         "critic_dQ": cq})
+print(plots.save_table(pd.DataFrame(rows), f"06_action_value_case{case}_{profile}", floatfmt="{:.2e}"))
