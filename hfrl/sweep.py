@@ -105,12 +105,18 @@ def _submitit_executor(kind: str, slurm: Mapping[str, Any], n_jobs: int):
 
 
 def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: int = 1,
-              slurm: Optional[Mapping[str, Any]] = None, force: bool = False, progress: bool = True):
+              slurm: Optional[Mapping[str, Any]] = None, force: bool = False, progress: bool = True,
+              profile: Optional[str] = None):
     """Run every config not complete yet, then return :func:`results_table` of all of them.
 
+    ``executor="auto"`` (the notebooks' default): "process" for the ``cpu`` ``profile`` (one torch thread per
+    run, ``workers`` at a time), "local" otherwise. ``slurm`` entries that are None are dropped (unset).
     Failed runs appear with ``status == "failed"`` and ``error``/``log`` columns; a summary is printed."""
+    if executor == "auto":
+        executor = "process" if profile == "cpu" else "local"
+    slurm = {k: v for k, v in (slurm or {}).items() if v is not None}
     if executor not in EXECUTORS:
-        raise ValueError(f"executor must be one of {EXECUTORS}, got {executor!r}")
+        raise ValueError(f"executor must be 'auto' or one of {EXECUTORS}, got {executor!r}")
     if not (isinstance(workers, int) and workers >= 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     configs = [c.validate() for c in configs]

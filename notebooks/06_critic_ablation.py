@@ -74,11 +74,8 @@ print(f"profile {profile}: {len(configs)} runs, {len(labels)} policies × seeds 
 # ## Train (or load) every run, and evaluate the baselines on the same test protocol
 
 # %%
-if executor == "auto":
-    executor = "process" if profile == "cpu" else "local"
 slurm = {"partition": slurm_partition, "gpus_per_node": slurm_gpus_per_node, "timeout_min": slurm_timeout_min}
-slurm = {k: v for k, v in slurm.items() if v is not None}
-table = sweep.run_sweep(configs, executor=executor, workers=workers, slurm=slurm, force=force)
+table = sweep.run_sweep(configs, executor=executor, workers=workers, slurm=slurm, force=force, profile=profile)
 baselines = sweep.baseline_results(configs[0])
 table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 

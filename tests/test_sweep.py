@@ -53,6 +53,9 @@ def test_local_sweep_trains_then_reuses_cache_and_isolates_failures(runs_dir):
     again = sweep.run_sweep(good, executor="local", progress=False)
     assert [os.path.getmtime(os.path.join(d, "checkpoint.pt")) for d in again["run_dir"]] == ck
     assert list(again["test_mean"]) == list(table["test_mean"].iloc[:2])
+    # executor "auto" outside the cpu profile is the local path; unset (None) slurm entries are dropped
+    auto = sweep.run_sweep(good, executor="auto", profile="smoke", slurm={"partition": None}, progress=False)
+    assert list(auto["test_mean"]) == list(table["test_mean"].iloc[:2])
 
 
 def test_submitit_local_executor_runs_the_same_code_path(runs_dir):
