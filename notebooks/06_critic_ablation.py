@@ -118,7 +118,7 @@ for ax, e in zip(axes[0], encoders):
     plots.test_profile(ax, {n: tests[n] for n in names}, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"],
                        title=f"{e}: test return − LQR's")
     ax.legend(fontsize=7)
-fig.suptitle(f"Hypernetwork actor vs critics, case {case}, {critic.upper()}, GS {gs}, profile {profile}")
+fig.suptitle(f"Hypernetwork actor vs critics, case {case}, {critic.upper()}, GS {gs}, profile {profile}", y=1.03)
 plots.save(fig, f"06_critic_ablation_case{case}_{profile}")
 
 # %% [markdown]
