@@ -30,6 +30,9 @@ the head's init scale (reference-facts "Initialisation warning"). Each head ther
 shape-derived gain so the generated weights start fan-in-correct: std(W_ℓ) ≈ 1/√fan_in, s_ℓ ≈ 1 ± 0.01,
 b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (not in the paper) starts the W heads'
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
+``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
+default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input`` and
+``mu_dependent_lr`` (see :class:`HyperConfig`; README "What we tried", session 9, and notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -176,6 +179,8 @@ class HyperConfig:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
             bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
+        if self.critic_mu_input and (self.encoder == "concat" or self.plain_part == "critics"):
+            bad("critic_mu_input", "False with plain critics (encoder 'concat' or plain_part 'critics' see μ̃ already)")
 
     @property
     def z_dim(self) -> int:

@@ -398,6 +398,9 @@ def test_critic_mu_input_is_one_more_input_column():
     assert not torch.allclose(s2[idx] * torch.einsum("boi,bi->bo", W2[idx], h0) + b2[idx], ref)
     with pytest.raises(ValueError, match="critic_mu_input"):
         build_agent("mlp", critic_mu_input=1)
+    for kw in (dict(encoder="concat"), dict(encoder="mlp", plain_part="critics")):
+        with pytest.raises(ValueError, match="critic_mu_input"):
+            build_agent(critic_mu_input=True, **kw)
 
 
 @pytest.mark.parametrize("plain", ["actor", "critics"])
