@@ -725,10 +725,10 @@ class HyperAgent(nn.Module):
     def __init__(self, cfg: HyperConfig):
         super().__init__()
         self.config = cfg
-        self._plain_actor = cfg.plain_part == "actor"
-        self._plain_critics = cfg.plain_part == "critics"
-        self.actor_hyper = _plain_actor(cfg) if self._plain_actor else HyperNetwork(cfg.actor_layers, cfg)
-        self.critic_hypers = _plain_critics(cfg) if self._plain_critics else \
+        self._actor_is_plain = cfg.plain_part == "actor"
+        self._critics_are_plain = cfg.plain_part == "critics"
+        self.actor_hyper = _plain_actor(cfg) if self._actor_is_plain else HyperNetwork(cfg.actor_layers, cfg)
+        self.critic_hypers = _plain_critics(cfg) if self._critics_are_plain else \
             nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg) for _ in range(2))
 
     # parameter groups for the two AdamW optimisers
@@ -743,13 +743,13 @@ class HyperAgent(nn.Module):
         """Actor weights for the μ̃ values given (deduplicated and sorted first unless ``presorted=True``, which
         promises a 1-D ascending tensor without repeats and skips ``torch.unique``, a host sync on CUDA).
         None for a plain actor (nothing to generate)."""
-        if self._plain_actor:
+        if self._actor_is_plain:
             return None
         return self.actor_hyper(_unique_sorted(mu_tilde_unique, presorted))
 
     def critic_weights(self, mu_tilde_unique: torch.Tensor, presorted: bool = False) -> List[Optional[GroupedWeights]]:
         """Both critics' weights (``presorted`` as in :meth:`actor_weights`; [None, None] for plain critics)."""
-        if self._plain_critics:
+        if self._critics_are_plain:
             return [None, None]
         mu = _unique_sorted(mu_tilde_unique, presorted)
         return [h(mu) for h in self.critic_hypers]
@@ -760,7 +760,7 @@ class HyperAgent(nn.Module):
     def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None, groups=None) -> torch.Tensor:
         cfg = self.config
         _check_batch("obs", obs, cfg.obs_dim, images=True)
-        if self._plain_actor:
+        if self._actor_is_plain:
             return _plain_act(self.actor_hyper, cfg, obs, mu_tilde)
         mu = _mu_vector(mu_tilde, obs.shape[-2])
         if weights is None:
@@ -770,7 +770,7 @@ class HyperAgent(nn.Module):
     def q_values(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
                  groups=None) -> torch.Tensor:
         """(2, B, M) quantiles (TQC, M = n_quantiles) or (2, B, 1) values (TD3)."""
-        if self._plain_critics:
+        if self._critics_are_plain:
             return torch.stack(_plain_q(self.critic_hypers, self.config, obs, actions, mu_tilde))
         x, mu = self._critic_input(obs, actions, mu_tilde)
         if weights is None:
@@ -783,7 +783,7 @@ class HyperAgent(nn.Module):
     def q1(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
            groups=None) -> torch.Tensor:
         """Critic 1 only, (B, M): the actor objective needs no critic-2 evaluation."""
-        if self._plain_critics:
+        if self._critics_are_plain:
             return _plain_q(self.critic_hypers[:1], self.config, obs, actions, mu_tilde)[0]
         x, mu = self._critic_input(obs, actions, mu_tilde)
         w = self.critic_hypers[0](_unique_sorted(mu)) if weights is None else weights[0]

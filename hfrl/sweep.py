@@ -335,6 +335,21 @@ def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any
     return _load_completed(cfg).action_value_check(mu, **kw)
 
 
+def action_value_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[float] = (0.0, 0.225)):
+    """:func:`action_value_check` of one run per policy at each μ of ``mus``, as a tidy DataFrame: one row per
+    (policy, μ, ε) with the steady state's rms, the action's offset to LQR's, and the true and critic dQ."""
+    import pandas as pd
+
+    rows = []
+    for name, cfg in runs_by_policy.items():
+        for m in mus:
+            chk = action_value_check(cfg, m)
+            for eps, tq, cq in zip(chk["eps"], chk["true_dq"], chk["critic_dq"]):
+                rows.append({"policy": name, "mu": m, "state_rms": chk["state_rms"], "offset_to_lqr": chk["offset"],
+                             "eps": eps, "true_dQ": tq, "critic_dQ": cq})
+    return pd.DataFrame(rows)
+
+
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,
                   paper: Optional[Mapping[Any, tuple]] = None):
     """Paper-style summary (Tables 2/3): per group — seeds, training time (summed over seeds, like Table 3),
@@ -412,6 +427,15 @@ def paired_lqr_gaps(tests: Mapping[str, Sequence[Mapping[str, Any]]], lqr: Mappi
     out = pd.DataFrame(rows, columns=["policy", "mu", "seeds", "episodes", "gap", "se", "vs_lqr"])
     out.attrs["z"] = float(z)
     return out
+
+
+def paired_wide(paired, order: Sequence[str]):
+    """The :func:`paired_lqr_gaps` frame as one row per policy (in ``order``, those present) and one column per
+    test μ, each cell "gap ± se (class)"."""
+    wide = paired.assign(cell=[f"{g:+.4f} ± {se:.4f} ({v})" for g, se, v in zip(paired["gap"], paired["se"], paired["vs_lqr"])])
+    wide = wide.pivot(index="policy", columns="mu", values="cell").reindex([n for n in order if n in set(paired["policy"])])
+    wide.columns = [f"μ = {m:+.4f}" for m in wide.columns]
+    return wide.reset_index()
 
 
 def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder", paired=None) -> str:

@@ -176,10 +176,7 @@ done_cfgs = [c for c in configs if sweep.load_test(c) is not None]
 paired = sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in done_cfgs if c.encoder == e] for e in encoders},
                                baselines["lqr"])
 if not paired.empty:
-    wide = paired.assign(cell=[f"{g:+.4f} ± {se:.4f} ({v})" for g, se, v in zip(paired["gap"], paired["se"], paired["vs_lqr"])])
-    wide = wide.pivot(index="policy", columns="mu", values="cell").reindex([e for e in encoders if e in set(paired["policy"])])
-    wide.columns = [f"μ = {m:+.4f}" for m in wide.columns]
-    print(plots.save_table(wide.reset_index(), f"03_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired, encoders), f"03_lqr_paired_case{case}_{profile}"))
 
 # %%
 text = sweep.verdict(table, baselines, paired=paired)
@@ -226,11 +223,4 @@ print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}",
 # LQR's action. This is the measurement behind README's diagnosis.
 
 # %%
-rows = []
-for e, c in first.items():
-    for m in (0.0, 0.225):
-        chk = sweep.action_value_check(c, m)
-        for eps, tq, cq in zip(chk["eps"], chk["true_dq"], chk["critic_dq"]):
-            rows.append({"policy": e, "mu": m, "state_rms": chk["state_rms"], "offset_to_lqr": chk["offset"],
-                         "eps": eps, "true_dQ": tq, "critic_dQ": cq})
-print(plots.save_table(pd.DataFrame(rows), f"03_action_value_case{case}_{profile}", floatfmt="{:.2e}"))
+print(plots.save_table(sweep.action_value_table(first), f"03_action_value_case{case}_{profile}", floatfmt="{:.2e}"))

@@ -86,8 +86,8 @@ table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 
 # %%
 done = table[table["status"] == "complete"]
-tests = {name: [sweep.load_test(c) for c in configs if sweep.policy_label(c) == name and sweep.load_test(c)]
-         for name in labels}
+loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each test.json read once
+tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
 paired = sweep.paired_lqr_gaps(tests, baselines["lqr"])
 summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 summary["test_mean_per_seed"] = [" / ".join(f"{v:.4f}" for v in done.loc[done["policy"] == p, "test_mean"])
@@ -127,10 +127,7 @@ plots.save(fig, f"06_critic_ablation_case{case}_{profile}")
 
 # %%
 if not paired.empty:
-    wide = paired.assign(cell=[f"{g:+.4f} ± {se:.4f} ({v})" for g, se, v in zip(paired["gap"], paired["se"], paired["vs_lqr"])])
-    wide = wide.pivot(index="policy", columns="mu", values="cell").reindex([n for n in labels if n in set(paired["policy"])])
-    wide.columns = [f"μ = {m:+.4f}" for m in wide.columns]
-    print(plots.save_table(wide.reset_index(), f"06_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired, labels), f"06_lqr_paired_case{case}_{profile}"))
 text = sweep.verdict(table, baselines, policy_col="policy", paired=paired)
 means = done.groupby("policy")["test_mean"].mean()
 for e in encoders:
@@ -150,14 +147,5 @@ print(text)
 # finer critic leaves a smaller offset.
 
 # %%
-rows = []
-for name in labels:
-    cfg = next(c for c in configs if sweep.policy_label(c) == name and c.seed == seeds[0])
-    if sweep.load_test(cfg) is None:
-        continue
-    for m in (0.0, 0.225):
-        chk = sweep.action_value_check(cfg, m)
-        for eps, tq, cq in zip(chk["eps"], chk["true_dq"], chk["critic_dq"]):
-            rows.append({"policy": name, "mu": m, "offset_to_lqr": chk["offset"], "eps": eps, "true_dQ": tq,
-                         "critic_dQ": cq})
-print(plots.save_table(pd.DataFrame(rows), f"06_action_value_case{case}_{profile}", floatfmt="{:.2e}"))
+first = {n: c for c, (n, t) in zip(configs, loaded) if c.seed == seeds[0] and t is not None}
+print(plots.save_table(sweep.action_value_table(first), f"06_action_value_case{case}_{profile}", floatfmt="{:.2e}"))

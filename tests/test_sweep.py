@@ -127,6 +127,11 @@ def test_paired_lqr_gaps_hand_worked():
         sweep.paired_lqr_gaps({"mlp": [_lqr_test(s0["returns"], seed=6)]}, lqr)
     with pytest.raises(ValueError, match="z"):
         sweep.paired_lqr_gaps({"mlp": [s0]}, lqr, z=0)
+    # one row per policy in the given order (absent names skipped), one "gap ± se (class)" column per μ
+    both = sweep.paired_lqr_gaps({"mlp": [s0, s1], "kan": [s0]}, lqr)
+    wide = sweep.paired_wide(both, ["kan", "fourier", "mlp"])
+    assert list(wide["policy"]) == ["kan", "mlp"] and len(wide.columns) == 3
+    assert wide.iloc[1, 1] == "+0.1000 ± 0.0000 (better)" and wide.iloc[1, 2].endswith("(level)")
 
 
 def test_verdict_counts_per_mu_and_paired_classes():
