@@ -156,6 +156,9 @@ class TrainConfig:
     random_fraction: float = 0.05  # share of total_env_steps taken with uniform random actions
     learning_starts: Optional[int] = None  # env steps before the first update; None → batch_size (at least)
     policy_delay: int = 2
+    # the actor step's critic-1 weights: False (Algorithm 1) those generated once for the step's critic update,
+    # i.e. from before it; True regenerates them (no grad) after it, as a plain critic is simply read
+    fresh_critic_weights: bool = False
     n_quantiles: int = 25
     top_drop: int = 5
     kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
@@ -294,7 +297,7 @@ class TrainConfig:
             bad("norm_freeze_steps", "None or an int >= 0")
         if self.learning_starts is not None and (not is_int(self.learning_starts) or self.learning_starts < 0):
             bad("learning_starts", "None or an int >= 0")
-        for name in ("staggered", "obs_norm", "final_test"):
+        for name in ("staggered", "obs_norm", "final_test", "fresh_critic_weights"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
         for name in ("gamma", "tau", "random_fraction", "lr_final_fraction"):

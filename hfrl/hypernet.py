@@ -31,8 +31,8 @@ shape-derived gain so the generated weights start fan-in-correct: std(W_ℓ) ≈
 b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (not in the paper) starts the W heads'
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
-default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input`` and
-``mu_dependent_lr`` (see :class:`HyperConfig`; README "What we tried", session 9, and notebook 06).
+default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``,
+``critic_mu_dependent_init`` (the critics' own ρ) and ``mu_dependent_lr`` (see :class:`HyperConfig`; README "What we tried", session 9, and notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -112,6 +112,9 @@ class HyperConfig:
     # μ̃-dependent part A z at ρ × its scale — the hypernetwork starts as nearly one network for all μ̃ (as
     # concat is) and Adam's steps on A move each μ̃'s weights ρ × as far
     mu_dependent_init: float = 1.0
+    # ρ of the two critic hypernetworks only (None: ``mu_dependent_init``). With spectral normalisation the head's
+    # gain is fixed, so ρ also bounds the μ̃-dependent part for good (its rms ≲ ρ/√fan_in), not just at init
+    critic_mu_dependent_init: Optional[float] = None
     # std of the generated W_ℓ at init in units of 1/√fan_in: 1 (fan-in-correct, reference-facts); 1/√3 is
     # torch's nn.Linear default, which concat's plain MLPs use
     init_gain: float = 1.0
@@ -167,6 +170,10 @@ class HyperConfig:
         r = self.mu_dependent_init
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or not 0 < r <= 1:
             bad("mu_dependent_init", "a float in (0, 1] (1: the paper's fully μ-dependent init)")
+        r = self.critic_mu_dependent_init
+        if r is not None and (not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r)
+                              or not 0 < r <= 1):
+            bad("critic_mu_dependent_init", "None (as mu_dependent_init) or a float in (0, 1]")
         g = self.init_gain
         if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g) or g <= 0:
             bad("init_gain", "a finite float > 0 (1: fan-in-correct)")
@@ -179,8 +186,16 @@ class HyperConfig:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
             bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
+        if self.critic_mu_dependent_init is not None and (self.encoder == "concat" or self.plain_part == "critics"):
+            bad("critic_mu_dependent_init", "None with plain critics (encoder 'concat' or plain_part 'critics')")
         if self.critic_mu_input and (self.encoder == "concat" or self.plain_part == "critics"):
             bad("critic_mu_input", "False with plain critics (encoder 'concat' or plain_part 'critics' see μ̃ already)")
+
+    @property
+    def critic_rho(self) -> float:
+        """ρ of the critic hypernetworks (``critic_mu_dependent_init``, else ``mu_dependent_init``)."""
+        r = self.critic_mu_dependent_init
+        return self.mu_dependent_init if r is None else float(r)
 
     @property
     def z_dim(self) -> int:
@@ -476,12 +491,12 @@ class GroupedWeights:
 class AffineHeads(nn.Module):
     """One affine SN head per generated tensor (vec W_ℓ, b_ℓ, s_ℓ = 1 + A z + c); Appendix B."""
 
-    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig):
+    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None):
         super().__init__()
         n, sn, it = cfg.z_dim, cfg.spectral_norm, cfg.sn_init_iters
         self.shapes = [(i, o) for i, o, _ in layers]
         self.heads = nn.ModuleList()
-        rho = cfg.mu_dependent_init
+        rho = cfg.mu_dependent_init if rho is None else rho
         for fi, fo, _ in layers:
             g = cfg.init_gain / math.sqrt(fi)  # std of the generated W
             shared = None if rho == 1 else math.sqrt(1.0 - rho * rho) * g  # std of the μ-shared part
@@ -513,8 +528,8 @@ class KANHeads(AffineHeads):
     z), and costs one head-size GEMM like the affine heads.
     """
 
-    def __init__(self, layers, cfg: HyperConfig):
-        super().__init__(layers, cfg)
+    def __init__(self, layers, cfg: HyperConfig, rho: Optional[float] = None):
+        super().__init__(layers, cfg, rho)
         K, n = cfg.kan_basis, cfg.z_dim
         self.basis = SinusoidalBasis(K, cfg.kan_eps)
         a = math.sqrt(3.0 / K)  # unit-variance φ_j at init
@@ -526,9 +541,10 @@ class KANHeads(AffineHeads):
 
 
 class HyperNetwork(nn.Module):
-    """encoder(μ̃) → z → heads → :class:`GroupedWeights` of one generated target network."""
+    """encoder(μ̃) → z → heads → :class:`GroupedWeights` of one generated target network (``rho``: the heads'
+    ``mu_dependent_init``, None for the config's)."""
 
-    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig):
+    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None):
         super().__init__()
         self.layer_spec = list(layers)
         if cfg.encoder == "mlp":
@@ -539,7 +555,7 @@ class HyperNetwork(nn.Module):
             self.encoder = KANEncoder(cfg)
         else:
             raise ValueError(f"encoder must be one of mlp, fourier, kan for a HyperNetwork, got {cfg.encoder!r}")
-        self.heads = KANHeads(layers, cfg) if cfg.encoder == "kan" else AffineHeads(layers, cfg)
+        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho)
 
     def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
         ref = next(self.parameters())
@@ -729,7 +745,7 @@ class HyperAgent(nn.Module):
         self._critics_are_plain = cfg.plain_part == "critics"
         self.actor_hyper = _plain_actor(cfg) if self._actor_is_plain else HyperNetwork(cfg.actor_layers, cfg)
         self.critic_hypers = _plain_critics(cfg) if self._critics_are_plain else \
-            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg) for _ in range(2))
+            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg, cfg.critic_rho) for _ in range(2))
 
     # parameter groups for the two AdamW optimisers
     def actor_parameters(self) -> Iterator[nn.Parameter]:

@@ -389,6 +389,9 @@ class Trainer:
             # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
             # weights from before this step's critic update; `concat` has no generated weights and sees its
             # updated critic (a one-step difference, noted in README).
+            if cfg.fresh_critic_weights and cw[0] is not None:  # the critics as the step left them
+                with torch.no_grad(), self._autocast():
+                    cw = agent.critic_weights(self.mu_all, presorted=True)
             loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw])
             self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
             polyak_update(target, agent, cfg.tau)

@@ -165,6 +165,31 @@ def test_mu_dependent_init_shares_one_network_across_mu(enc):
             build_agent(enc, widths=(32, 64), mu_dependent_init=bad)
 
 
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+def test_critic_mu_dependent_init_sets_the_critics_rho_only(enc):
+    """critic_mu_dependent_init 0.01 beside mu_dependent_init 0.1: the actor is the ρ = 0.1 actor of the same
+    seed, the critics stay fan-in-correct and their μ̃-dependent part (W(μ̃) − W(−μ̃)) is ≈ 0.1 × as large."""
+    def spread(W):
+        return float((W[-1] - W[0]).std())
+
+    torch.manual_seed(1)
+    ref = _check_init(build_agent(enc, widths=(32, 64), mu_dependent_init=0.1))
+    torch.manual_seed(1)
+    agent = build_agent(enc, widths=(32, 64), mu_dependent_init=0.1, critic_mu_dependent_init=0.01)
+    low = _check_init(agent)
+    for (W1, b1, s1), (W2, b2, s2) in zip(ref[0].layers, low[0].layers):
+        torch.testing.assert_close(W2, W1)
+    for w_ref, w_low in zip(ref[1:], low[1:]):
+        for (W1, _, _), (W2, _, _) in zip(w_ref.layers, w_low.layers):
+            assert 0.05 < spread(W2) / spread(W1) < 0.2, (spread(W2), spread(W1))
+    assert agent.config.critic_rho == 0.01 and build_agent(enc, widths=(32, 64)).config.critic_rho == 1.0
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="critic_mu_dependent_init"):
+            build_agent(enc, widths=(32, 64), critic_mu_dependent_init=bad)
+    with pytest.raises(ValueError, match="critic_mu_dependent_init"):
+        build_agent(enc, widths=(32, 64), plain_part="critics", critic_mu_dependent_init=0.1)
+
+
 def test_spectral_norm_overwrites_scale_without_gain():
     """Without the gain the SN head output would not be fan-in-correct (the warning in reference-facts)."""
     torch.manual_seed(0)

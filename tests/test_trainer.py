@@ -241,6 +241,32 @@ def test_target_weights_are_generated_once_per_polyak_step_and_stay_exact():
         assert all(torch.equal(tc, tf) for c, f in zip(cw.layers, fw.layers) for tc, tf in zip(c, f))
 
 
+@pytest.mark.parametrize("fresh", [False, True])
+def test_actor_step_reads_critic_weights_from_before_or_after_the_critic_step(fresh):
+    """fresh_critic_weights False (Algorithm 1): the actor step gets the critic-1 weights generated for that
+    step's critic update, i.e. from before it; True: those of the updated critics."""
+    cfg = _cfg(encoder="mlp", final_test=False, fresh_critic_weights=fresh)
+    tr = train(cfg, run_dir=None, progress=False).trainer
+    for opt in (tr.opt_critic, tr.opt_actor):  # the cosine schedule ended at lr 0
+        for g in opt.param_groups:
+            g["lr"] = 1e-3
+    if tr.grad_steps % 2 == 1:
+        tr.update()  # the next update is a critic-only one
+    tr.update()
+    with torch.no_grad():  # no power iteration: exactly the weights the next critic step generates
+        before = [t.clone() for t in tr.agent.critic_weights(tr.mu_all)[0].layers[0]]
+    seen = []
+    orig = tr._actor_fn
+    tr._actor_fn = lambda o, mu, cw: seen.append([t.clone() for t in cw[0][0]]) or orig(o, mu, cw)
+    tr.update()  # critic step, then the actor step
+    assert len(seen) == 1
+    with torch.no_grad():
+        after = tr.agent.critic_weights(tr.mu_all)[0].layers[0]
+    assert (after[0] - before[0]).abs().max() > 1e-4  # the critic step moved the generated W
+    expect = after if fresh else before
+    assert all(torch.allclose(s, e, atol=1e-6, rtol=1e-5) for s, e in zip(seen[0], expect))
+
+
 def test_fast_path_bf16_autocast_matches_plain_losses_on_a_fixed_batch():
     """Correctness guard for the fast path: on one fixed batch the bf16-autocast critic loss equals the
     float32 loss within 5 % (bf16 keeps 8 mantissa bits; the losses are sums over 25 × 45 quantile pairs)."""
@@ -287,7 +313,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry", "explore_noise_min", "mu_flip"):
+              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
