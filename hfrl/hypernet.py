@@ -32,7 +32,7 @@ b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (n
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``,
-``critic_mu_dependent_init`` (the critics' own ρ) and ``mu_dependent_lr`` (see :class:`HyperConfig`; README "What we tried", session 9, and notebook 06).
+``critic_mu_dependent_init`` (the critics' own ρ), ``critic_scale_heads`` and ``mu_dependent_lr`` (see :class:`HyperConfig`; README "What we tried", session 9, and notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -115,6 +115,8 @@ class HyperConfig:
     # ρ of the two critic hypernetworks only (None: ``mu_dependent_init``). With spectral normalisation the head's
     # gain is fixed, so ρ also bounds the μ̃-dependent part for good (its rms ≲ ρ/√fan_in), not just at init
     critic_mu_dependent_init: Optional[float] = None
+    # False: the critic hypernetworks generate no s_ℓ (s_ℓ ≡ 1, h_ℓ = σ(W_ℓ h + b_ℓ)), as a plain critic has none
+    critic_scale_heads: bool = True
     # std of the generated W_ℓ at init in units of 1/√fan_in: 1 (fan-in-correct, reference-facts); 1/√3 is
     # torch's nn.Linear default, which concat's plain MLPs use
     init_gain: float = 1.0
@@ -180,6 +182,10 @@ class HyperConfig:
         k = self.mu_dependent_lr
         if not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k) or not 0 < k <= 1:
             bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
+        if not isinstance(self.critic_scale_heads, bool):
+            bad("critic_scale_heads", "True or False")
+        if not self.critic_scale_heads and (self.encoder == "concat" or self.plain_part == "critics"):
+            bad("critic_scale_heads", "True with plain critics (encoder 'concat' or plain_part 'critics')")
         if not isinstance(self.critic_mu_input, bool):
             bad("critic_mu_input", "True or False")
         if self.plain_part not in PLAIN_PARTS:
@@ -491,10 +497,12 @@ class GroupedWeights:
 class AffineHeads(nn.Module):
     """One affine SN head per generated tensor (vec W_ℓ, b_ℓ, s_ℓ = 1 + A z + c); Appendix B."""
 
-    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None):
+    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None,
+                 scale: bool = True):
         super().__init__()
         n, sn, it = cfg.z_dim, cfg.spectral_norm, cfg.sn_init_iters
         self.shapes = [(i, o) for i, o, _ in layers]
+        self.per_layer = 3 if scale else 2  # scale=False: no s heads, s_ℓ ≡ 1
         self.heads = nn.ModuleList()
         rho = cfg.mu_dependent_init if rho is None else rho
         for fi, fo, _ in layers:
@@ -503,7 +511,8 @@ class AffineHeads(nn.Module):
             self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho * g, zero_bias=True,
                                        bias_std=shared))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.b_init_std, zero_bias=True))
-            self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.s_init_std, zero_bias=True))
+            if scale:
+                self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.s_init_std, zero_bias=True))
 
     def head_inputs(self, z):
         return [z] * len(self.heads)
@@ -511,10 +520,12 @@ class AffineHeads(nn.Module):
     def forward(self, z):
         xs = self.head_inputs(z)
         out = []
+        k = self.per_layer
         for li, (fi, fo) in enumerate(self.shapes):
-            hw, hb, hs = self.heads[3 * li: 3 * li + 3]
-            W = hw(xs[3 * li]).view(-1, fo, fi)
-            out.append((W, hb(xs[3 * li + 1]), 1.0 + hs(xs[3 * li + 2])))
+            i = k * li
+            W = self.heads[i](xs[i]).view(-1, fo, fi)
+            b = self.heads[i + 1](xs[i + 1])
+            out.append((W, b, 1.0 + self.heads[i + 2](xs[i + 2]) if k == 3 else torch.ones_like(b)))
         return out
 
 
@@ -528,8 +539,8 @@ class KANHeads(AffineHeads):
     z), and costs one head-size GEMM like the affine heads.
     """
 
-    def __init__(self, layers, cfg: HyperConfig, rho: Optional[float] = None):
-        super().__init__(layers, cfg, rho)
+    def __init__(self, layers, cfg: HyperConfig, rho: Optional[float] = None, scale: bool = True):
+        super().__init__(layers, cfg, rho, scale)
         K, n = cfg.kan_basis, cfg.z_dim
         self.basis = SinusoidalBasis(K, cfg.kan_eps)
         a = math.sqrt(3.0 / K)  # unit-variance φ_j at init
@@ -542,9 +553,10 @@ class KANHeads(AffineHeads):
 
 class HyperNetwork(nn.Module):
     """encoder(μ̃) → z → heads → :class:`GroupedWeights` of one generated target network (``rho``: the heads'
-    ``mu_dependent_init``, None for the config's)."""
+    ``mu_dependent_init``, None for the config's; ``scale`` False: no s heads, s_ℓ ≡ 1)."""
 
-    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None):
+    def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None,
+                 scale: bool = True):
         super().__init__()
         self.layer_spec = list(layers)
         if cfg.encoder == "mlp":
@@ -555,7 +567,7 @@ class HyperNetwork(nn.Module):
             self.encoder = KANEncoder(cfg)
         else:
             raise ValueError(f"encoder must be one of mlp, fourier, kan for a HyperNetwork, got {cfg.encoder!r}")
-        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho)
+        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho, scale)
 
     def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
         ref = next(self.parameters())
@@ -745,7 +757,7 @@ class HyperAgent(nn.Module):
         self._critics_are_plain = cfg.plain_part == "critics"
         self.actor_hyper = _plain_actor(cfg) if self._actor_is_plain else HyperNetwork(cfg.actor_layers, cfg)
         self.critic_hypers = _plain_critics(cfg) if self._critics_are_plain else \
-            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg, cfg.critic_rho) for _ in range(2))
+            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg, cfg.critic_rho, cfg.critic_scale_heads) for _ in range(2))
 
     # parameter groups for the two AdamW optimisers
     def actor_parameters(self) -> Iterator[nn.Parameter]:

@@ -190,6 +190,34 @@ def test_critic_mu_dependent_init_sets_the_critics_rho_only(enc):
         build_agent(enc, widths=(32, 64), plain_part="critics", critic_mu_dependent_init=0.1)
 
 
+@pytest.mark.parametrize("enc", HYPER_ENCODERS)
+def test_critic_scale_heads_false_generates_critics_without_s(enc):
+    """critic_scale_heads False: the critics' s_ℓ are exactly 1, their s heads are gone (one fewer head per layer,
+    fewer parameters), their output equals σ(W h + b) computed by hand, and the actor keeps its s heads."""
+    torch.manual_seed(1)
+    full = build_agent(enc, widths=(32, 64))
+    torch.manual_seed(1)
+    agent = build_agent(enc, widths=(32, 64), critic_scale_heads=False)
+    n_layers = len(agent.config.critic_layers)
+    for h_full, h in zip(full.critic_hypers, agent.critic_hypers):
+        assert len(h.heads.heads) == len(h_full.heads.heads) - n_layers
+    assert count_parameters(agent)["trainable"] < count_parameters(full)["trainable"]
+    assert len(agent.actor_hyper.heads.heads) == len(full.actor_hyper.heads.heads)
+    mu = MU_INIT[[0, 7]]
+    cw = agent.critic_weights(mu)
+    for W, b, s in cw[0].layers:
+        assert torch.equal(s, torch.ones_like(b))
+    obs, act = torch.randn(2, 64), torch.rand(2, 8) * 2 - 1
+    q = agent.q_values(obs, act, mu, cw)[0]
+    (W1, b1, _), (W2, b2, _) = cw[0].layers
+    x = torch.cat([obs, act], 1)
+    h = F.silu if agent.config.hidden_act == "silu" else F.relu
+    ref = torch.stack([W2[i] @ h(W1[i] @ x[i] + b1[i]) + b2[i] for i in range(2)])
+    torch.testing.assert_close(q, ref)
+    with pytest.raises(ValueError, match="critic_scale_heads"):
+        build_agent(enc, widths=(32, 64), plain_part="critics", critic_scale_heads=False)
+
+
 def test_spectral_norm_overwrites_scale_without_gain():
     """Without the gain the SN head output would not be fan-in-correct (the warning in reference-facts)."""
     torch.manual_seed(0)
