@@ -321,9 +321,10 @@ class TrainConfig:
             bad("env_kwargs" if not isinstance(self.env_kwargs, dict) else "agent_kwargs", "a dict")
         if "n_quantiles" in self.agent_kwargs:
             bad("agent_kwargs", "HyperConfig overrides other than n_quantiles (set TrainConfig.n_quantiles)")
-        if self.agent_kwargs.get("mu_dependent_lr", 1) != 1 and self.lr_final_fraction != 0:
-            bad("lr_final_fraction", "0 with agent_kwargs.mu_dependent_lr < 1 (the cosine schedule's single eta_min "
-                                     "would not keep the two groups' lr ratio)")
+        if (self.agent_kwargs.get("mu_dependent_lr", 1) != 1 or self.agent_kwargs.get("critic_mu_dependent_lr") not in
+                (None, 1)) and self.lr_final_fraction != 0:
+            bad("lr_final_fraction", "0 with agent_kwargs.(critic_)mu_dependent_lr < 1 (the cosine schedule's single "
+                                     "eta_min would not keep the two groups' lr ratio)")
         if not isinstance(self.device, str) or not self.device:
             bad("device", "a torch device string such as 'cpu' or 'cuda'")
         # buffer and batch consistency

@@ -131,6 +131,8 @@ class HyperConfig:
     # one lr for all. Adam moves every entry of A by ≈ lr per step, so each μ̃'s generated weights move
     # gain/σ · lr · Σ|z| ≈ 10 × as far as a concat weight (session 8)
     mu_dependent_lr: float = 1.0
+    # k of the two critic hypernetworks only (None: ``mu_dependent_lr``)
+    critic_mu_dependent_lr: Optional[float] = None
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -182,6 +184,10 @@ class HyperConfig:
         k = self.mu_dependent_lr
         if not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k) or not 0 < k <= 1:
             bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
+        k = self.critic_mu_dependent_lr
+        if k is not None and (not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k)
+                              or not 0 < k <= 1):
+            bad("critic_mu_dependent_lr", "None (as mu_dependent_lr) or a float in (0, 1]")
         if not isinstance(self.critic_scale_heads, bool):
             bad("critic_scale_heads", "True or False")
         if not self.critic_scale_heads and (self.encoder == "concat" or self.plain_part == "critics"):
@@ -202,6 +208,12 @@ class HyperConfig:
         """ρ of the critic hypernetworks (``critic_mu_dependent_init``, else ``mu_dependent_init``)."""
         r = self.critic_mu_dependent_init
         return self.mu_dependent_init if r is None else float(r)
+
+    def lr_multiplier(self, part: str) -> float:
+        """k of ``part`` ("actor" | "critics"): ``mu_dependent_lr``, or for the critics ``critic_mu_dependent_lr``
+        when set."""
+        k = self.critic_mu_dependent_lr if part == "critics" else None
+        return self.mu_dependent_lr if k is None else float(k)
 
     @property
     def z_dim(self) -> int:
@@ -919,13 +931,13 @@ class ConcatAgent(nn.Module):
 
 def optimiser_groups(agent: nn.Module, part: str, lr: float) -> List[dict]:
     """AdamW parameter groups of ``part`` ("actor" | "critics") at learning rate ``lr``: one group, or with
-    ``config.mu_dependent_lr`` k < 1 two — the hypernetworks' head biases (shared by every μ̃) at ``lr`` and
+    the part's ``config.lr_multiplier`` k < 1 two — the hypernetworks' head biases (shared by every μ̃) at ``lr`` and
     everything else of the hypernetworks (encoder, head matrices, KAN β/basis) at k · ``lr``; plain parts
     (concat, ``plain_part``) are all in the first group."""
     if part not in ("actor", "critics"):
         raise ValueError(f"part must be 'actor' or 'critics', got {part!r}")
     params = list(agent.actor_parameters() if part == "actor" else agent.critic_parameters())
-    k = agent.config.mu_dependent_lr
+    k = agent.config.lr_multiplier(part)
     if k == 1:
         return [{"params": params, "lr": lr}]
     root = agent.actor_hyper if part == "actor" else agent.critic_hypers

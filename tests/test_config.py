@@ -55,3 +55,13 @@ def test_resolve_profile_still_works(monkeypatch):
     monkeypatch.setenv("HFRL_PROFILE", "smoke")
     assert resolve_profile("auto") == "smoke"
     assert make_config("auto").num_envs == make_config("smoke").num_envs
+
+
+def test_lower_mu_dependent_lr_needs_a_cosine_schedule_to_zero():
+    """A second lr group (agent_kwargs.mu_dependent_lr or critic_mu_dependent_lr < 1) is refused with
+    lr_final_fraction > 0, whose single eta_min would not keep the groups' lr ratio; allowed with 0."""
+    for key in ("mu_dependent_lr", "critic_mu_dependent_lr"):
+        make_config("smoke", agent_kwargs={key: 0.1}, lr_final_fraction=0.0)
+        with pytest.raises(ValueError, match="lr_final_fraction"):
+            make_config("smoke", agent_kwargs={key: 0.1}, lr_final_fraction=0.1)
+    make_config("smoke", agent_kwargs={"critic_mu_dependent_lr": 1.0}, lr_final_fraction=0.1)

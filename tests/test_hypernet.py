@@ -518,6 +518,14 @@ def test_mu_dependent_lr_groups(enc):
         build_agent(enc, mu_dependent_lr=0.0)
     with pytest.raises(ValueError, match="part"):
         optimiser_groups(agent, "critic", 1e-3)
+    # critic_mu_dependent_lr: the critics' own k, the actor keeps mu_dependent_lr
+    agent = build_agent(enc, critic_mu_dependent_lr=0.01, hidden=16, widths=(8, 16))
+    assert len(optimiser_groups(agent, "actor", 1e-3)) == 1
+    crit = optimiser_groups(agent, "critics", 1e-3)
+    assert [g["lr"] for g in crit] == [1e-3, 1e-5]
+    assert {id(p) for p in crit[0]["params"]} == {id(h.bias) for net in agent.critic_hypers for h in net.heads.heads}
+    with pytest.raises(ValueError, match="critic_mu_dependent_lr"):
+        build_agent(enc, critic_mu_dependent_lr=1.5)
 
 
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
