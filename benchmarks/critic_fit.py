@@ -4,7 +4,7 @@ The RL loop mixes how well a critic *can* represent Q with how it behaves under 
 Polyak targets. This script takes the first part alone: it rolls out a trained run's policy (its own exploration
 noise, 64 envs × ``--steps-data`` control steps), labels every (state, action, μ̃) with that run's critics' 2 × M
 quantiles, and fits fresh students to them by MSE with the trainer's optimiser settings (Adam, lr 3·10⁻⁴, batch
-256). It prints the held-out MSE at each quarter of ``--steps`` and the error of the actor's signal
+256). It prints the held-out MSE (a quarter of the samples, at most 4,096) at each quarter of ``--steps`` and the error of the actor's signal
 ∂Q/∂a (mean over critics and quantiles) at the data's actions, relative to the teacher's.
 
     python benchmarks/critic_fit.py runs/<a cpu-profile run> --steps 3000
@@ -63,6 +63,8 @@ def main() -> None:
     args = p.parse_args()
     if args.steps < 4:
         p.error("--steps must be >= 4")
+    if args.steps_data < 1:
+        p.error("--steps-data must be >= 1")
     torch.set_num_threads(args.threads)
 
     tr = load_trained(args.run_dir)
@@ -78,7 +80,8 @@ def main() -> None:
         Y = tr.agent.q_values(O, A, M)
     g = torch.Generator().manual_seed(1)
     perm = torch.randperm(O.shape[0], generator=g)
-    test, train = perm[:4096], perm[4096:]
+    n_test = min(4096, O.shape[0] // 4)  # held out
+    test, train = perm[:n_test], perm[n_test:]
     G_teacher = dq_da(tr.agent, O[test], A[test], M[test])
     print(f"teacher {args.run_dir} ({tr.cfg.encoder}, plain_part={tr.cfg.agent_kwargs.get('plain_part', 'none')}); "
           f"{O.shape[0]} samples, {M.unique().numel()} μ̃, Q mean {float(Y.mean()):.3f} std {float(Y.std()):.3f}")

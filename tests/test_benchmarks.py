@@ -75,3 +75,18 @@ def test_env_soak_reports_no_nonfinite():
     out = run_script("benchmarks/env_soak.py", "--envs", "8", "--steps", "30", "--device", "cpu")
     counts = [int(c) for c in re.findall(r"non-finite values (\d+)", out)]
     assert len(counts) == 3 and counts == [0, 0, 0], out
+
+
+def test_critic_fit_prints_a_row_per_student(tmp_path):
+    from hfrl.config import make_config
+    from hfrl.trainer import train
+
+    run = tmp_path / "teacher"
+    train(make_config("smoke", encoder="mlp", final_test=False), run_dir=run, progress=False)
+    out = run_script("benchmarks/critic_fit.py", str(run), "--steps", "8", "--steps-data", "12")
+    assert "96 samples" in out  # 12 control steps × the smoke profile's 8 envs
+    for name in ("plain", "plain_x3", "gen_profile", "gen_nearly_plain", "gen_nearly_plain_g058"):
+        row = re.search(rf"^\| {name} \| ([^|]+) \| ([\d.]+) \|", out, flags=re.M)
+        assert row, f"no row for {name}:\n{out}"
+        mse = [float(x) for x in row.group(1).split(" / ")]
+        assert len(mse) == 4 and all(math.isfinite(v) and v > 0 for v in mse)
