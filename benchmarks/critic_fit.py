@@ -2,10 +2,11 @@
 
 The RL loop mixes how well a critic *can* represent Q with how it behaves under TD targets, a moving actor and
 Polyak targets. This script takes the first part alone: it rolls out a trained run's policy (its own exploration
-noise, 64 envs × ``--steps-data`` control steps), labels every (state, action, μ̃) with that run's critics' 2 × M
+noise, the run's envs × ``--steps-data`` control steps), labels every (state, action, μ̃) with that run's critics' 2 × M
 quantiles, and fits fresh students to them by MSE with the trainer's optimiser settings (Adam, lr 3·10⁻⁴, batch
-256). It prints the held-out MSE (a quarter of the samples, at most 4,096) at each quarter of ``--steps`` and the error of the actor's signal
-∂Q/∂a (mean over critics and quantiles) at the data's actions, relative to the teacher's.
+256). It prints the held-out MSE (a quarter of the samples, at most 4,096) at each quarter of ``--steps`` and
+the error of the actor's signal ∂Q/∂a (mean over critics and quantiles) at the data's actions, relative to the
+teacher's.
 
     python benchmarks/critic_fit.py runs/<a cpu-profile run> --steps 3000
     python benchmarks/critic_fit.py RUN --variants plain gen_profile --steps 1000
