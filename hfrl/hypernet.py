@@ -31,8 +31,9 @@ shape-derived gain so the generated weights start fan-in-correct: std(W_ℓ) ≈
 b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (not in the paper) starts the W heads'
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
-default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``,
-``critic_mu_dependent_init`` (the critics' own ρ), ``critic_scale_heads`` and ``mu_dependent_lr`` (see :class:`HyperConfig`; README "What we tried", session 9, and notebook 06).
+default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
+and the critics' own ``critic_mu_dependent_init`` / ``critic_mu_dependent_lr`` and ``critic_scale_heads`` (see
+:class:`HyperConfig`; README "What we tried", sessions 9–10, and notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -113,7 +114,8 @@ class HyperConfig:
     # concat is) and Adam's steps on A move each μ̃'s weights ρ × as far
     mu_dependent_init: float = 1.0
     # ρ of the two critic hypernetworks only (None: ``mu_dependent_init``). With spectral normalisation the head's
-    # gain is fixed, so ρ also bounds the μ̃-dependent part for good (its rms ≲ ρ/√fan_in), not just at init
+    # gain is fixed, so ρ keeps scaling the μ̃-dependent part after init too (rms ≲ ρ/√fan_in at ‖z‖ = √n; the
+    # encoder's LayerNorm gain can still grow ‖z‖: 4 % of W at ρ 0.01 after a cpu run, README session 10)
     critic_mu_dependent_init: Optional[float] = None
     # False: the critic hypernetworks generate no s_ℓ (s_ℓ ≡ 1, h_ℓ = σ(W_ℓ h + b_ℓ)), as a plain critic has none
     critic_scale_heads: bool = True
@@ -198,8 +200,9 @@ class HyperConfig:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
             bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
-        if self.critic_mu_dependent_init is not None and (self.encoder == "concat" or self.plain_part == "critics"):
-            bad("critic_mu_dependent_init", "None with plain critics (encoder 'concat' or plain_part 'critics')")
+        for name in ("critic_mu_dependent_init", "critic_mu_dependent_lr"):
+            if getattr(self, name) is not None and (self.encoder == "concat" or self.plain_part == "critics"):
+                bad(name, "None with plain critics (encoder 'concat' or plain_part 'critics')")
         if self.critic_mu_input and (self.encoder == "concat" or self.plain_part == "critics"):
             bad("critic_mu_input", "False with plain critics (encoder 'concat' or plain_part 'critics' see μ̃ already)")
 

@@ -526,6 +526,8 @@ def test_mu_dependent_lr_groups(enc):
     assert {id(p) for p in crit[0]["params"]} == {id(h.bias) for net in agent.critic_hypers for h in net.heads.heads}
     with pytest.raises(ValueError, match="critic_mu_dependent_lr"):
         build_agent(enc, critic_mu_dependent_lr=1.5)
+    with pytest.raises(ValueError, match="critic_mu_dependent_lr"):
+        build_agent(enc, plain_part="critics", critic_mu_dependent_lr=0.1)
 
 
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
