@@ -32,7 +32,7 @@ b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (n
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
-and the critics' own ``critic_mu_dependent_init`` / ``critic_mu_dependent_lr`` and ``critic_scale_heads`` (see
+and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` and ``critic_scale_heads`` (see
 :class:`HyperConfig`; README "What we tried", sessions 9–10, and notebook 06).
 
 How the trainer should call it (generate once per update):
@@ -135,6 +135,10 @@ class HyperConfig:
     mu_dependent_lr: float = 1.0
     # k of the two critic hypernetworks only (None: ``mu_dependent_lr``)
     critic_mu_dependent_lr: Optional[float] = None
+    # Adam's ε for the critics' μ̃-dependent parameters (the group of ``critic_mu_dependent_lr``; None: AdamW's
+    # 1e-8). Their gradients are ≈ 10⁻⁵ rms and mostly noise (|m|/√v ≈ 0.3), which Adam's normalisation turns
+    # into full-size steps; an ε near that scale makes small gradients take small steps (README session 10)
+    critic_mu_dependent_eps: Optional[float] = None
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -190,6 +194,9 @@ class HyperConfig:
         if k is not None and (not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k)
                               or not 0 < k <= 1):
             bad("critic_mu_dependent_lr", "None (as mu_dependent_lr) or a float in (0, 1]")
+        e = self.critic_mu_dependent_eps
+        if e is not None and (not isinstance(e, (int, float)) or isinstance(e, bool) or not math.isfinite(e) or e <= 0):
+            bad("critic_mu_dependent_eps", "None (AdamW's default) or a finite float > 0")
         if not isinstance(self.critic_scale_heads, bool):
             bad("critic_scale_heads", "True or False")
         if not self.critic_scale_heads and (self.encoder == "concat" or self.plain_part == "critics"):
@@ -200,7 +207,7 @@ class HyperConfig:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
             bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
-        for name in ("critic_mu_dependent_init", "critic_mu_dependent_lr"):
+        for name in ("critic_mu_dependent_init", "critic_mu_dependent_lr", "critic_mu_dependent_eps"):
             if getattr(self, name) is not None and (self.encoder == "concat" or self.plain_part == "critics"):
                 bad(name, "None with plain critics (encoder 'concat' or plain_part 'critics')")
         if self.critic_mu_input and (self.encoder == "concat" or self.plain_part == "critics"):
@@ -934,20 +941,24 @@ class ConcatAgent(nn.Module):
 
 def optimiser_groups(agent: nn.Module, part: str, lr: float) -> List[dict]:
     """AdamW parameter groups of ``part`` ("actor" | "critics") at learning rate ``lr``: one group, or with
-    the part's ``config.lr_multiplier`` k < 1 two — the hypernetworks' head biases (shared by every μ̃) at ``lr`` and
-    everything else of the hypernetworks (encoder, head matrices, KAN β/basis) at k · ``lr``; plain parts
-    (concat, ``plain_part``) are all in the first group."""
+    the part's ``config.lr_multiplier`` k < 1 (or the critics' ``critic_mu_dependent_eps`` set) two — the
+    hypernetworks' head biases (shared by every μ̃) at ``lr`` and everything else of the hypernetworks (encoder,
+    head matrices, KAN β/basis) at k · ``lr`` (and that ε); plain parts (concat, ``plain_part``) are all in the
+    first group."""
     if part not in ("actor", "critics"):
         raise ValueError(f"part must be 'actor' or 'critics', got {part!r}")
     params = list(agent.actor_parameters() if part == "actor" else agent.critic_parameters())
     k = agent.config.lr_multiplier(part)
-    if k == 1:
+    eps = agent.config.critic_mu_dependent_eps if part == "critics" else None
+    if k == 1 and eps is None:
         return [{"params": params, "lr": lr}]
     root = agent.actor_hyper if part == "actor" else agent.critic_hypers
     dependent = {id(p) for net in root.modules() if isinstance(net, HyperNetwork) for p in net.parameters()}
     dependent -= {id(h.bias) for net in root.modules() if isinstance(net, HyperNetwork) for h in net.heads.heads}
     groups = [{"params": [p for p in params if id(p) not in dependent], "lr": lr},
               {"params": [p for p in params if id(p) in dependent], "lr": lr * k}]
+    if eps is not None:
+        groups[1]["eps"] = float(eps)
     return [g for g in groups if g["params"]]
 
 

@@ -528,6 +528,16 @@ def test_mu_dependent_lr_groups(enc):
         build_agent(enc, critic_mu_dependent_lr=1.5)
     with pytest.raises(ValueError, match="critic_mu_dependent_lr"):
         build_agent(enc, plain_part="critics", critic_mu_dependent_lr=0.1)
+    # critic_mu_dependent_eps: the same split at the full lr, with that ε on the μ-dependent group only
+    agent = build_agent(enc, critic_mu_dependent_eps=1e-5, hidden=16, widths=(8, 16))
+    crit = optimiser_groups(agent, "critics", 1e-3)
+    assert [g["lr"] for g in crit] == [1e-3, 1e-3] and "eps" not in crit[0] and crit[1]["eps"] == 1e-5
+    assert len(optimiser_groups(agent, "actor", 1e-3)) == 1
+    opt = torch.optim.AdamW(crit, lr=1e-3, fused=True)
+    assert [g["eps"] for g in opt.param_groups] == [1e-8, 1e-5]
+    for bad in (0.0, -1e-5, float("nan")):
+        with pytest.raises(ValueError, match="critic_mu_dependent_eps"):
+            build_agent(enc, critic_mu_dependent_eps=bad)
 
 
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
