@@ -174,44 +174,41 @@ class HyperConfig:
             bad("actor_out", "one of " + ", ".join(ACTOR_OUT))
         if self.hidden_act not in HIDDEN_ACT:
             bad("hidden_act", "one of " + ", ".join(HIDDEN_ACT))
-        if not isinstance(self.concat_mu_scale, (int, float)) or isinstance(self.concat_mu_scale, bool) \
-                or not math.isfinite(self.concat_mu_scale) or self.concat_mu_scale <= 0:
+
+        def positive(v):  # a finite float > 0
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+        def unit(v):  # a float in (0, 1]
+            return positive(v) and v <= 1
+
+        if not positive(self.concat_mu_scale):
             bad("concat_mu_scale", "a finite float > 0")
-        r = self.mu_dependent_init
-        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) or not 0 < r <= 1:
+        if not unit(self.mu_dependent_init):
             bad("mu_dependent_init", "a float in (0, 1] (1: the paper's fully μ-dependent init)")
-        r = self.critic_mu_dependent_init
-        if r is not None and (not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r)
-                              or not 0 < r <= 1):
+        if self.critic_mu_dependent_init is not None and not unit(self.critic_mu_dependent_init):
             bad("critic_mu_dependent_init", "None (as mu_dependent_init) or a float in (0, 1]")
-        g = self.init_gain
-        if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g) or g <= 0:
+        if not positive(self.init_gain):
             bad("init_gain", "a finite float > 0 (1: fan-in-correct)")
-        k = self.mu_dependent_lr
-        if not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k) or not 0 < k <= 1:
+        if not unit(self.mu_dependent_lr):
             bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
-        k = self.critic_mu_dependent_lr
-        if k is not None and (not isinstance(k, (int, float)) or isinstance(k, bool) or not math.isfinite(k)
-                              or not 0 < k <= 1):
+        if self.critic_mu_dependent_lr is not None and not unit(self.critic_mu_dependent_lr):
             bad("critic_mu_dependent_lr", "None (as mu_dependent_lr) or a float in (0, 1]")
-        e = self.critic_mu_dependent_eps
-        if e is not None and (not isinstance(e, (int, float)) or isinstance(e, bool) or not math.isfinite(e) or e <= 0):
+        if self.critic_mu_dependent_eps is not None and not positive(self.critic_mu_dependent_eps):
             bad("critic_mu_dependent_eps", "None (AdamW's default) or a finite float > 0")
-        if not isinstance(self.critic_scale_heads, bool):
-            bad("critic_scale_heads", "True or False")
-        if not self.critic_scale_heads and (self.encoder == "concat" or self.plain_part == "critics"):
-            bad("critic_scale_heads", "True with plain critics (encoder 'concat' or plain_part 'critics')")
-        if not isinstance(self.critic_mu_input, bool):
-            bad("critic_mu_input", "True or False")
+        for name in ("critic_scale_heads", "critic_mu_input"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "True or False")
         if self.plain_part not in PLAIN_PARTS:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
             bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
-        for name in ("critic_mu_dependent_init", "critic_mu_dependent_lr", "critic_mu_dependent_eps"):
-            if getattr(self, name) is not None and (self.encoder == "concat" or self.plain_part == "critics"):
-                bad(name, "None with plain critics (encoder 'concat' or plain_part 'critics')")
-        if self.critic_mu_input and (self.encoder == "concat" or self.plain_part == "critics"):
-            bad("critic_mu_input", "False with plain critics (encoder 'concat' or plain_part 'critics' see μ̃ already)")
+        if self.encoder == "concat" or self.plain_part == "critics":  # the critic-only fields need generated critics
+            for name, default in (("critic_mu_dependent_init", None), ("critic_mu_dependent_lr", None),
+                                  ("critic_mu_dependent_eps", None), ("critic_scale_heads", True),
+                                  ("critic_mu_input", False)):
+                if getattr(self, name) != default:
+                    bad(name, f"{default} with plain critics (encoder 'concat' or plain_part 'critics', which see μ̃ "
+                              "as an input and have no heads)")
 
     @property
     def critic_rho(self) -> float:
