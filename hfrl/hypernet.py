@@ -32,7 +32,7 @@ b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (n
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
-and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` and ``critic_scale_heads`` (see
+and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on`` and ``critic_scale_heads`` (see
 :class:`HyperConfig`; README "What we tried", sessions 9–10, and notebook 06).
 
 How the trainer should call it (generate once per update):
@@ -139,6 +139,9 @@ class HyperConfig:
     # 1e-8). Their gradients are ≈ 10⁻⁵ rms and mostly noise (|m|/√v ≈ 0.3), which Adam's normalisation turns
     # into full-size steps; an ε near that scale makes small gradients take small steps (README session 10)
     critic_mu_dependent_eps: Optional[float] = None
+    # which of the critics' μ̃-dependent parameters take ``critic_mu_dependent_lr`` / ``_eps``: "all" (encoder and
+    # head matrices), "encoder" (the encoder only: z(μ̃) learns slowly, the heads' A at the full lr) or "heads"
+    critic_mu_dependent_on: str = "all"
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -195,6 +198,8 @@ class HyperConfig:
             bad("critic_mu_dependent_lr", "None (as mu_dependent_lr) or a float in (0, 1]")
         if self.critic_mu_dependent_eps is not None and not positive(self.critic_mu_dependent_eps):
             bad("critic_mu_dependent_eps", "None (AdamW's default) or a finite float > 0")
+        if self.critic_mu_dependent_on not in ("all", "encoder", "heads"):
+            bad("critic_mu_dependent_on", "one of all, encoder, heads")
         for name in ("critic_scale_heads", "critic_mu_input"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
@@ -205,7 +210,7 @@ class HyperConfig:
         if self.encoder == "concat" or self.plain_part == "critics":  # the critic-only fields need generated critics
             for name, default in (("critic_mu_dependent_init", None), ("critic_mu_dependent_lr", None),
                                   ("critic_mu_dependent_eps", None), ("critic_scale_heads", True),
-                                  ("critic_mu_input", False)):
+                                  ("critic_mu_input", False), ("critic_mu_dependent_on", "all")):
                 if getattr(self, name) != default:
                     bad(name, f"{default} with plain critics (encoder 'concat' or plain_part 'critics', which see μ̃ "
                               "as an input and have no heads)")
@@ -950,8 +955,11 @@ def optimiser_groups(agent: nn.Module, part: str, lr: float) -> List[dict]:
     if k == 1 and eps is None:
         return [{"params": params, "lr": lr}]
     root = agent.actor_hyper if part == "actor" else agent.critic_hypers
-    dependent = {id(p) for net in root.modules() if isinstance(net, HyperNetwork) for p in net.parameters()}
-    dependent -= {id(h.bias) for net in root.modules() if isinstance(net, HyperNetwork) for h in net.heads.heads}
+    on = agent.config.critic_mu_dependent_on if part == "critics" else "all"
+    nets = [net for net in root.modules() if isinstance(net, HyperNetwork)]
+    dependent = {id(p) for net in nets for sub in ((net.encoder,) if on == "encoder" else (net.heads,) if on == "heads"
+                                                   else (net,)) for p in sub.parameters()}
+    dependent -= {id(h.bias) for net in nets for h in net.heads.heads}
     groups = [{"params": [p for p in params if id(p) not in dependent], "lr": lr},
               {"params": [p for p in params if id(p) in dependent], "lr": lr * k}]
     if eps is not None:

@@ -538,6 +538,21 @@ def test_mu_dependent_lr_groups(enc):
     for bad in (0.0, -1e-5, float("nan")):
         with pytest.raises(ValueError, match="critic_mu_dependent_eps"):
             build_agent(enc, critic_mu_dependent_eps=bad)
+    # critic_mu_dependent_on: the slow group is the critics' encoders only, or their heads' non-bias parameters
+    for on in ("encoder", "heads"):
+        agent = build_agent(enc, critic_mu_dependent_lr=0.01, critic_mu_dependent_on=on, hidden=16, widths=(8, 16))
+        slow = {id(p) for net in agent.critic_hypers for p in (net.encoder if on == "encoder" else net.heads).parameters()}
+        if on == "heads":
+            slow -= {id(h.bias) for net in agent.critic_hypers for h in net.heads.heads}
+        crit = optimiser_groups(agent, "critics", 1e-3)
+        assert [g["lr"] for g in crit] == [1e-3, 1e-5]
+        assert {id(p) for p in crit[1]["params"]} == slow
+        assert {id(p) for g in crit for p in g["params"]} == {id(p) for p in agent.critic_parameters()}
+        assert len(optimiser_groups(agent, "actor", 1e-3)) == 1
+    with pytest.raises(ValueError, match="critic_mu_dependent_on"):
+        build_agent(enc, critic_mu_dependent_on="bias")
+    with pytest.raises(ValueError, match="critic_mu_dependent_on"):
+        build_agent("concat", critic_mu_dependent_on="encoder")
 
 
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
