@@ -83,6 +83,18 @@ summary = sweep.summary_table(table, ("gs",), baselines={k: baselines[k] for k i
 print(plots.save_table(summary, f"02_table2_case{case}_{profile}"))
 
 # %% [markdown]
+# ## Each GS against LQR on the same test episodes
+# Every policy and LQR see the same test initial states, so the per-μ difference is taken episode by episode
+# (`sweep.paired_lqr_gaps`): mean over seeds of return − LQR's, ± its standard error over the episodes;
+# "worse" / "better" beyond 2 SE, "level" where the test episodes cannot tell them apart.
+
+# %%
+paired = sweep.paired_lqr_gaps(tests, baselines["lqr"])
+if not paired.empty:
+    print(plots.save_table(sweep.paired_wide(paired, list(tests)), f"02_lqr_paired_case{case}_{profile}"))
+    print(paired.groupby("policy", sort=False)["vs_lqr"].value_counts().unstack(fill_value=0))
+
+# %% [markdown]
 # ## What we see
 # The printed comparison below is computed from the table: the wall-clock ratio GS=4 : GS=2 (the paper's
 # "37 %") and the final evaluation return per GS.
