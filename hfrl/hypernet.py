@@ -33,7 +33,7 @@ biases as a shared random W and scales the μ-dependent part by ρ, so every μ�
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
 and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on`` and ``critic_scale_heads`` (see
-:class:`HyperConfig`; README "What we tried", sessions 9–10, and notebook 06).
+:class:`HyperConfig`; README "What we tried", sessions 9–11, and notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -200,6 +200,10 @@ class HyperConfig:
             bad("critic_mu_dependent_eps", "None (AdamW's default) or a finite float > 0")
         if self.critic_mu_dependent_on not in ("all", "encoder", "heads"):
             bad("critic_mu_dependent_on", "one of all, encoder, heads")
+        if self.critic_mu_dependent_on != "all" and self.lr_multiplier("critics") == 1 \
+                and self.critic_mu_dependent_eps is None:
+            bad("critic_mu_dependent_on", "'all' unless the critics have a slow group to place (critic_mu_dependent_lr "
+                                          "or mu_dependent_lr < 1, or critic_mu_dependent_eps)")
         for name in ("critic_scale_heads", "critic_mu_input"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
@@ -945,8 +949,8 @@ def optimiser_groups(agent: nn.Module, part: str, lr: float) -> List[dict]:
     """AdamW parameter groups of ``part`` ("actor" | "critics") at learning rate ``lr``: one group, or with
     the part's ``config.lr_multiplier`` k < 1 (or the critics' ``critic_mu_dependent_eps`` set) two — the
     hypernetworks' head biases (shared by every μ̃) at ``lr`` and everything else of the hypernetworks (encoder,
-    head matrices, KAN β/basis) at k · ``lr`` (and that ε); plain parts (concat, ``plain_part``) are all in the
-    first group."""
+    head matrices, KAN β/basis) at k · ``lr`` (and that ε), for the critics only their encoders or only their
+    heads with ``critic_mu_dependent_on``; plain parts (concat, ``plain_part``) are all in the first group."""
     if part not in ("actor", "critics"):
         raise ValueError(f"part must be 'actor' or 'critics', got {part!r}")
     params = list(agent.actor_parameters() if part == "actor" else agent.critic_parameters())

@@ -553,6 +553,10 @@ def test_mu_dependent_lr_groups(enc):
         build_agent(enc, critic_mu_dependent_on="bias")
     with pytest.raises(ValueError, match="critic_mu_dependent_on"):
         build_agent("concat", critic_mu_dependent_on="encoder")
+    with pytest.raises(ValueError, match="critic_mu_dependent_on"):  # nothing slow to place: refused, not ignored
+        build_agent(enc, critic_mu_dependent_on="heads")
+    assert len(optimiser_groups(build_agent(enc, mu_dependent_lr=0.1, critic_mu_dependent_on="heads", hidden=16,
+                                            widths=(8, 16)), "critics", 1e-3)) == 2
 
 
 @pytest.mark.parametrize("encoder", ["mlp", "concat"])
