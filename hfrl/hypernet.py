@@ -961,8 +961,7 @@ def optimiser_groups(agent: nn.Module, part: str, lr: float) -> List[dict]:
     root = agent.actor_hyper if part == "actor" else agent.critic_hypers
     on = agent.config.critic_mu_dependent_on if part == "critics" else "all"
     nets = [net for net in root.modules() if isinstance(net, HyperNetwork)]
-    dependent = {id(p) for net in nets for sub in ((net.encoder,) if on == "encoder" else (net.heads,) if on == "heads"
-                                                   else (net,)) for p in sub.parameters()}
+    dependent = {id(p) for net in nets for p in {"all": net, "encoder": net.encoder, "heads": net.heads}[on].parameters()}
     dependent -= {id(h.bias) for net in nets for h in net.heads.heads}
     groups = [{"params": [p for p in params if id(p) not in dependent], "lr": lr},
               {"params": [p for p in params if id(p) in dependent], "lr": lr * k}]
