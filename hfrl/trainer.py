@@ -39,6 +39,7 @@ resumed run reproduces an uninterrupted one bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 from dataclasses import dataclass, field
@@ -72,6 +73,21 @@ def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
     per-tensor loop, measured 4.1x slower over the paper-scale critics, 0.29 vs 0.07 s per step
     (benchmarks/update_step.py --optimizers). ``params``: tensors or param-group dicts (their own "lr")."""
     return torch.optim.AdamW(list(params), lr=lr, weight_decay=weight_decay, fused=True)
+
+
+@contextlib.contextmanager
+def _frozen(params):
+    """``params`` do not require grad inside the block. A graph built there has no gradient path into them, so
+    the actor loss's backward skips plain (``concat`` / ``plain_part="critics"``) critic weights, whose
+    gradients the critic optimiser would discard anyway. Generated critics reach the actor loss detached."""
+    ps = [p for p in params if p.requires_grad]
+    for p in ps:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in ps:
+            p.requires_grad_(True)
 
 
 def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional[KSSymmetry] = None):
@@ -392,7 +408,8 @@ class Trainer:
             if cfg.fresh_critic_weights and cw[0] is not None:  # the critics as the step left them
                 with torch.no_grad(), self._autocast():
                     cw = agent.critic_weights(self.mu_all, presorted=True)
-            loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw])
+            with _frozen(agent.critic_parameters()):  # plain critics: dQ/du only, no gradients for their weights
+                loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw])
             self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
             polyak_update(target, agent, cfg.tau)
             self._target_cache = None

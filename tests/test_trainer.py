@@ -458,3 +458,20 @@ def test_per_env_exploration_noise_is_drawn_per_episode_and_scales_each_env():
         assert torch.equal(moved, seen["done"])
         changed |= moved
     assert bool(changed.all()) and bool(((tr._noise_std >= 0.1) & (tr._noise_std <= 0.4)).all())
+
+
+@pytest.mark.parametrize("kw", [dict(encoder="concat"), dict(encoder="mlp", agent_kwargs={**SMALLEST, "plain_part": "critics"})])
+def test_actor_step_adds_no_gradient_to_plain_critic_weights(kw):
+    """The actor loss differentiates critic 1 with respect to the action only: after an update that ends with
+    an actor step, the plain critics' gradients are exactly those their own step used, and the actor's are set."""
+    tr = train(_cfg(final_test=False, **kw), run_dir=None, progress=False).trainer
+    if tr.grad_steps % 2 == 0:
+        tr.update()  # the next update ends with an actor step
+    crit = list(tr.agent.critic_parameters())
+    seen = []
+    step = tr.opt_critic.step
+    tr.opt_critic.step = lambda *a, **k: seen.append([p.grad.clone() for p in crit]) or step(*a, **k)
+    tr.update()
+    assert len(seen) == 1 and tr.actor_steps > 0
+    assert any(p.grad is not None and p.grad.abs().max() > 0 for p in tr.agent.actor_parameters())
+    assert all(torch.equal(p.grad, g) for p, g in zip(crit, seen[0]))
