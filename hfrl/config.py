@@ -422,6 +422,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   μ-dependent part at 0.1 × its scale): s0 mlp −0.4904 → −0.4866, kan −0.4930 → −0.4873 (μ = −0.25:
     #   −0.040 → −0.009); alone each gave 0.0006–0.0019 (mlp flip −0.4898, mlp / kan ρ 0.1 −0.4890 / −0.4911);
     #   concat (no heads, flip only) −0.4852 → −0.4850.
+    # Kept at Table 4: actor and critic lr 3·10⁻⁴. 6·10⁻⁴ (session 12, seeds 0 / 1) helps the mlp hypernetwork
+    #   (−0.4866 / −0.4859 → −0.4848 / −0.4848) but costs concat (−0.4850 / −0.4843 → −0.4883 / −0.4886), and
+    #   every policy is compared at one setting.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
