@@ -60,6 +60,10 @@
 # the μ-dependent part at a tenth of its usual scale, so every μ starts from nearly the same network, as
 # `concat` does (with the paper's init the networks of μ = ±0.225 start with cosine ≈ −0.5). Together
 # they took seed 0 from −0.4904 to −0.4866 (MLP) and from −0.4930 to −0.4873 (KAN).
+# Every policy here trains with the same hyperparameters, as the paper's encoders do. More optimisation per
+# sample favours the hypernetworks: GS 4 (notebook 02) or twice the lr (6·10⁻⁴, README session 12) brings the MLP
+# hypernetwork level with `concat` or closer to LQR, while `concat` gets worse at either. So the profile keeps
+# Table 4's lr, 3·10⁻⁴, and GS 1.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
