@@ -131,6 +131,9 @@ class TrainConfig:
     episode_steps: int = 250
     burn_in: int = 100
     staggered: bool = True
+    # training envs only: truncate episodes after this many control steps (None: episode_steps, the paper);
+    # rewards keep the 1/(2·episode_steps) scale and every evaluation runs full episode_steps episodes
+    time_limit: Optional[int] = None
     env_kwargs: Dict[str, Any] = field(default_factory=dict)  # further KSControlEnv keyword arguments
     # ---- networks (§2.3, Appendix B): build_agent(encoder, critic, n_quantiles=..., **agent_kwargs)
     encoder: str = "mlp"
@@ -258,6 +261,8 @@ class TrainConfig:
                      "n_quantiles", "total_env_steps", "eval_every", "eval_episodes", "test_episodes"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 1:
                 bad(name, "an int >= 1")
+        if self.time_limit is not None and (not is_int(self.time_limit) or not 1 <= self.time_limit <= self.episode_steps):
+            bad("time_limit", f"None or an int in [1, episode_steps={self.episode_steps}]")
         for name in ("burn_in", "top_drop", "num_threads", "seed"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, "an int >= 0")
@@ -319,6 +324,9 @@ class TrainConfig:
             bad("top_drop", f"an int in [0, 2·n_quantiles) = [0, {2 * self.n_quantiles})")
         if not isinstance(self.env_kwargs, dict) or not isinstance(self.agent_kwargs, dict):
             bad("env_kwargs" if not isinstance(self.env_kwargs, dict) else "agent_kwargs", "a dict")
+        own = {"episode_steps", "time_limit", "burn_in", "staggered", "mu_grid"} & set(self.env_kwargs)
+        if own:
+            bad("env_kwargs", f"KSControlEnv arguments other than {sorted(own)} (set the TrainConfig fields)")
         if "n_quantiles" in self.agent_kwargs:
             bad("agent_kwargs", "HyperConfig overrides other than n_quantiles (set TrainConfig.n_quantiles)")
         if (self.agent_kwargs.get("mu_dependent_lr", 1) != 1 or self.agent_kwargs.get("critic_mu_dependent_lr") not in
@@ -463,19 +471,22 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     ``overrides``. ``agent_kwargs``/``env_kwargs`` overrides are merged into the profile's dicts. String values
     (from ``--set field=value``) are parsed as JSON where possible. Unknown fields raise ValueError. A profile's
     ``symmetry`` holds for case 1 only: with another ``case`` it becomes "none" unless ``symmetry`` is given; its
-    ``mu_flip`` likewise becomes False without a symmetry or with ``sampling`` other than "uniform"."""
+    ``mu_flip`` likewise becomes False without a symmetry or with ``sampling`` other than "uniform", and its
+    ``agent_kwargs.mu_dependent_init`` is dropped (the default ρ = 1) for another ``case`` unless it is given."""
     profile = resolve_profile(profile)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise ValueError(f"unknown TrainConfig field(s) {unknown}; allowed: {sorted(names)}")
     kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PROFILE_OVERRIDES[profile].items()}
+    given_agent = set()  # agent_kwargs keys set explicitly
     for k, v in overrides.items():
         if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling",
                                                  "compile_agent", "compile_backend", "symmetry"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}
+            given_agent |= set(v) if k == "agent_kwargs" else set()
         else:
             kw[k] = v
     for key in ("mu_grid", "rollout_mu"):
@@ -483,6 +494,11 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
             kw[key] = tuple(kw[key])
     if "symmetry" not in overrides and kw.get("case", 1) != 1:
         kw["symmetry"] = "none"  # a profile's symmetry is case 1's (cases 2-3 have none); an explicit one is checked
+    if kw.get("case", 1) != 1 and "mu_dependent_init" in (kw.get("agent_kwargs") or {}) \
+            and "mu_dependent_init" not in given_agent:
+        # a profile's shared start (ρ < 1) is case 1's: in cases 2-3 it cost every encoder 0.009-0.098 of test
+        # mean (notebook 04, session 12); ρ = 1 is the paper's fully μ-dependent init. An explicit one is kept.
+        kw["agent_kwargs"] = {k: v for k, v in kw["agent_kwargs"].items() if k != "mu_dependent_init"}
     if "mu_flip" not in overrides and kw.get("mu_flip") and (kw.get("symmetry", "none") == "none"
                                                             or kw.get("sampling", "uniform") != "uniform"):
         kw["mu_flip"] = False  # a profile's mu_flip needs its symmetry and uniform sampling; an explicit one is checked

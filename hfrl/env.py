@@ -11,7 +11,9 @@ Controlled PDE (periodic on [0, L), L = 22):
   (so dt = 0.05). Both are fields.
 * Reward (paper §2.1): r_k = −(1/(2 T_max)) (Δx Σ (y − y_ref)² + α Δx Σ u²), α = 0.1, T_max = 250.
 * Episodes: 250 control steps (truncation). Staggered start: at the first reset the episode clocks
-  are spread uniformly over [0, T_max) so the batch does not end in lock-step.
+  are spread uniformly over [0, T_max) so the batch does not end in lock-step. ``time_limit`` < T_max
+  (not in the paper; training only) truncates episodes earlier while the reward keeps its 1/(2 T_max)
+  scale, so more of the replay data comes from the transient after a reset.
 * Reset: 8-mode random sine superposition with mean square 1 (``init_mean_square``), the case's mean
   added, then ``burn_in`` = 100 uncontrolled solver steps with the μ forcing.
 * Termination: non-finite values or max|y| > ``max_abs_y`` (30; the L = 22 attractor has
@@ -32,7 +34,8 @@ finished episode in ``info["final_obs"]`` (rows of unfinished envs equal ``obs``
 on the env's device.
 
 Auto-reset without host round-trips: every env owns a *shadow* initial state that is burned in while
-the current episode runs (round robin: each control step one of ``shadow_blocks`` = 8 fixed blocks
+the current episode runs (round robin: each control step one of ``shadow_blocks`` = 8 fixed blocks (fewer
+with a short ``time_limit``, so the burn-in still fits in one episode)
 of shadows rides along in the same batched solve, uncontrolled, so a shadow has its full 100-step
 burn-in after 200 control steps, inside one 250-step episode, for 12.5 % extra batch). A finished env
 swaps its shadow in with a ``torch.where`` and starts a new shadow; no index gathering, no sync. If an
@@ -114,7 +117,8 @@ class KSControlEnv:
         ref_mean: float = 0.5,
         dtype: torch.dtype = torch.float32,
         backend: str = "auto",
-        shadow_blocks: int = 8,
+        shadow_blocks: int | None = None,
+        time_limit: int | None = None,
         check_actions_every: int | None = None,
         compile: bool = False,
     ):
@@ -125,10 +129,17 @@ class KSControlEnv:
         for name, val in (("substeps", substeps), ("episode_steps", episode_steps), ("n_actuators", n_actuators)):
             if not (isinstance(val, int) and val >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {val!r}")
-        if not (isinstance(shadow_blocks, int) and shadow_blocks >= 1):
-            raise ValueError(f"shadow_blocks must be a positive integer, got {shadow_blocks!r}")
         if not (isinstance(burn_in, int) and burn_in >= 0):
             raise ValueError(f"burn_in must be a non-negative integer, got {burn_in!r}")
+        if time_limit is None:
+            time_limit = episode_steps
+        if not (isinstance(time_limit, int) and not isinstance(time_limit, bool) and 1 <= time_limit <= episode_steps):
+            raise ValueError(f"time_limit must be None or an integer in [1, episode_steps={episode_steps}], got {time_limit!r}")
+        if shadow_blocks is None:
+            # 8; with a shorter time limit as few as still give a shadow its full burn-in within one episode
+            shadow_blocks = 8 if time_limit == episode_steps else max(1, min(8, time_limit * substeps // max(burn_in, 1)))
+        if not (isinstance(shadow_blocks, int) and shadow_blocks >= 1):
+            raise ValueError(f"shadow_blocks must be a positive integer, got {shadow_blocks!r}")
         for name, val in (("alpha", alpha), ("max_abs_y", max_abs_y), ("actuator_sigma", actuator_sigma),
                           ("init_mean_square", init_mean_square), ("mu_scale", mu_scale)):
             if not (math.isfinite(val) and val > 0):
@@ -140,6 +151,7 @@ class KSControlEnv:
         self.ks = KuramotoSivashinsky(L=L, N=N, dt=dt, dtype=dtype, device=self.device, backend=backend, compile=compile)
         self.N, self.L, self.dx = N, float(L), float(L) / N
         self.substeps, self.episode_steps, self.alpha = substeps, episode_steps, float(alpha)
+        self.time_limit = time_limit
         self.dt_ctrl = substeps * dt
         self.n_actuators = n_actuators
         self.mu_grid = tuple(float(m) for m in _as_mu(list(mu_grid), len(mu_grid), "mu_grid"))
@@ -235,7 +247,7 @@ class KSControlEnv:
         self._bad_actions = torch.zeros((), dtype=torch.bool, device=self.device)
         self._step_count = 0
         if self.staggered:
-            self.t = torch.randint(0, self.episode_steps, (self.num_envs,), generator=self.generator, device=self.device)
+            self.t = torch.randint(0, self.time_limit, (self.num_envs,), generator=self.generator, device=self.device)
         else:
             self.t = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros_like(self.mu)
@@ -282,7 +294,7 @@ class KSControlEnv:
         y_clean = self._sanitize(y)  # identical to y wherever the env did not terminate
         reward = self.reward(y_clean, u)
         t = self.t + 1
-        truncated = (t >= self.episode_steps) & ~terminated
+        truncated = (t >= self.time_limit) & ~terminated
         done = terminated | truncated
         ep_ret = self.episode_return + reward
         zero = torch.zeros_like(ep_ret)

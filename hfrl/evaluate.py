@@ -80,7 +80,7 @@ def _check_mu_list(name: str, mu_values) -> list[float]:
 def _check_env_kwargs(env_kwargs) -> dict:
     """Further KSControlEnv settings; the ones the protocol itself fixes are refused."""
     kw = dict(env_kwargs or {})
-    clash = {"num_envs", "case", "mu", "device", "seed", "staggered", "episode_steps"} & set(kw)
+    clash = {"num_envs", "case", "mu", "device", "seed", "staggered", "episode_steps", "time_limit"} & set(kw)
     if clash:
         raise ValueError(f"env_kwargs must not set {sorted(clash)}; they are arguments of the evaluation functions")
     return kw

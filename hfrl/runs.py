@@ -53,7 +53,8 @@ def runs_root() -> Path:
 #: Fields added to TrainConfig after runs were first stored: they enter the hash only when they differ from
 #: their default, so a run made before the field existed (≡ the default) keeps its folder and cache.
 HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend",
-                       "kappa", "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights")
+                       "kappa", "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights",
+                       "time_limit")
 
 
 #: Bumped when the same config would train differently (so cached runs are not silently reused): 2 = concat's

@@ -155,8 +155,8 @@ class Trainer:
             torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
             torch.backends.cudnn.allow_tf32 = cfg.tf32
         self.env = KSControlEnv(cfg.num_envs, cfg.case, mu=None, device=dev, seed=cfg.seed, mu_grid=cfg.mu_grid,
-                                episode_steps=cfg.episode_steps, staggered=cfg.staggered, dtype=self.dtype,
-                                **self.env_kwargs)
+                                episode_steps=cfg.episode_steps, time_limit=cfg.time_limit, staggered=cfg.staggered,
+                                dtype=self.dtype, **self.env_kwargs)
         if env_hook is not None:
             env_hook(self.env)
         self.obs, _ = self.env.reset(seed=cfg.seed)

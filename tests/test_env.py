@@ -77,6 +77,33 @@ def test_staggered_clocks_and_truncation():
     assert torch.equal(first + 1, 50 - t0)
 
 
+def test_time_limit_truncates_early_and_keeps_the_reward_scale():
+    """time_limit 50 of episode_steps 250: the same states and rewards as the 250-step env, truncation after 50
+    steps, and the shadow initial states (2 blocks instead of 8) still get their full 100-step burn-in."""
+    full = KSControlEnv(num_envs=6, seed=3, staggered=False)
+    short = KSControlEnv(num_envs=6, seed=3, staggered=False, time_limit=50)
+    assert short.episode_steps == 250 and len(short._blocks) == 2 and len(full._blocks) == 6  # ≤ num_envs blocks
+    o_f, _ = full.reset(seed=3)
+    o_s, _ = short.reset(seed=3)
+    assert torch.equal(o_f, o_s)
+    u = torch.linspace(-0.5, 0.5, 48).reshape(6, 8)
+    for k in range(50):
+        o_f, r_f, _, tr_f, _ = full.step(u)
+        o_s, r_s, _, tr_s, info = short.step(u)
+        assert torch.allclose(r_s, r_f, rtol=1e-4, atol=0)  # same 1/(2·250) scale (batch size rounds the solve)
+        assert not tr_f.any() and bool(tr_s.all()) == (k == 49)
+    assert torch.equal(info["episode_length"], torch.full((6,), 50)) and torch.equal(short.t, torch.zeros(6, dtype=torch.long))
+    for k in range(50):  # the shadows begun at the first truncation: 25 rides × 4 solver steps by the second
+        _, _, _, tr_s, info = short.step(u)
+    assert bool(tr_s.all()) and torch.equal(info["burn_in"], torch.full((6,), 100))
+    stag = KSControlEnv(num_envs=256, seed=0, time_limit=20)
+    stag.reset()
+    assert stag.t.max() < 20 and stag.t.unique().numel() == 20  # clocks spread over the shorter episode
+    for bad in (0, 251, 2.5, True):
+        with pytest.raises(ValueError, match="time_limit"):
+            KSControlEnv(num_envs=2, time_limit=bad)
+
+
 def test_termination_and_auto_reset_on_blow_up():
     env = KSControlEnv(num_envs=4, seed=0)
     env.reset()

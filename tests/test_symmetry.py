@@ -175,6 +175,15 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
     assert not make_config("cpu", symmetry="none").mu_flip and not make_config("cpu", sampling="stratified").mu_flip
     with pytest.raises(ValueError, match="mu_flip"):
         make_config("cpu", sampling="stratified", mu_flip=True)
+    # the profile's shared start (ρ 0.1) is case 1's too; cases 2-3 get the paper's ρ = 1 unless it is given
+    from hfrl.hypernet import make_config as hyper_config
+    assert make_config("cpu").agent_kwargs["mu_dependent_init"] == 0.1
+    for case in (2, 3):
+        cfg = make_config("cpu", case=case)
+        assert hyper_config("mlp", **cfg.agent_kwargs).mu_dependent_init == 1.0
+        assert cfg.agent_kwargs["hidden"] == 256  # the rest of the profile's agent_kwargs stays
+        kept = make_config("cpu", case=case, agent_kwargs={"mu_dependent_init": 0.1})
+        assert kept.agent_kwargs["mu_dependent_init"] == 0.1
 
 
 @pytest.mark.parametrize("encoder,mu_flip", [("mlp", False), ("concat", False), ("mlp", True), ("concat", True)])

@@ -68,6 +68,21 @@ def test_smoke_profile_writes_rollouts_and_random_phase():
     assert first.abs().max() <= 1 and 0.4 < float(first.std()) < 0.75
 
 
+def test_time_limit_shortens_training_episodes_only():
+    """time_limit 8 of the smoke profile's 16 steps (clocks not staggered): every training env finishes an
+    episode every 8 steps instead of every 16, while the final test still runs full 16-step episodes."""
+    kw = dict(encoder="concat", rollout_mu=(), staggered=False)
+    cfg = _cfg(time_limit=8, **kw)
+    res = train(cfg, progress=False)
+    assert res.trainer.env.time_limit == 8 and res.trainer.env.episode_steps == 16
+    full = train(_cfg(final_test=False, **kw), progress=False)
+    assert runs.config_hash(cfg) != runs.config_hash(full.trainer.cfg)
+    n_vec = cfg.vector_steps
+    assert sum(m["train_episodes"] for m in res.metrics) == cfg.num_envs * (n_vec // 8)
+    assert sum(m["train_episodes"] for m in full.metrics) == cfg.num_envs * (n_vec // 16)
+    assert res.test["episode_steps"] == 16
+
+
 def _metrics_without_wall(path):
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
