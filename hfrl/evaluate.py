@@ -24,6 +24,9 @@ their actor without exploration noise).
   a non-finite return raises ``RuntimeError`` (it never goes into a results file).
 * :func:`phase_returns` — the return of each phase of an episode (transient, decay, steady state) per μ, to
   see where one policy gains or loses against another (e.g. against LQR).
+* :func:`handover_returns` — episodes in which one controller acts for the first k control steps and another
+  for the rest (e.g. the policy, then LQR): which controller's actions are better in which phase, counting
+  what an action costs or gains later in the episode, which :func:`phase_returns` cannot.
 * :func:`action_value_check` — near the target, the true change of Q^π (by simulation) when one action moves,
   against a critic's estimate of it: whether the critics can see what separates a policy from LQR.
 * :func:`record_rollout` — one long rollout for heatmaps: T_heat = 1000 control steps, u = 0 for the first
@@ -57,7 +60,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 N_EVAL_EPISODES: int = 10
 
 __all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
-           "action_value_check",
+           "handover_returns", "action_value_check",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "DENSE_MU", "N_EVAL_EPISODES"]
 
 
@@ -176,6 +179,43 @@ def phase_returns(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
     R = res["rewards"]  # (T, n_mu, E)
     return {"mu": res["mu"], "windows": [list(w) for w in wins],
             "returns": [R[a:b].sum(0).mean(1).tolist() for a, b in wins], "total": res["returns"].mean(1).tolist()}
+
+
+def handover_returns(first_for: PolicyFor, then_for: PolicyFor, switch_steps: Sequence[int], *, case: int = 1,
+                     mu_values: Sequence[float] = MU_TEST, episodes_per_mu: int = 4, seed: int = TEST_SEED,
+                     device: torch.device | str = "cpu", episode_steps: int = 250, env_kwargs: dict | None = None) -> dict:
+    """For each k in ``switch_steps``: episodes in which ``first_for``'s policy acts for control steps 0 … k−1 and
+    ``then_for``'s from step k on (k = 0: ``then`` alone; k = episode_steps: ``first`` alone), from the same
+    initial states as :func:`final_test` by default. Comparing k against k = 0 says what ``first``'s actions in
+    steps < k are worth, including their effect on the rest of the episode. Returns plain lists:
+    ``{"mu", "switch_steps", "returns": [k][μ][episode], "mean": [k]}`` (mean over every μ and episode)."""
+    T = _check_int("episode_steps", episode_steps)
+    _check_policy_for(first_for)
+    _check_policy_for(then_for)
+    ks = list(switch_steps) if not isinstance(switch_steps, (int, np.integer)) else None
+    if not ks or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= T for k in ks):
+        raise ValueError(f"switch_steps must be a non-empty sequence of ints in [0, episode_steps={T}], got {switch_steps!r}")
+
+    def handover(k: int) -> PolicyFor:
+        def policy_for(env):
+            first, then = first_for(env), then_for(env)
+            step = [0]  # evaluate_policy calls the policy exactly once per control step
+
+            def policy(obs):
+                u = first(obs) if step[0] < k else then(obs)
+                step[0] += 1
+                return u
+            return policy
+        return policy_for
+
+    out = {"mu": None, "switch_steps": [int(k) for k in ks], "returns": [], "mean": []}
+    for k in out["switch_steps"]:
+        res = evaluate_policy(handover(k), case=case, mu_values=mu_values, episodes_per_mu=episodes_per_mu, seed=seed,
+                              device=device, episode_steps=T, env_kwargs=env_kwargs)
+        out["mu"] = res["mu"]
+        out["returns"].append(res["returns"].tolist())
+        out["mean"].append(res["mean"])
+    return out
 
 
 def periodic_eval_mu(n_episodes: int = N_EVAL_EPISODES, mu_grid: Sequence[float] = MU_TRAIN) -> list[float]:

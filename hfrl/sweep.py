@@ -328,6 +328,16 @@ def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None) -> 
                          windows=windows, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
 
 
+def handover_breakdown(cfg: TrainConfig, switch_steps=(0, 5, 25, 250), first: str = "trained", then: str = "lqr") -> Dict[str, Any]:
+    """:func:`hfrl.evaluate.handover_returns` on the run's test protocol: ``first`` (the run's final policy or a
+    baseline name) acts for the first k control steps, ``then`` for the rest, for each k in ``switch_steps``.
+    Seconds per switch step, so not cached."""
+    from .evaluate import handover_returns
+
+    return handover_returns(_policy_for(cfg, first), _policy_for(cfg, then), switch_steps, case=cfg.case,
+                            episodes_per_mu=cfg.test_episodes, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
+
+
 def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any]:
     """:meth:`hfrl.trainer.Trainer.action_value_check` of a completed run (CPU): at the policy's steady state
     for μ, the true change of Q^π (by simulation) when the first action moves towards LQR's, against the run's

@@ -19,9 +19,15 @@
 # none); **case 3** the same with a mean 0.5 pinned in the $k=0$ mode. The paper shows, for μ = 0.1125
 # (interpolation) and μ = −0.25 (extrapolation), $T_{\rm heat} = 1000$ control steps with control switched
 # on after step 500, and claims KAN gives the smoothest stabilised field and the cleanest tracking, with
-# MLP leaving travelling-wave residue. We show the same panels for each encoder **and for LQR**, with the
+# MLP leaving travelling-wave residue. We show the same panels for each encoder, for `concat` (the same
+# actor/critic sizes as plain MLPs with μ̃ as an input — no hypernetwork) **and for LQR**, with the
 # reference profile beside cases 2–3. Case-1 runs are shared with notebook 03 (same configs → same cached
 # runs).
+#
+# The `cpu` profile's case-1 extras do not carry over to the tracking cases: the equivariant symmetry and the
+# μ flip do not hold with a reference, and the shared start of the generated networks
+# (`agent_kwargs.mu_dependent_init` 0.1) cost every encoder 0.009–0.098 of test mean in cases 2–3 (session 12),
+# so `make_config` gives cases 2–3 the paper's ρ = 1 unless it is set explicitly.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -46,7 +52,8 @@ from hfrl.config import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = int(gs or make_config(profile).gs)
-encoders = list(encoders or {"smoke": ["mlp"], "cpu": ["mlp", "fourier", "kan"], "paper": ["mlp", "fourier", "kan"]}[profile])
+encoders = list(encoders or {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
+                             "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
 if profile == "smoke":
     T_heat, control_from = 40, 20
 configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders}, gs=gs, seed=seed, critic=critic)

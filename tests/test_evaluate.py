@@ -198,6 +198,31 @@ def test_phase_returns_split_the_episode_return():
             ev.phase_returns(LQR().policy_for, windows=bad, **kw)
 
 
+def test_handover_returns_switch_controllers_at_step_k():
+    """Constant action 0.6 for the first k steps, then u = 0: each k's return equals a hand-rolled env loop;
+    k = 0 is the second controller alone and k = episode_steps the first alone; bad switch steps are refused."""
+    kw = dict(case=1, mu_values=[0.0, 0.15], episodes_per_mu=2, seed=4, episode_steps=30)
+    const = _capturing([], action=0.6)
+    res = ev.handover_returns(const, Uncontrolled().policy_for, [0, 3, 30], **kw)
+    assert res["switch_steps"] == [0, 3, 30] and res["mu"] == [0.0, 0.15]
+    alone = [evaluate_policy(p, **kw)["returns"] for p in (Uncontrolled().policy_for, const)]
+    np.testing.assert_allclose(res["returns"][0], alone[0].numpy(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res["returns"][2], alone[1].numpy(), rtol=0, atol=1e-12)
+    env = KSControlEnv(num_envs=4, case=1, mu=torch.tensor([0.0, 0.0, 0.15, 0.15]), seed=4, staggered=False,
+                       episode_steps=30)
+    env.reset(seed=4)
+    total = torch.zeros(4, dtype=torch.float64)
+    for t in range(30):
+        _, r, _, _, _ = env.step(torch.full((4, 8), 0.6 if t < 3 else 0.0))
+        total += r.double()
+    np.testing.assert_allclose(np.asarray(res["returns"][1]).flatten(), total.numpy(), rtol=0, atol=1e-12)
+    assert res["mean"][1] == pytest.approx(float(total.mean()))
+    assert len({round(m, 9) for m in res["mean"]}) == 3  # the three switch steps give three different returns
+    for bad in ([], [31], [-1], [2.0], 3, [True]):
+        with pytest.raises(ValueError, match="switch_steps"):
+            ev.handover_returns(const, Uncontrolled().policy_for, bad, **kw)
+
+
 def test_action_value_check_against_lqr_optimality():
     """Ground-truth bookkeeping of evaluate.action_value_check, from control theory: with LQR as the policy the
     closed loop settles at the cost-optimal steady state (μ = 0: y = 0, u = 0), so moving the first action

@@ -102,6 +102,11 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
                                               rel=0, abs=1e-12)
     with pytest.raises(ValueError, match="policy must be"):
         sweep.phase_breakdown(cfg, policy="nope")
+    # the hand-over runs the same protocol: k = 0 is LQR's test, k = episode_steps the run's own
+    T = cfg.episode_steps
+    ho = sweep.handover_breakdown(cfg, switch_steps=(0, 3, T))
+    assert np.mean(ho["returns"][0], 1) == pytest.approx(lqr["returns"][0], rel=0, abs=1e-12)
+    assert np.mean(ho["returns"][2], 1) == pytest.approx(ph["total"], rel=0, abs=1e-12)
 
 
 def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
