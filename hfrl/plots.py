@@ -164,6 +164,29 @@ def phase_gap(ax, phases: dict, reference: str = "lqr", title: str = ""):
     return ax
 
 
+def handover_gap(ax, handovers: dict, title: str = ""):
+    """Per policy: the return of "the policy for the first k control steps, then the other controller" minus
+    the other controller's alone (the k = 0 entry), against k — mean over μ and episodes, band min–max over the
+    per-μ means (above 0 = the policy's first k actions are worth more than the other controller's).
+
+    ``handovers``: {label: :func:`hfrl.evaluate.handover_returns` dict}, each with k = 0 first."""
+    for label, h in handovers.items():
+        ks = list(h["switch_steps"])
+        if not ks or ks[0] != 0:
+            raise ValueError(f"handovers[{label!r}] must start at switch step 0 (the other controller alone)")
+        per_mu = np.asarray(h["returns"]).mean(2)  # (k, μ)
+        d = per_mu - per_mu[0]
+        (line,) = ax.plot(ks[1:], d[1:].mean(1), marker="o", ms=3, label=label)
+        ax.fill_between(ks[1:], d[1:].min(1), d[1:].max(1), color=line.get_color(), alpha=0.15)
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("k: control steps before the hand-over")
+    ax.set_ylabel("return − the other controller's alone")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
 def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
     """A DataFrame as a GitHub markdown table (no tabulate dependency)."""
     cols = list(df.columns)

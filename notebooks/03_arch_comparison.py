@@ -217,6 +217,36 @@ rows = [{"policy": name, "phase": f"{a}-{b}", "return_mean_over_mu": float(np.me
 print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
 
 # %% [markdown]
+# ## Which of the policy's actions cost it the gap: hand-over to LQR after k steps
+# A phase's return also carries what earlier actions did to the state, so the split above cannot say whose
+# actions are worse where. Here the policy acts for the first k control steps and LQR for the rest, on the same
+# test episodes (`sweep.handover_breakdown`). The curve is that return minus LQR's alone: where it rises with
+# k, the policy's actions in those steps are better than LQR's; where it falls, worse. At k = 250 it is the
+# policy's own gap to LQR.
+
+# %%
+ks = [0, 1, 2, 3, 5, 8, 10, 15, 25, 50, 100, 250] if profile != "smoke" else [0, 3, make_config(profile).episode_steps]
+handovers = {e: sweep.handover_breakdown(c, switch_steps=ks) for e, c in first.items()}
+fig, ax = plt.subplots(figsize=(8, 4.2))
+plots.handover_gap(ax, handovers, title=f"policy for k steps, then LQR: return − LQR's, seed {seeds[0]}, case {case}")
+ax.legend(fontsize=8)
+plots.save(fig, f"03_handover_case{case}_{profile}")
+ho_rows = []
+for name, h in handovers.items():
+    per_mu = np.asarray(h["returns"]).mean(2)  # (k, μ)
+    d = per_mu - per_mu[0]
+    ho_rows += [{"policy": name, "k": k, "return_mean": float(per_mu[i].mean()), "minus_lqr_mean": float(d[i].mean()),
+                 "minus_lqr_worst_mu": float(d[i].min()), "minus_lqr_best_mu": float(d[i].max())}
+                for i, k in enumerate(h["switch_steps"]) if k > 0]
+ho = pd.DataFrame(ho_rows)
+print(plots.save_table(ho, f"03_handover_case{case}_{profile}", floatfmt="{:.4f}"))
+best = ho.loc[ho.groupby("policy")["minus_lqr_mean"].idxmax()]
+for _, r in best.iterrows():
+    own = ho[(ho.policy == r.policy) & (ho.k == ho.k.max())].minus_lqr_mean.iloc[0]
+    print(f"{r.policy}: best hand-over after k = {int(r.k)} steps, {r.minus_lqr_mean:+.4f} against LQR alone "
+          f"(the policy alone: {own:+.4f})")
+
+# %% [markdown]
 # ## Can the critics see what separates a policy from LQR?
 # At the closed-loop steady state s that a policy reaches at μ (400 control steps from a test initial
 # state), its first action is moved by ε towards LQR's action at s, and the policy is followed afterwards.

@@ -41,3 +41,18 @@ def test_phase_gap_bars_are_mean_differences_to_the_reference():
     with pytest.raises(ValueError, match="same windows"):
         plots.phase_gap(ax, {"lqr": ref, "mlp": dict(pol, windows=[[0, 50], [50, 250]])})
     plt.close(fig)
+
+
+def test_handover_gap_is_the_return_minus_the_k0_return():
+    # 2 μ × 2 episodes; k = 0 (the other controller alone), 3, 10
+    h = {"switch_steps": [0, 3, 10], "mu": [0.0, 0.1],
+         "returns": [[[-1.0, -1.2], [-2.0, -2.0]], [[-0.9, -1.1], [-2.2, -2.0]], [[-1.0, -1.0], [-2.0, -2.4]]]}
+    fig, ax = plt.subplots()
+    plots.handover_gap(ax, {"mlp": h})
+    (line,) = [ln for ln in ax.get_lines() if ln.get_label() == "mlp"]
+    np.testing.assert_allclose(line.get_xdata(), [3, 10])
+    # per-μ means minus k = 0's: k = 3: (+0.1, −0.1) → 0; k = 10: (+0.1, −0.2) → −0.05
+    np.testing.assert_allclose(line.get_ydata(), [0.0, -0.05], atol=1e-12)
+    with pytest.raises(ValueError, match="switch step 0"):
+        plots.handover_gap(ax, {"mlp": dict(h, switch_steps=[1, 3, 10])})
+    plt.close(fig)
