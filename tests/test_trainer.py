@@ -328,7 +328,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights"):
+              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -336,6 +336,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     old_style = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:10]
     assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
     assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
+    assert config_hash(cfg.replace(time_limit=8)) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
