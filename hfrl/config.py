@@ -133,6 +133,7 @@ class TrainConfig:
     staggered: bool = True
     # training envs only: truncate episodes after this many control steps (None: episode_steps, the paper);
     # rewards keep the 1/(2·episode_steps) scale and every evaluation runs full episode_steps episodes
+    # (metrics.csv's train_return then sums the shorter training episodes). Session 13: 100 made mlp s0 worse
     time_limit: Optional[int] = None
     env_kwargs: Dict[str, Any] = field(default_factory=dict)  # further KSControlEnv keyword arguments
     # ---- networks (§2.3, Appendix B): build_agent(encoder, critic, n_quantiles=..., **agent_kwargs)
