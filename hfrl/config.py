@@ -157,6 +157,10 @@ class TrainConfig:
     # None: every env explores with std explore_noise (the paper). A number: each env draws its own std from
     # U[explore_noise_min, explore_noise] at every episode start (FastTD3's per-env noise scales)
     explore_noise_min: Optional[float] = None
+    # None: a constant std. A number: the std falls linearly from explore_noise at the first policy step (after
+    # the random phase) to this value at the last env step, so the late replay holds states near the
+    # deterministic policy's own trajectories (cannot be combined with explore_noise_min)
+    explore_noise_final: Optional[float] = None
     random_fraction: float = 0.05  # share of total_env_steps taken with uniform random actions
     learning_starts: Optional[int] = None  # env steps before the first update; None → batch_size (at least)
     policy_delay: int = 2
@@ -321,6 +325,9 @@ class TrainConfig:
         lo = self.explore_noise_min
         if lo is not None and (not is_num(lo) or not 0.0 <= lo <= self.explore_noise):
             bad("explore_noise_min", f"None or a number in [0, explore_noise] = [0, {self.explore_noise}]")
+        fin = self.explore_noise_final
+        if fin is not None and (not is_num(fin) or fin < 0 or lo is not None):
+            bad("explore_noise_final", "None or a finite number >= 0, and None when explore_noise_min is set")
         if self.critic == "tqc" and self.top_drop >= 2 * self.n_quantiles:
             bad("top_drop", f"an int in [0, 2·n_quantiles) = [0, {2 * self.n_quantiles})")
         if not isinstance(self.env_kwargs, dict) or not isinstance(self.agent_kwargs, dict):
@@ -458,7 +465,7 @@ def _coerce(name: str, value: str):
     if name in ("mu_grid", "rollout_mu") and isinstance(v, list):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
-                "explore_noise", "explore_noise_min", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain",
+                "explore_noise", "explore_noise_min", "explore_noise_final", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain",
                 "kappa") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)

@@ -5,7 +5,8 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
 1. act: for the first ``random_fraction`` of the budget uniform random actions in [−1, 1]^8; afterwards the
    actor's weights are generated once from the envs' μ̃ (θ_π ← H_φ(μ̃)), u = softsign(π(ŷ; θ_π)) +
    N(0, 0.05²) (``explore_noise``; with ``explore_noise_min`` each env's std is drawn from
-   U[explore_noise_min, explore_noise] at each of its episode starts, as FastTD3 does), clipped to [−1, 1], where
+   U[explore_noise_min, explore_noise] at each of its episode starts, as FastTD3 does; with
+   ``explore_noise_final`` the std falls linearly to that value over the policy phase), clipped to [−1, 1], where
    ŷ is the Welford z-scored observation;
 2. step all N_env envs (same-step auto-reset, staggered clocks); store the raw transition — with the terminal
    observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.replay`);
@@ -243,9 +244,20 @@ class Trainer:
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()
         u = self._act_fn(self.normalize(obs))  # θ_π ← H_φ(μ̃) (the actor changed in the last updates), then π
-        std = cfg.explore_noise if self._noise_std is None else self._noise_std[:, None].to(u.dtype)
+        std = self.explore_std() if self._noise_std is None else self._noise_std[:, None].to(u.dtype)
         noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * std
         return (u + noise).clamp(-1.0, 1.0)
+
+    def explore_std(self) -> float:
+        """The exploration std of vector step ``self.step``: ``explore_noise``, or with ``explore_noise_final``
+        the straight line from ``explore_noise`` at the first policy step to ``explore_noise_final`` at the last
+        vector step (a host float of the step counter: no device read)."""
+        cfg = self.cfg
+        if cfg.explore_noise_final is None:
+            return cfg.explore_noise
+        span = max(1, cfg.vector_steps - 1 - cfg.random_steps)
+        frac = min(1.0, max(0.0, (self.step - cfg.random_steps) / span))
+        return cfg.explore_noise + (cfg.explore_noise_final - cfg.explore_noise) * frac
 
     def _draw_noise_std(self) -> torch.Tensor:
         """One exploration std per env, uniform in [explore_noise_min, explore_noise]."""

@@ -328,7 +328,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit"):
+              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -337,6 +337,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
     assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
     assert config_hash(cfg.replace(time_limit=8)) != config_hash(cfg)
+    assert config_hash(cfg.replace(explore_noise_final=0.01)) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
@@ -474,6 +475,27 @@ def test_per_env_exploration_noise_is_drawn_per_episode_and_scales_each_env():
         assert torch.equal(moved, seen["done"])
         changed |= moved
     assert bool(changed.all()) and bool(((tr._noise_std >= 0.1) & (tr._noise_std <= 0.4)).all())
+
+
+def test_exploration_noise_schedule_falls_linearly_to_its_final_value_and_scales_the_noise():
+    """``explore_noise_final``: std ``explore_noise`` at the first policy step, the final value at the last vector
+    step, linear in between (worked by hand for a 40-step run with 10 random steps), and it is the std act() uses."""
+    cfg = make_config("smoke", encoder="concat", explore_noise=0.4, explore_noise_final=0.1)
+    assert (cfg.vector_steps, cfg.random_steps) == (40, 10)
+    tr = Trainer(cfg)
+    for step, want in ((0, 0.4), (10, 0.4), (20, 0.4 - 0.3 * 10 / 29), (39, 0.1), (45, 0.1)):
+        tr.step = step
+        assert tr.explore_std() == pytest.approx(want, abs=1e-12)
+    tr.step = 25
+    obs = tr.obs
+    state = tr.gen.get_state()
+    u = tr.act(obs)
+    tr.gen.set_state(state)
+    noise = torch.randn(u.shape, generator=tr.gen) * (0.4 - 0.3 * 15 / 29)
+    torch.testing.assert_close(u, (tr._act_fn(obs) + noise).clamp(-1, 1))
+    assert Trainer(cfg.replace(explore_noise_final=None)).explore_std() == 0.4
+    with pytest.raises(ValueError, match=r"TrainConfig\.explore_noise_final=.*explore_noise_min"):
+        cfg.replace(explore_noise_min=0.2)  # the per-env stds and the schedule are alternatives
 
 
 @pytest.mark.parametrize("kw", [dict(encoder="concat"), dict(encoder="mlp", agent_kwargs={**SMALLEST, "plain_part": "critics"})])
