@@ -213,6 +213,9 @@ def execute_notebook_smoke(
     # Smoke runs must not overwrite the committed figures/ nor reuse a researcher's runs/.
     env.setdefault("HFRL_FIGURES_DIR", str(Path(build_dir).resolve() / "figures"))
     env.setdefault("HFRL_RUNS_DIR", str(Path(build_dir).resolve() / "runs"))
+    # One torch thread in the kernel: smoke notebooks step one or a few tiny envs, where a second intra-op
+    # thread only contends (notebook 03's action-value check: 15.9 s → 3.6 s beside two trainings on 2 cores).
+    env.setdefault("OMP_NUM_THREADS", "1")
     # nbmake's per-cell limit sits a little below the overall one, so a hanging cell is usually reported
     # by nbmake (with the cell) before the process-group kill below has to step in.
     cell_timeout = max(1, int(timeout - min(30.0, timeout / 4)))

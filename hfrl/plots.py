@@ -139,45 +139,40 @@ def test_profile(ax, tests: dict, baselines: dict | None = None, dense: bool = F
     return ax
 
 
-def phase_gap(ax, phases: dict, reference: str = "lqr", title: str = ""):
-    """Grouped bars: per episode phase (:func:`hfrl.evaluate.phase_returns` windows), each policy's return minus
-    the ``reference`` entry's, averaged over μ (whiskers: min–max over μ; above 0 = better than the reference).
+def phase_gap(ax, table, reference: str = "lqr", title: str = ""):
+    """Grouped bars: per episode phase, each policy's return minus the ``reference``'s, averaged over μ (whiskers:
+    worst–best μ; above 0 = better than the reference).
 
-    ``phases``: {label: phase_returns dict}, all at the same μ and windows, including ``reference``."""
-    ref = phases[reference]
-    labels = [k for k in phases if k != reference]
-    wins = ref["windows"]
+    ``table``: :func:`hfrl.sweep.phase_table` (its ``reference`` rows are left out)."""
+    col = f"minus_{reference}"
+    phase_names = list(dict.fromkeys(table["phase"]))
+    labels = [p for p in dict.fromkeys(table["policy"]) if p != reference]
     width = 0.8 / max(len(labels), 1)
     for i, label in enumerate(labels):
-        p = phases[label]
-        if p["windows"] != wins or not np.allclose(p["mu"], ref["mu"]):
-            raise ValueError(f"phases[{label!r}] must use the same windows and μ as phases[{reference!r}]")
-        d = np.asarray(p["returns"]) - np.asarray(ref["returns"])  # (window, μ)
-        x = np.arange(len(wins)) + (i - (len(labels) - 1) / 2) * width
-        m = d.mean(1)
-        ax.bar(x, m, width, yerr=[m - d.min(1), d.max(1) - m], capsize=2, label=label)
+        rows = table[table["policy"] == label].set_index("phase").loc[phase_names]
+        m = rows[f"{col}_mean"].to_numpy()
+        x = np.arange(len(phase_names)) + (i - (len(labels) - 1) / 2) * width
+        ax.bar(x, m, width, yerr=[m - rows[f"{col}_worst_mu"].to_numpy(), rows[f"{col}_best_mu"].to_numpy() - m],
+               capsize=2, label=label)
     ax.axhline(0, color="k", lw=0.8)
-    ax.set_xticks(np.arange(len(wins)), [f"steps {a}–{b}" for a, b in wins])
+    ax.set_xticks(np.arange(len(phase_names)), [f"steps {p.replace('-', '–')}" for p in phase_names])
     ax.set_ylabel(f"return − {reference} (per phase)")
     ax.set_title(title)
     ax.grid(alpha=0.3, axis="y")
     return ax
 
 
-def handover_gap(ax, handovers: dict, title: str = ""):
+def handover_gap(ax, table, reference: str = "lqr", title: str = ""):
     """Per policy: the return of "the policy for the first k control steps, then the other controller" minus
-    the other controller's alone (the k = 0 entry), against k — mean over μ and episodes, band min–max over the
-    per-μ means (above 0 = the policy's first k actions are worth more than the other controller's).
+    the other controller's alone, against k — mean over μ, band worst–best μ (above 0 = the policy's first k
+    actions are worth more than the other controller's).
 
-    ``handovers``: {label: :func:`hfrl.evaluate.handover_returns` dict}, each with k = 0 first."""
-    for label, h in handovers.items():
-        ks = list(h["switch_steps"])
-        if not ks or ks[0] != 0:
-            raise ValueError(f"handovers[{label!r}] must start at switch step 0 (the other controller alone)")
-        per_mu = np.asarray(h["returns"]).mean(2)  # (k, μ)
-        d = per_mu - per_mu[0]
-        (line,) = ax.plot(ks[1:], d[1:].mean(1), marker="o", ms=3, label=label)
-        ax.fill_between(ks[1:], d[1:].min(1), d[1:].max(1), color=line.get_color(), alpha=0.15)
+    ``table``: :func:`hfrl.sweep.handover_table` with the same ``reference``."""
+    col = f"minus_{reference}"
+    for label in dict.fromkeys(table["policy"]):
+        rows = table[table["policy"] == label]
+        (line,) = ax.plot(rows["k"], rows[f"{col}_mean"], marker="o", ms=3, label=label)
+        ax.fill_between(rows["k"], rows[f"{col}_worst_mu"], rows[f"{col}_best_mu"], color=line.get_color(), alpha=0.15)
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xscale("log")
     ax.set_xlabel("k: control steps before the hand-over")

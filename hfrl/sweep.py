@@ -338,6 +338,52 @@ def handover_breakdown(cfg: TrainConfig, switch_steps=(0, 5, 25, 250), first: st
                             episodes_per_mu=cfg.test_episodes, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
 
 
+def _gap_stats(d) -> Dict[str, float]:
+    """Mean, worst and best over μ of per-μ differences ``d`` to the reference."""
+    return {"mean": float(np.mean(d)), "worst_mu": float(np.min(d)), "best_mu": float(np.max(d))}
+
+
+def phase_table(phases: Mapping[str, Mapping[str, Any]], reference: str = "lqr"):
+    """:func:`phase_breakdown` dicts as a tidy DataFrame: one row per (policy, phase) with the phase's return
+    averaged over μ (``return_mean_over_mu``) and its per-μ difference to ``phases[reference]`` — mean, worst and
+    best μ (``minus_<reference>_mean`` / ``_worst_mu`` / ``_best_mu``; the reference's own rows are 0). Every
+    entry must use the reference's windows and μ (ValueError otherwise)."""
+    import pandas as pd
+
+    if reference not in phases:
+        raise ValueError(f"phases has no reference entry {reference!r} (keys: {sorted(phases)})")
+    ref = phases[reference]
+    rows = []
+    for name, p in phases.items():
+        if p["windows"] != ref["windows"] or not np.allclose(p["mu"], ref["mu"]):
+            raise ValueError(f"phases[{name!r}] must use the same windows and μ as phases[{reference!r}]")
+        for i, (a, b) in enumerate(p["windows"]):
+            stats = _gap_stats(np.subtract(p["returns"][i], ref["returns"][i]))
+            rows.append({"policy": name, "phase": f"{a}-{b}", "return_mean_over_mu": float(np.mean(p["returns"][i])),
+                         **{f"minus_{reference}_{k}": v for k, v in stats.items()}})
+    return pd.DataFrame(rows)
+
+
+def handover_table(handovers: Mapping[str, Mapping[str, Any]], reference: str = "lqr"):
+    """:func:`handover_breakdown` dicts as a tidy DataFrame: one row per (policy, k > 0) with the return averaged
+    over μ and episodes (``return_mean``) and the per-μ mean return minus that of k = 0 (the second controller
+    alone, named ``reference`` in the columns ``minus_<reference>_mean`` / ``_worst_mu`` / ``_best_mu``). Each
+    dict's switch steps must start at 0 (ValueError otherwise)."""
+    import pandas as pd
+
+    rows = []
+    for name, h in handovers.items():
+        ks = list(h["switch_steps"])
+        if not ks or ks[0] != 0:
+            raise ValueError(f"handovers[{name!r}] must start at switch step 0 (the other controller alone), got {ks}")
+        per_mu = np.asarray(h["returns"]).mean(2)  # (k, μ)
+        d = per_mu - per_mu[0]
+        rows += [{"policy": name, "k": k, "return_mean": float(per_mu[i].mean()),
+                  **{f"minus_{reference}_{key}": v for key, v in _gap_stats(d[i]).items()}}
+                 for i, k in enumerate(ks) if k > 0]
+    return pd.DataFrame(rows)
+
+
 def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any]:
     """:meth:`hfrl.trainer.Trainer.action_value_check` of a completed run (CPU): at the policy's steady state
     for μ, the true change of Q^π (by simulation) when the first action moves towards LQR's, against the run's
@@ -345,15 +391,16 @@ def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any
     return _load_completed(cfg).action_value_check(mu, **kw)
 
 
-def action_value_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[float] = (0.0, 0.225)):
-    """:func:`action_value_check` of one run per policy at each μ of ``mus``, as a tidy DataFrame: one row per
-    (policy, μ, ε) with the steady state's rms, the action's offset to LQR's, and the true and critic dQ."""
+def action_value_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[float] = (0.0, 0.225), **kw):
+    """:func:`action_value_check` of one run per policy at each μ of ``mus`` (``kw`` passed on, e.g. shorter
+    ``settle_steps`` / ``horizon``), as a tidy DataFrame: one row per (policy, μ, ε) with the steady state's rms,
+    the action's offset to LQR's, and the true and critic dQ."""
     import pandas as pd
 
     rows = []
     for name, cfg in runs_by_policy.items():
         for m in mus:
-            chk = action_value_check(cfg, m)
+            chk = action_value_check(cfg, m, **kw)
             for eps, tq, cq in zip(chk["eps"], chk["true_dq"], chk["critic_dq"]):
                 rows.append({"policy": name, "mu": m, "state_rms": chk["state_rms"], "offset_to_lqr": chk["offset"],
                              "eps": eps, "true_dQ": tq, "critic_dQ": cq})
@@ -508,4 +555,5 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "verdict", "rollout", "phase_breakdown", "action_value_check"]
+           "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "verdict", "rollout", "phase_breakdown",
+           "phase_table", "handover_breakdown", "handover_table", "action_value_check", "action_value_table"]

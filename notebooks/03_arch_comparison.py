@@ -200,21 +200,15 @@ print(text)
 # slightly off it.
 
 # %%
-import numpy as np
-import pandas as pd
-
 first = {e: next(c for c in configs if c.encoder == e and c.gs == gs0) for e in encoders}
 phases = {e: sweep.phase_breakdown(c) for e, c in first.items()}
 phases["lqr"] = sweep.phase_breakdown(configs[0], policy="lqr")
+phase_tab = sweep.phase_table(phases, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
-plots.phase_gap(ax, phases, title=f"return − LQR's by episode phase, GS = {gs0}, seed {seeds[0]}, case {case}")
+plots.phase_gap(ax, phase_tab, title=f"return − LQR's by episode phase, GS = {gs0}, seed {seeds[0]}, case {case}")
 ax.legend(fontsize=8)
 plots.save(fig, f"03_phase_gap_case{case}_{profile}")
-rows = [{"policy": name, "phase": f"{a}-{b}", "return_mean_over_mu": float(np.mean(p["returns"][i])),
-         "minus_lqr_mean": float(np.mean(np.subtract(p["returns"][i], phases["lqr"]["returns"][i]))),
-         "minus_lqr_worst_mu": float(np.min(np.subtract(p["returns"][i], phases["lqr"]["returns"][i])))}
-        for name, p in phases.items() for i, (a, b) in enumerate(p["windows"])]
-print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
+print(plots.save_table(phase_tab, f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ## Which of the policy's actions cost it the gap: hand-over to LQR after k steps
@@ -227,18 +221,11 @@ print(plots.save_table(pd.DataFrame(rows), f"03_phase_gap_case{case}_{profile}",
 # %%
 ks = [0, 1, 2, 3, 5, 8, 10, 15, 25, 50, 100, 250] if profile != "smoke" else [0, 3, make_config(profile).episode_steps]
 handovers = {e: sweep.handover_breakdown(c, switch_steps=ks) for e, c in first.items()}
+ho = sweep.handover_table(handovers, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
-plots.handover_gap(ax, handovers, title=f"policy for k steps, then LQR: return − LQR's, seed {seeds[0]}, case {case}")
+plots.handover_gap(ax, ho, title=f"policy for k steps, then LQR: return − LQR's, seed {seeds[0]}, case {case}")
 ax.legend(fontsize=8)
 plots.save(fig, f"03_handover_case{case}_{profile}")
-ho_rows = []
-for name, h in handovers.items():
-    per_mu = np.asarray(h["returns"]).mean(2)  # (k, μ)
-    d = per_mu - per_mu[0]
-    ho_rows += [{"policy": name, "k": k, "return_mean": float(per_mu[i].mean()), "minus_lqr_mean": float(d[i].mean()),
-                 "minus_lqr_worst_mu": float(d[i].min()), "minus_lqr_best_mu": float(d[i].max())}
-                for i, k in enumerate(h["switch_steps"]) if k > 0]
-ho = pd.DataFrame(ho_rows)
 print(plots.save_table(ho, f"03_handover_case{case}_{profile}", floatfmt="{:.4f}"))
 best = ho.loc[ho.groupby("policy")["minus_lqr_mean"].idxmax()]
 for _, r in best.iterrows():
@@ -257,4 +244,7 @@ for _, r in best.iterrows():
 # LQR's action. This is the measurement behind README's diagnosis.
 
 # %%
-print(plots.save_table(sweep.action_value_table(first), f"03_action_value_case{case}_{profile}", floatfmt="{:.2e}"))
+# the smoke profile only checks that the cell runs: a short settle and horizon keep CI's notebook run fast
+av_steps = dict(settle_steps=20, horizon=30) if profile == "smoke" else {}
+print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_value_case{case}_{profile}",
+                       floatfmt="{:.2e}"))

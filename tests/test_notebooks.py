@@ -51,6 +51,9 @@ assert repo_root() == Path({repo!r})
 assert figures_dir() == Path(os.environ["HFRL_FIGURES_DIR"]) and figures_dir().is_dir()
 assert Path({repo!r}) / "figures" != figures_dir()
 assert os.environ["HFRL_RUNS_DIR"].startswith(str(Path(os.environ["HFRL_FIGURES_DIR"]).parent))
+# one intra-op thread in the kernel (tiny tensors: a second thread only contends)
+import torch
+assert torch.get_num_threads() == 1, torch.get_num_threads()
 print("harness-ok")
 '''
 

@@ -7,7 +7,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from hfrl import plots  # noqa: E402
+from hfrl import plots, sweep  # noqa: E402
 
 
 def _test(mu, vals):
@@ -30,29 +30,28 @@ def test_test_profile_relative_to_subtracts_the_reference_at_each_mu():
     plt.close(fig)
 
 
-def test_phase_gap_bars_are_mean_differences_to_the_reference():
+def test_phase_gap_bars_and_whiskers_come_from_the_phase_table():
     wins = [[0, 25], [25, 250]]
     ref = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-1.0, -2.0], [-0.1, -0.2]]}
     pol = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-0.9, -2.3], [-0.3, -0.2]]}
     fig, ax = plt.subplots()
-    plots.phase_gap(ax, {"lqr": ref, "mlp": pol})
-    heights = [b.get_height() for b in ax.patches]
-    np.testing.assert_allclose(heights, [(0.1 - 0.3) / 2, (-0.2 + 0.0) / 2])
-    with pytest.raises(ValueError, match="same windows"):
-        plots.phase_gap(ax, {"lqr": ref, "mlp": dict(pol, windows=[[0, 50], [50, 250]])})
+    plots.phase_gap(ax, sweep.phase_table({"lqr": ref, "mlp": pol}))
+    (bars,) = [c for c in ax.containers if isinstance(c, matplotlib.container.BarContainer)]
+    np.testing.assert_allclose([b.get_height() for b in bars], [(0.1 - 0.3) / 2, (-0.2 + 0.0) / 2])
+    # whiskers span worst–best μ: phase 0–25 differences (+0.1, −0.3), phase 25–250 (−0.2, 0.0)
+    segs = bars.errorbar.lines[2][0].get_segments()
+    np.testing.assert_allclose([sorted(s[:, 1]) for s in segs], [[-0.3, 0.1], [-0.2, 0.0]], atol=1e-12)
     plt.close(fig)
 
 
-def test_handover_gap_is_the_return_minus_the_k0_return():
+def test_handover_gap_draws_the_handover_table():
     # 2 μ × 2 episodes; k = 0 (the other controller alone), 3, 10
     h = {"switch_steps": [0, 3, 10], "mu": [0.0, 0.1],
          "returns": [[[-1.0, -1.2], [-2.0, -2.0]], [[-0.9, -1.1], [-2.2, -2.0]], [[-1.0, -1.0], [-2.0, -2.4]]]}
     fig, ax = plt.subplots()
-    plots.handover_gap(ax, {"mlp": h})
+    plots.handover_gap(ax, sweep.handover_table({"mlp": h}))
     (line,) = [ln for ln in ax.get_lines() if ln.get_label() == "mlp"]
     np.testing.assert_allclose(line.get_xdata(), [3, 10])
     # per-μ means minus k = 0's: k = 3: (+0.1, −0.1) → 0; k = 10: (+0.1, −0.2) → −0.05
     np.testing.assert_allclose(line.get_ydata(), [0.0, -0.05], atol=1e-12)
-    with pytest.raises(ValueError, match="switch step 0"):
-        plots.handover_gap(ax, {"mlp": dict(h, switch_steps=[1, 3, 10])})
     plt.close(fig)

@@ -107,6 +107,11 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     ho = sweep.handover_breakdown(cfg, switch_steps=(0, 3, T))
     assert np.mean(ho["returns"][0], 1) == pytest.approx(lqr["returns"][0], rel=0, abs=1e-12)
     assert np.mean(ho["returns"][2], 1) == pytest.approx(ph["total"], rel=0, abs=1e-12)
+    # the action-value table passes its settle/horizon on to every check
+    av = sweep.action_value_table({"concat": cfg}, mus=(0.0,), settle_steps=2, horizon=3)
+    chk = sweep.action_value_check(cfg, 0.0, settle_steps=2, horizon=3)
+    assert list(av.eps) == chk["eps"] and list(av.true_dQ) == chk["true_dq"] and list(av.critic_dQ) == chk["critic_dq"]
+    assert av.state_rms.iloc[0] != sweep.action_value_check(cfg, 0.0, settle_steps=4, horizon=3)["state_rms"]
 
 
 def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
@@ -152,3 +157,29 @@ def test_verdict_counts_per_mu_and_paired_classes():
     assert "at 1/2 test μ" in mlp and "worse than LQR beyond 2 SE at 0, level at 1, better at 1" in mlp
     assert "at 1/2 test μ" in concat and "worse than LQR beyond 2 SE at 1, level at 1, better at 0" in concat
     assert text.splitlines()[-1].endswith("(no hypernetwork, -1.500): none.")  # mlp's mean is −1.567
+
+
+def test_phase_and_handover_tables_hand_worked():
+    wins = [[0, 25], [25, 250]]
+    ref = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-1.0, -2.0], [-0.1, -0.2]]}
+    pol = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-0.9, -2.3], [-0.3, -0.2]]}
+    tab = sweep.phase_table({"mlp": pol, "lqr": ref})
+    assert list(tab.policy) == ["mlp", "mlp", "lqr", "lqr"] and list(tab.phase) == ["0-25", "25-250"] * 2
+    r = tab.iloc[0]  # mlp, steps 0–25: differences (+0.1, −0.3)
+    assert r.return_mean_over_mu == pytest.approx(-1.6)
+    assert (r.minus_lqr_mean, r.minus_lqr_worst_mu, r.minus_lqr_best_mu) == pytest.approx((-0.1, -0.3, 0.1))
+    assert (tab[tab.policy == "lqr"][["minus_lqr_mean", "minus_lqr_worst_mu"]].to_numpy() == 0).all()
+    with pytest.raises(ValueError, match="same windows"):
+        sweep.phase_table({"lqr": ref, "mlp": dict(pol, windows=[[0, 50], [50, 250]])})
+    with pytest.raises(ValueError, match="no reference entry 'lqr'"):
+        sweep.phase_table({"mlp": pol})
+    # hand-over: 2 μ × 2 episodes, k = 0 (LQR alone), 3, 10; per-μ means (−1.1, −2), (−1, −2.1), (−1, −2.2)
+    h = {"switch_steps": [0, 3, 10], "mu": [0.0, 0.1],
+         "returns": [[[-1.0, -1.2], [-2.0, -2.0]], [[-0.9, -1.1], [-2.2, -2.0]], [[-1.0, -1.0], [-2.0, -2.4]]]}
+    ho = sweep.handover_table({"mlp": h})
+    assert list(ho.k) == [3, 10]
+    assert list(ho.return_mean) == pytest.approx([-1.55, -1.6])
+    assert list(ho.minus_lqr_mean) == pytest.approx([0.0, -0.05], abs=1e-12)
+    assert list(ho.minus_lqr_worst_mu) == pytest.approx([-0.1, -0.2]) and list(ho.minus_lqr_best_mu) == pytest.approx([0.1, 0.1])
+    with pytest.raises(ValueError, match="switch step 0"):
+        sweep.handover_table({"mlp": dict(h, switch_steps=[1, 3, 10])})
