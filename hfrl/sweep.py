@@ -524,15 +524,27 @@ def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder", pa
     return "\n".join(lines)
 
 
+def paired_counts(paired):
+    """The :func:`paired_lqr_gaps` frame summarised per policy (in order of appearance): at how many test μ it is
+    worse / level / better than LQR beyond the frame's ``z`` standard errors (``n/a``: a single test episode,
+    no standard error), and its mean gap over μ."""
+    import pandas as pd
+
+    classes = ("worse", "level", "better", "n/a")  # n/a: one test episode, no standard error
+    rows = [{"policy": name, **{k: int((g["vs_lqr"] == k).sum()) for k in classes}, "mean_gap": float(g["gap"].mean())}
+            for name, g in paired.groupby("policy", sort=False)]
+    return pd.DataFrame(rows, columns=["policy", *classes, "mean_gap"])
+
+
 def _paired_counts(paired, name) -> str:
     if paired is None or paired.empty or name not in set(paired["policy"]):
         return ""
     v = paired.loc[paired["policy"] == name, "vs_lqr"]
     if (v == "n/a").all():
         return "; no standard error on one test episode"
-    z = paired.attrs.get("z", 2.0)
-    return (f"; on the same episodes worse than LQR beyond {z:g} SE at {(v == 'worse').sum()}, level at "
-            f"{(v == 'level').sum()}, better at {(v == 'better').sum()}")
+    c = paired_counts(paired[paired["policy"] == name]).iloc[0]
+    return (f"; on the same episodes worse than LQR beyond {paired.attrs.get('z', 2.0):g} SE at {c.worse}, level at "
+            f"{c.level}, better at {c.better}")
 
 
 def mean_ci(values, confidence: float = 0.95):
@@ -555,5 +567,5 @@ def mean_ci(values, confidence: float = 0.95):
 
 
 __all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
-           "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "verdict", "rollout", "phase_breakdown",
+           "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "paired_counts", "verdict", "rollout", "phase_breakdown",
            "phase_table", "handover_breakdown", "handover_table", "action_value_check", "action_value_table"]

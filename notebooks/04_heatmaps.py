@@ -34,7 +34,7 @@ profile = "auto"
 cases = [1, 2, 3]
 encoders = None  # None → profile default
 critic = "tqc"
-seed = 0
+seeds = None  # None → profile default: smoke [0], cpu [0, 1] (as notebook 03), paper 5 seeds
 gs = None  # None → the profile's GS (so case-1 runs are notebook 03's)
 heat_mu = [0.1125, -0.25]
 T_heat = 1000
@@ -54,16 +54,17 @@ profile = resolve_profile(profile)
 gs = int(gs or make_config(profile).gs)
 encoders = list(encoders or {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
                              "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
+seeds = list(seeds or {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 if profile == "smoke":
     T_heat, control_from = 40, 20
-configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders}, gs=gs, seed=seed, critic=critic)
-print(f"profile {profile}: {len(configs)} runs (cases {cases} × {encoders}); heatmaps at μ = {heat_mu}, "
-      f"T_heat = {T_heat}, control from step {control_from}")
+configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, gs=gs, critic=critic)
+print(f"profile {profile}: {len(configs)} runs (cases {cases} × {encoders} × seeds {seeds}); heatmaps of seed "
+      f"{seeds[0]} at μ = {heat_mu}, T_heat = {T_heat}, control from step {control_from}")
 
 # %%
 table = sweep.run_sweep(configs, executor=executor, workers=workers, force=force)
 base = {c: sweep.baseline_results(next(cfg for cfg in configs if cfg.case == c)) for c in cases}
-table[["case", "encoder", "status", "final_eval", "test_mean", "test_min", "test_max"]]
+table[["case", "encoder", "seed", "status", "final_eval", "test_mean", "test_min", "test_max"]]
 
 # %% [markdown]
 # ## Reward curves per case (training, evaluation, test over μ)
@@ -72,11 +73,12 @@ table[["case", "encoder", "status", "final_eval", "test_mean", "test_min", "test
 fig, axes = plt.subplots(len(cases), 3, figsize=(16, 4 * len(cases)), squeeze=False)
 for row, case in zip(axes, cases):
     cc = [c for c in configs if c.case == case]
-    frames = {c.encoder: [sweep.load_metrics(c)] for c in cc}
+    frames = {e: [sweep.load_metrics(c) for c in cc if c.encoder == e] for e in encoders}
     plots.curves_by_group(row[0], frames, y="train_return", ylabel="training return", title=f"case {case}: training")
     plots.curves_by_group(row[1], frames, y="eval_mean", ylabel="evaluation return", title=f"case {case}: evaluation")
     plots.hlines_baselines(row[1], base[case])
-    plots.test_profile(row[2], {c.encoder: [sweep.load_test(c)] for c in cc}, {k: base[case][k] for k in ("uncontrolled", "lqr")},
+    plots.test_profile(row[2], {e: [sweep.load_test(c) for c in cc if c.encoder == e] for e in encoders},
+                       {k: base[case][k] for k in ("uncontrolled", "lqr")},
                        title=f"case {case}: test")
     for ax in row:
         ax.legend(fontsize=7)
@@ -92,17 +94,32 @@ import pandas as pd
 summary = pd.concat([sweep.summary_table(table[table["case"] == case], ("encoder",),
                                          baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}).assign(case=case)
                      for case in cases], ignore_index=True)
-print(plots.save_table(summary[["case", "policy", "final_eval", "test_min", "test_max", "test_mean"]],
+print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_min", "test_max", "test_mean"]],
                        f"04_test_by_case_{profile}"))
 
 # %% [markdown]
+# ## Against LQR on the same test episodes
+# Per case and policy: at how many of the 9 test μ the seed-mean return is worse than LQR's, level with it or
+# better, beyond 2 standard errors of the per-episode differences (`sweep.paired_lqr_gaps`: the final test's
+# fixed seeds give every policy and LQR the same initial states; `n/a` with a single test episode), and the
+# mean gap over μ (above 0 = better).
+
+# %%
+paired_by_case = pd.concat(
+    [sweep.paired_counts(sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs if c.case == case and c.encoder == e]
+                                                for e in encoders}, base[case]["lqr"])).assign(case=case)
+     for case in cases], ignore_index=True)
+print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
+                       f"04_lqr_paired_by_case_{profile}", floatfmt="{:.4f}"))
+
+# %% [markdown]
 # ## Spacetime heatmaps y(x, t)
-# One figure per case: rows = policies (each encoder, then LQR), columns = μ. The dashed line marks the
+# One figure per case, from the first seed's runs: rows = policies (each encoder, then LQR), columns = μ. The dashed line marks the
 # moment control is switched on. For cases 2–3 the reference profile is drawn on top (last panel row).
 
 # %%
 for case in cases:
-    cc = [c for c in configs if c.case == case]
+    cc = [c for c in configs if c.case == case and c.seed == seeds[0]]
     names = [c.encoder for c in cc] + ["lqr"]
     fig, axes = plt.subplots(len(names) + (case > 1), len(heat_mu), figsize=(6 * len(heat_mu), 3.2 * (len(names) + (case > 1))),
                              squeeze=False, layout="constrained")

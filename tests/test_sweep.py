@@ -142,6 +142,13 @@ def test_paired_lqr_gaps_hand_worked():
     wide = sweep.paired_wide(both, ["kan", "fourier", "mlp"])
     assert list(wide["policy"]) == ["kan", "mlp"] and len(wide.columns) == 3
     assert wide.iloc[1, 1] == "+0.1000 ± 0.0000 (better)" and wide.iloc[1, 2].endswith("(level)")
+    # counts per policy: mlp better at μ = 0, level at 0.1; kan (s0 alone) μ = 0.1: d = −0.5, −0.2, −0.1
+    # → gap −0.2667, se 0.1202: beyond 2 SE, worse; mean gaps (0.1 − 0.2333) / 2 and (0.1 − 0.2667) / 2
+    counts = sweep.paired_counts(both)
+    assert list(counts.policy) == ["mlp", "kan"]
+    assert counts[["worse", "level", "better"]].values.tolist() == [[0, 1, 1], [1, 0, 1]]
+    assert sweep.paired_counts(one)[["worse", "level", "better", "n/a"]].values.tolist() == [[0, 0, 0, 2]]
+    assert list(counts.mean_gap) == pytest.approx([(0.1 - 0.7 / 3) / 2, (0.1 - 0.8 / 3) / 2])
 
 
 def test_verdict_counts_per_mu_and_paired_classes():
