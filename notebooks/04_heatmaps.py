@@ -114,8 +114,9 @@ print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "bett
 
 # %% [markdown]
 # ## Spacetime heatmaps y(x, t)
-# One figure per case, from the first seed's runs: rows = policies (each encoder, then LQR), columns = μ. The dashed line marks the
-# moment control is switched on. For cases 2–3 the reference profile is drawn on top (last panel row).
+# One figure per case, from the first seed's runs: rows = policies (each encoder, then LQR), columns = μ. The
+# dashed line marks the moment control is switched on. For cases 2–3 the reference profile is drawn on top (last
+# panel row).
 
 # %%
 for case in cases:
