@@ -112,6 +112,7 @@ AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
 SYMMETRIES = ("none", "augment", "equivariant")  # hfrl.symmetry
+ACTOR_Q = ("critic1", "mean")
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,9 @@ class TrainConfig:
     # the actor step's critic-1 weights: False (Algorithm 1) those generated once for the step's critic update,
     # i.e. from before it; True regenerates them (no grad) after it, as a plain critic is simply read
     fresh_critic_weights: bool = False
+    # what the actor step maximises: "critic1" (Algorithm 1, TD3) the mean of critic 1's quantiles; "mean" the
+    # mean over both critics' quantiles (TQC's actor objective), which averages the two critics' fitting errors
+    actor_q: str = "critic1"
     n_quantiles: int = 25
     top_drop: int = 5
     kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
@@ -257,7 +261,7 @@ class TrainConfig:
 
         for name, allowed in (("case", CASES), ("encoder", ENCODERS), ("critic", CRITICS), ("dtype", DTYPES),
                               ("reward_scale", REWARD_SCALES), ("autocast", AUTOCAST), ("sampling", SAMPLING),
-                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES)):
+                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES), ("actor_q", ACTOR_Q)):
             if getattr(self, name) not in allowed:
                 bad(name, f"one of {allowed}")
         if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
@@ -490,7 +494,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     given_agent = set()  # agent_kwargs keys set explicitly
     for k, v in overrides.items():
         if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling",
-                                                 "compile_agent", "compile_backend", "symmetry"):
+                                                 "compile_agent", "compile_backend", "symmetry", "actor_q"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

@@ -19,7 +19,8 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
    quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
-   (critic weights reused, detached), AdamW step, and Polyak-average (τ) all target hypernetworks.
+   (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC), AdamW step, and
+   Polyak-average (τ) all target hypernetworks.
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
    with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
@@ -375,14 +376,18 @@ class Trainer:
         return loss, q, [None if w is None else w.layers for w in cw]
 
     def _actor_core(self, o, mu, cw):
-        """Actor loss (compilable): actor weights generated once, critic 1 with the given (detached) layers."""
+        """Actor loss (compilable): actor weights generated once, critic 1 (``actor_q="mean"``: both critics)
+        with the given (detached) layers."""
         agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
-            q1 = agent.q1(o, self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g), mu,
-                          [self._weights(w) for w in cw],
-                          groups=g)
-        return C.actor_loss(q1.to(self.dtype))
+            a = self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g)
+            weights = [self._weights(w) for w in cw]
+            if self.cfg.actor_q == "mean":
+                q = agent.q_values(o, a, mu, weights if weights[0] is not None else None, groups=g).mean(0)
+            else:
+                q = agent.q1(o, a, mu, weights, groups=g)
+        return C.actor_loss(q.to(self.dtype))
 
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online

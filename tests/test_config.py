@@ -40,7 +40,7 @@ def test_overrides_and_string_parsing():
     ("top_drop", 50), ("buffer_size", 8), ("actor_lr", 0.0), ("num_envs", 0), ("tau", -0.1),
     ("norm_freeze_steps", -1), ("rollout_control_from", 10_000), ("explore_noise_min", 0.06),
     ("explore_noise_min", -0.01), ("explore_noise_final", -0.1), ("explore_noise_final", float("nan")),
-    ("mu_flip", True), ("time_limit", 0), ("time_limit", 17), ("time_limit", 4.5),
+    ("mu_flip", True), ("actor_q", "min"), ("time_limit", 0), ("time_limit", 17), ("time_limit", 4.5),
     ("env_kwargs", {"time_limit": 8}), ("env_kwargs", {"episode_steps": 8}),
 ])
 def test_validation_errors_name_the_field(field, value):

@@ -256,6 +256,27 @@ def test_target_weights_are_generated_once_per_polyak_step_and_stay_exact():
         assert all(torch.equal(tc, tf) for c, f in zip(cw.layers, fw.layers) for tc, tf in zip(c, f))
 
 
+@pytest.mark.parametrize("encoder", ["concat", "mlp"])
+def test_actor_q_mean_averages_both_critics_actor_objectives(encoder):
+    """actor_q="mean" (TQC's actor objective): the actor loss is the mean of the two single-critic losses,
+    −mean of critic 1's quantiles (Algorithm 1's "critic1") and −mean of critic 2's, at the same π(s)."""
+    tr = train(_cfg(encoder=encoder, final_test=False, actor_q="mean"), run_dir=None, progress=False).trainer
+    b = tr.rb.sample(32, torch.Generator().manual_seed(3))
+    o, mu = b["obs"], b["mu"]
+    with torch.no_grad():
+        cw = tr.agent.critic_weights(tr.mu_all, presorted=True) if encoder != "concat" else [None, None]
+        layers = [None if w is None else w.layers for w in cw]
+        loss_mean = tr._actor_core(o, mu, layers)
+        aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
+        a = tr._pi(lambda y, m, gr: tr.agent.act(y, m, aw, groups=gr), o, mu, None)
+        q2 = tr.agent.q_values(o, a, mu, None if cw[0] is None else cw)[1]
+        tr.cfg = tr.cfg.replace(actor_q="critic1")
+        loss_1 = tr._actor_core(o, mu, layers)
+    loss_2 = -q2.mean()
+    assert abs(float(loss_1 - loss_2)) > 1e-6  # the two critics differ, so the objectives do
+    torch.testing.assert_close(loss_mean, (loss_1 + loss_2) / 2, atol=1e-6, rtol=1e-5)
+
+
 @pytest.mark.parametrize("fresh", [False, True])
 def test_actor_step_reads_critic_weights_from_before_or_after_the_critic_step(fresh):
     """fresh_critic_weights False (Algorithm 1): the actor step gets the critic-1 weights generated for that
@@ -328,7 +349,8 @@ def test_config_hash_ignores_later_fields_at_their_default():
     cfg = make_config("smoke")
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final"):
+              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
+              "actor_q"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -338,6 +360,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
     assert config_hash(cfg.replace(time_limit=8)) != config_hash(cfg)
     assert config_hash(cfg.replace(explore_noise_final=0.01)) != config_hash(cfg)
+    assert config_hash(cfg.replace(actor_q="mean")) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
