@@ -531,6 +531,8 @@ def paired_counts(paired):
     import pandas as pd
 
     classes = ("worse", "level", "better", "n/a")  # n/a: one test episode, no standard error
+    if paired.empty:  # no completed run
+        return pd.DataFrame(columns=["policy", *classes, "mean_gap"])
     rows = [{"policy": name, **{k: int((g["vs_lqr"] == k).sum()) for k in classes}, "mean_gap": float(g["gap"].mean())}
             for name, g in paired.groupby("policy", sort=False)]
     return pd.DataFrame(rows, columns=["policy", *classes, "mean_gap"])

@@ -148,6 +148,7 @@ def test_paired_lqr_gaps_hand_worked():
     assert list(counts.policy) == ["mlp", "kan"]
     assert counts[["worse", "level", "better"]].values.tolist() == [[0, 1, 1], [1, 0, 1]]
     assert sweep.paired_counts(one)[["worse", "level", "better", "n/a"]].values.tolist() == [[0, 0, 0, 2]]
+    assert sweep.paired_counts(sweep.paired_lqr_gaps({"mlp": [None]}, lqr)).empty  # no completed run: no rows
     assert list(counts.mean_gap) == pytest.approx([(0.1 - 0.7 / 3) / 2, (0.1 - 0.8 / 3) / 2])
 
 
