@@ -445,6 +445,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Kept at Table 4: actor and critic lr 3·10⁻⁴. 6·10⁻⁴ (session 12, seeds 0 / 1) helps the mlp hypernetwork
     #   (−0.4866 / −0.4859 → −0.4848 / −0.4848) but costs concat (−0.4850 / −0.4843 → −0.4883 / −0.4886), and
     #   every policy is compared at one setting.
+    # Also kept (session 14): γ 0.99 (0.995: every per-μ gap within 0.0005) and actor_q "critic1" ("mean", TQC's
+    #   objective, gains 0.0003-0.0010 for every policy; adopting it means retraining all 24 cpu runs).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
