@@ -541,10 +541,9 @@ def paired_counts(paired):
 def _paired_counts(paired, name) -> str:
     if paired is None or paired.empty or name not in set(paired["policy"]):
         return ""
-    v = paired.loc[paired["policy"] == name, "vs_lqr"]
-    if (v == "n/a").all():
-        return "; no standard error on one test episode"
     c = paired_counts(paired[paired["policy"] == name]).iloc[0]
+    if c.worse + c.level + c.better == 0:  # every μ "n/a"
+        return "; no standard error on one test episode"
     return (f"; on the same episodes worse than LQR beyond {paired.attrs.get('z', 2.0):g} SE at {c.worse}, level at "
             f"{c.level}, better at {c.better}")
 

@@ -384,7 +384,7 @@ class Trainer:
             a = self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g)
             weights = [self._weights(w) for w in cw]
             if self.cfg.actor_q == "mean":
-                q = agent.q_values(o, a, mu, weights if weights[0] is not None else None, groups=g).mean(0)
+                q = agent.q_values(o, a, mu, weights, groups=g).mean(0)
             else:
                 q = agent.q1(o, a, mu, weights, groups=g)
         return C.actor_loss(q.to(self.dtype))
