@@ -112,7 +112,7 @@ AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
 SYMMETRIES = ("none", "augment", "equivariant")  # hfrl.symmetry
-ACTOR_Q = ("critic1", "mean")
+ACTOR_Q = ("critic1", "mean", "target")
 
 
 @dataclass(frozen=True)
@@ -169,7 +169,9 @@ class TrainConfig:
     # i.e. from before it; True regenerates them (no grad) after it, as a plain critic is simply read
     fresh_critic_weights: bool = False
     # what the actor step maximises: "critic1" (Algorithm 1, TD3) the mean of critic 1's quantiles; "mean" the
-    # mean over both critics' quantiles (TQC's actor objective), which averages the two critics' fitting errors
+    # mean over both critics' quantiles (TQC's actor objective), which averages the two critics' fitting errors;
+    # "target" that mean over the Polyak-averaged *target* critics (weights already generated for the TD target,
+    # so no extra work), which also averages each critic's step-to-step fitting noise over ≈ 1/τ Polyak steps
     actor_q: str = "critic1"
     n_quantiles: int = 25
     top_drop: int = 5
@@ -332,6 +334,8 @@ class TrainConfig:
         fin = self.explore_noise_final
         if fin is not None and (not is_num(fin) or fin < 0 or lo is not None):
             bad("explore_noise_final", "None or a finite number >= 0, and None when explore_noise_min is set")
+        if self.actor_q == "target" and self.fresh_critic_weights:
+            bad("fresh_critic_weights", "False with actor_q='target' (the actor then reads the target critics)")
         if self.critic == "tqc" and self.top_drop >= 2 * self.n_quantiles:
             bad("top_drop", f"an int in [0, 2·n_quantiles) = [0, {2 * self.n_quantiles})")
         if not isinstance(self.env_kwargs, dict) or not isinstance(self.agent_kwargs, dict):

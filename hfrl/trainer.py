@@ -19,7 +19,8 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
    quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
-   (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC), AdamW step, and
+   (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC; ``"target"``: both
+   target critics'), AdamW step, and
    Polyak-average (τ) all target hypernetworks.
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
@@ -376,14 +377,16 @@ class Trainer:
         return loss, q, [None if w is None else w.layers for w in cw]
 
     def _actor_core(self, o, mu, cw):
-        """Actor loss (compilable): actor weights generated once, critic 1 (``actor_q="mean"``: both critics)
-        with the given (detached) layers."""
+        """Actor loss (compilable): actor weights generated once, critic 1 (``actor_q="mean"``: both critics;
+        ``"target"``: both target critics) with the given (detached) layers."""
         agent, g = self.agent, self._groups
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
             a = self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g)
             weights = [self._weights(w) for w in cw]
-            if self.cfg.actor_q == "mean":
+            if self.cfg.actor_q == "target":  # cw are the target critics' layers (see update)
+                q = self.target.q_values(o, a, mu, weights, groups=g).mean(0)
+            elif self.cfg.actor_q == "mean":
                 q = agent.q_values(o, a, mu, weights, groups=g).mean(0)
             else:
                 q = agent.q1(o, a, mu, weights, groups=g)
@@ -422,7 +425,9 @@ class Trainer:
             # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
             # weights from before this step's critic update; `concat` has no generated weights and sees its
             # updated critic (a one-step difference, noted in README).
-            if cfg.fresh_critic_weights and cw[0] is not None:  # the critics as the step left them
+            if cfg.actor_q == "target":  # the target critics (their weights are cached since the last Polyak step)
+                cw = self.target_weights()[1]
+            elif cfg.fresh_critic_weights and cw[0] is not None:  # the critics as the step left them
                 with torch.no_grad(), self._autocast():
                     cw = agent.critic_weights(self.mu_all, presorted=True)
             with _frozen(agent.critic_parameters()):  # plain critics: dQ/du only, no gradients for their weights
