@@ -277,6 +277,45 @@ def test_actor_q_mean_averages_both_critics_actor_objectives(encoder):
     torch.testing.assert_close(loss_mean, (loss_1 + loss_2) / 2, atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.parametrize("encoder", ["concat", "mlp"])
+def test_actor_q_target_climbs_the_target_critics(encoder):
+    """actor_q="target": the update hands the actor step the target critics' cached weights, and its loss is
+    −mean over both *target* critics' quantiles at π(s) — not the online critics' ("mean")."""
+    tr = train(_cfg(encoder=encoder, final_test=False, actor_q="target"), run_dir=None, progress=False).trainer
+    for opt in (tr.opt_critic, tr.opt_actor):  # the cosine schedule ended at lr 0: let the online nets move
+        for g in opt.param_groups:
+            g["lr"] = 1e-2
+    for _ in range(4):
+        tr.update()
+    b = tr.rb.sample(32, torch.Generator().manual_seed(3))
+    o, mu = b["obs"], b["mu"]
+    with torch.no_grad():
+        tw_c = tr.target_weights()[1]
+        layers = [None if w is None else w.layers for w in tw_c]
+        loss = tr._actor_core(o, mu, layers)
+        aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
+        a = tr._pi(lambda y, m, gr: tr.agent.act(y, m, aw, groups=gr), o, mu, None)
+        expect = -tr.target.q_values(o, a, mu, None if tw_c[0] is None else tw_c).mean()
+        online = -tr.agent.q_values(o, a, mu, None if tw_c[0] is None else tr.agent.critic_weights(tr.mu_all)).mean()
+    torch.testing.assert_close(loss, expect, atol=1e-6, rtol=1e-5)
+    assert abs(float(expect - online)) > 1e-5  # online and target critics differ, so the objectives do
+    if tr.grad_steps % tr.cfg.policy_delay == 0:
+        tr.update()  # a critic-only update, so that the next one has the actor step
+    seen = []
+    orig = tr._actor_fn
+    tr._actor_fn = lambda o, mu, cw: seen.append(cw) or orig(o, mu, cw)
+    cached = tr.target_weights()[1]
+    tr.update()  # critic step, then the actor step
+    assert len(seen) == 1
+    if encoder == "concat":
+        assert seen[0] == [None, None]  # plain target critics: read directly
+    else:
+        assert all(torch.equal(ts, tc) for sl, w in zip(seen[0], cached) for s, c in zip(sl, w.layers)
+                   for ts, tc in zip(s, c))
+    with pytest.raises(ValueError, match="fresh_critic_weights"):
+        _cfg(actor_q="target", fresh_critic_weights=True)
+
+
 @pytest.mark.parametrize("fresh", [False, True])
 def test_actor_step_reads_critic_weights_from_before_or_after_the_critic_step(fresh):
     """fresh_critic_weights False (Algorithm 1): the actor step gets the critic-1 weights generated for that
