@@ -3,12 +3,14 @@
     python -m hfrl train --profile cpu --encoder kan --gs 2 --seed 0 --case 1 [--set field=value ...] [--force]
     python -m hfrl evaluate RUN_DIR
     python -m hfrl baselines --case 1
+    python -m hfrl compare [RUN_DIR ...] [--profile cpu]
 
 ``train`` resolves a :class:`hfrl.config.TrainConfig` (profile + options), trains it with
 :func:`hfrl.trainer.train` (resuming a killed run, reusing a completed one) and prints the run folder.
 ``evaluate`` re-runs the final test protocol (:func:`hfrl.evaluate.final_test`) on a run's checkpoint and
 rewrites its ``test.json``. ``baselines`` evaluates the classical baselines of :mod:`hfrl.baselines` on the same
-protocol and prints a table of per-μ mean returns.
+protocol and prints a table of per-μ mean returns. ``compare`` groups finished runs by the overrides they were
+trained with and compares each variant with LQR on the same test episodes (:func:`hfrl.sweep.compare_runs`).
 """
 
 from __future__ import annotations
@@ -117,6 +119,26 @@ def cmd_baselines(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from .plots import table_markdown
+    from .sweep import compare_runs
+
+    try:
+        table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if table.empty:
+        print("no finished runs to compare", file=sys.stderr)
+        return 1
+    print(table_markdown(table, floatfmt="{:.4f}"))
+    if args.csv:
+        from .runs import atomic_write
+
+        atomic_write(args.csv, table.to_csv(index=False))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m hfrl", description="hyperFastRL reimplementation: train, evaluate, "
                                 "baselines (paper Algorithm 1; protocol of §2.5).")
@@ -161,6 +183,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--only", nargs="+", metavar="NAME", help="subset of baselines: uncontrolled random lqr")
     b.add_argument("--json", metavar="FILE", help="also write the full results as JSON to FILE")
     b.set_defaults(func=cmd_baselines)
+
+    c = sub.add_parser("compare", help="group finished runs by variant and compare them with LQR",
+                       description="Group finished runs (default: every one in the run store) by policy, critic, "
+                                   "case, GS and the fields they override in PROFILE, and print per variant the "
+                                   "seeds, test means, and at how many test mu it is worse / level / better than "
+                                   "LQR on the same test episodes (hfrl.sweep.compare_runs).")
+    c.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="finished run folders (default: all in the store)")
+    c.add_argument("--profile", default="auto", choices=["auto", "smoke", "cpu", "paper"],
+                   help="the profile the overrides are read against (default: auto, as train)")
+    c.add_argument("--z", type=float, default=2.0, help="standard errors for worse / better (default: 2)")
+    c.add_argument("--csv", metavar="FILE", help="also write the table as CSV to FILE")
+    c.set_defaults(func=cmd_compare)
     return p
 
 

@@ -548,6 +548,61 @@ def _paired_counts(paired, name) -> str:
             f"{c.level}, better at {c.better}")
 
 
+def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:
+    """The fields in which ``cfg`` differs from what ``make_config(profile)`` gives for the same encoder, critic,
+    GS, case and seed — the ``--set`` overrides a run was trained with. ``agent_kwargs`` / ``env_kwargs``
+    entries appear as ``"agent_kwargs.key"``; ``device`` is left out (the same run on another device)."""
+    ref = make_config(profile, encoder=cfg.encoder, critic=cfg.critic, gs=cfg.gs, case=cfg.case, seed=cfg.seed).to_dict()
+    out: Dict[str, Any] = {}
+    for k, v in cfg.to_dict().items():
+        if k == "device" or ref.get(k) == v:
+            continue
+        if k in ("agent_kwargs", "env_kwargs"):
+            r = ref.get(k) or {}
+            out.update({f"{k}.{sub}": v.get(sub) for sub in sorted(set(v) | set(r)) if v.get(sub) != r.get(sub)})
+        else:
+            out[k] = v
+    return out
+
+
+def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto", z: float = 2.0):
+    """Finished runs grouped by variant and compared with LQR on their own test episodes.
+
+    A variant is a policy (:func:`policy_label`), critic, case and GS with one :func:`config_delta` from
+    ``profile``; its runs differ only in the seed. Per variant: the seeds, each seed's test mean and their
+    mean, LQR's mean, and :func:`paired_lqr_gaps` pooled over the seeds (at how many test μ it is worse /
+    level / better than LQR beyond ``z`` SE — ``n/a`` with one test episode — and the mean gap). ``run_dirs`` defaults to every finished run
+    in the run store. ValueError for a folder that is not a finished run (no config.json or test.json)."""
+    import pandas as pd
+
+    if run_dirs is None:
+        root = runs.runs_root()
+        run_dirs = [d for d in sorted(root.iterdir()) if (d / "test.json").is_file()] if root.is_dir() else []
+    groups: Dict[tuple, List[tuple]] = {}
+    for d in run_dirs:
+        store = runs.RunStore(d)
+        cfg, test = store.read_config(), store.read_test()
+        if cfg is None or test is None:
+            raise ValueError(f"run_dirs: {d} is not a finished run (it needs config.json and test.json)")
+        delta = ", ".join(f"{k}={json.dumps(v)}" for k, v in config_delta(cfg, profile).items())
+        key = (policy_label(cfg), cfg.critic, cfg.case, cfg.gs, delta or "(profile)")
+        groups.setdefault(key, []).append((cfg, test))
+    rows = []
+    for (policy, critic, case, gs, variant), items in sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][3], kv[0][4])):
+        items.sort(key=lambda it: it[0].seed)
+        lqr = baseline_results(items[0][0], names=("lqr",))["lqr"]
+        c = paired_counts(paired_lqr_gaps({policy: [t for _, t in items]}, lqr, z=z)).iloc[0]
+        means = [float(np.mean(t["returns"])) for _, t in items]
+        rows.append({"case": case, "policy": policy, "critic": critic, "gs": gs, "variant": variant,
+                     "seeds": " ".join(str(cfg.seed) for cfg, _ in items),
+                     "test_mean_per_seed": " ".join(f"{m:.4f}" for m in means), "test_mean": float(np.mean(means)),
+                     "lqr_mean": float(np.mean(lqr["returns"])), "worse": int(c.worse), "level": int(c.level),
+                     "better": int(c.better), "n/a": int(c["n/a"]), "mean_gap": float(c.mean_gap)})
+    cols = ["case", "policy", "critic", "gs", "variant", "seeds", "test_mean_per_seed", "test_mean", "lqr_mean",
+            "worse", "level", "better", "n/a", "mean_gap"]
+    return pd.DataFrame(rows, columns=cols)
+
+
 def mean_ci(values, confidence: float = 0.95):
     """Mean and half-width of a Student-t confidence interval over seeds (0 for a single value)."""
     v = np.asarray(values, dtype=float)

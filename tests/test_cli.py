@@ -16,7 +16,7 @@ def _run(args, tmp_path, timeout=300):
                           timeout=timeout)
 
 
-@pytest.mark.parametrize("sub", [[], ["train"], ["evaluate"], ["baselines"]])
+@pytest.mark.parametrize("sub", [[], ["train"], ["evaluate"], ["baselines"], ["compare"]])
 def test_help_explains_options(sub, tmp_path):
     r = _run([*sub, "--help"], tmp_path)
     assert r.returncode == 0, r.stderr
@@ -40,6 +40,12 @@ def test_train_smoke_prints_run_folder_then_reuses_and_evaluates(tmp_path):
     ev = _run(["evaluate", str(run_dir)], tmp_path)
     assert ev.returncode == 0, ev.stderr
     assert "test.json" in ev.stdout
+    cmp = _run(["compare", "--profile", "smoke"], tmp_path)  # the run against the smoke profile, with LQR
+    assert cmp.returncode == 0, cmp.stderr
+    row = next(l for l in cmp.stdout.splitlines() if l.startswith("| 1 | kan |"))
+    assert "agent_kwargs.hidden=8" in row and "rollout_mu=[]" in row and "| 3 |" in row
+    bad = _run(["compare", str(tmp_path)], tmp_path)
+    assert bad.returncode == 2 and "not a finished run" in bad.stderr
 
 
 def test_bad_set_value_is_a_clear_error(tmp_path):

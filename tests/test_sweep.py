@@ -191,3 +191,33 @@ def test_phase_and_handover_tables_hand_worked():
     assert list(ho.minus_lqr_worst_mu) == pytest.approx([-0.1, -0.2]) and list(ho.minus_lqr_best_mu) == pytest.approx([0.1, 0.1])
     with pytest.raises(ValueError, match="switch step 0"):
         sweep.handover_table({"mlp": dict(h, switch_steps=[1, 3, 10])})
+
+
+def test_config_delta_lists_the_overrides_of_a_run():
+    assert sweep.config_delta(make_config("smoke", encoder="kan", gs=3, seed=7, case=2), "smoke") == {}
+    cfg = make_config("smoke", encoder="concat", seed=5, actor_q="target", agent_kwargs={"hidden": 8}, gamma=0.98)
+    assert sweep.config_delta(cfg, "smoke") == {"actor_q": "target", "agent_kwargs.hidden": 8, "gamma": 0.98}
+
+
+def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
+    tiny = dict(TINY, test_episodes=2)
+    base = sweep.expand_grid("smoke", {"seed": [0, 1]}, encoder="concat", **tiny)
+    variant = make_config("smoke", encoder="concat", seed=0, actor_q="target", **tiny)
+    table = sweep.run_sweep(base + [variant], executor="local", progress=False)
+    assert list(table["status"]) == ["complete"] * 3
+    cmp = sweep.compare_runs(profile="smoke")
+    assert len(cmp) == 2
+    common = {"random_fraction=0.5", "total_env_steps=64", "eval_every=64", "test_episodes=2", "rollout_mu=[]"}
+    rows = {frozenset(r["variant"].split(", ")): r for _, r in cmp.iterrows()}  # the overrides, in field order
+    assert set(rows) == {frozenset(common), frozenset(common | {'actor_q="target"'})}
+    b, v = rows[frozenset(common)], rows[frozenset(common | {'actor_q="target"'})]
+    assert b["seeds"] == "0 1" and v["seeds"] == "0"
+    assert b["test_mean"] == pytest.approx(float(np.mean(table["test_mean"].iloc[:2])))
+    assert v["test_mean"] == pytest.approx(float(table["test_mean"].iloc[2]))
+    for r in (b, v):  # equal episodes per μ: the mean paired gap is the difference of the means
+        assert r["worse"] + r["level"] + r["better"] + r["n/a"] == 9 and r["n/a"] == 0
+        assert r["mean_gap"] == pytest.approx(r["test_mean"] - r["lqr_mean"], abs=1e-9)
+    only = sweep.compare_runs([table["run_dir"].iloc[2]], profile="smoke")
+    assert len(only) == 1 and only["seeds"].iloc[0] == "0"
+    with pytest.raises(ValueError, match="run_dirs: .* not a finished run"):
+        sweep.compare_runs([runs_dir], profile="smoke")
