@@ -451,8 +451,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   every policy is compared at one setting.
     # Also kept (session 14): γ 0.99 (0.995: every per-μ gap within 0.0005) and actor_q "critic1" ("mean", TQC's
     #   objective, gains 0.0003-0.0010 for every policy; adopting it means retraining all 24 cpu runs).
-    #   Session 15: actor_q "target" (the Polyak-averaged critics) takes concat level with LQR's case-1 mean but
-    #   costs it 0.05 in cases 2-3, and helps the hypernetworks in seed 0 only (README "What we tried").
+    #   Session 15: actor_q "target" (the Polyak-averaged critics): 4 seeds concat −0.4846 → −0.4842, mlp −0.4860 →
+    #   −0.4869, and concat 0.05-0.06 worse in cases 2-3 (README "What we tried").
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

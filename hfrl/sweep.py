@@ -571,8 +571,9 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
     A variant is a policy (:func:`policy_label`), critic, case and GS with one :func:`config_delta` from
     ``profile``; its runs differ only in the seed. Per variant: the seeds, each seed's test mean and their
     mean, LQR's mean, and :func:`paired_lqr_gaps` pooled over the seeds (at how many test μ it is worse /
-    level / better than LQR beyond ``z`` SE — ``n/a`` with one test episode — and the mean gap). ``run_dirs`` defaults to every finished run
-    in the run store. ValueError for a folder that is not a finished run (no config.json or test.json)."""
+    level / better than LQR beyond ``z`` SE — ``n/a`` with one test episode — and the mean gap).
+    ``run_dirs`` defaults to every finished run in the run store. ValueError for a folder that is not a
+    finished run (no config.json or test.json)."""
     import pandas as pd
 
     if run_dirs is None:
@@ -588,7 +589,8 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
         key = (policy_label(cfg), cfg.critic, cfg.case, cfg.gs, delta or "(profile)")
         groups.setdefault(key, []).append((cfg, test))
     rows = []
-    for (policy, critic, case, gs, variant), items in sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][3], kv[0][4])):
+    by_case = sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][3], kv[0][4]))  # case, policy, gs
+    for (policy, critic, case, gs, variant), items in by_case:
         items.sort(key=lambda it: it[0].seed)
         lqr = baseline_results(items[0][0], names=("lqr",))["lqr"]
         c = paired_counts(paired_lqr_gaps({policy: [t for _, t in items]}, lqr, z=z)).iloc[0]
