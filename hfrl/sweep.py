@@ -578,7 +578,7 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
 
     if run_dirs is None:
         root = runs.runs_root()
-        run_dirs = [d for d in sorted(root.iterdir()) if (d / "test.json").is_file()] if root.is_dir() else []
+        run_dirs = [d for d in sorted(root.iterdir()) if runs.RunStore(d).is_complete()] if root.is_dir() else []
     groups: Dict[tuple, List[tuple]] = {}
     for d in run_dirs:
         store = runs.RunStore(d)
