@@ -61,6 +61,19 @@ combination that best cancels μ cos(4πx/L), in cases 2–3 the one that best h
 Σ u_i g_i ≈ y_ref y_ref,x + y_ref,xx + y_ref,xxxx − μ cos(4πx/L) (eight Gaussians cannot produce that field exactly;
 the L² residual is reported). Both targets are affine in μ and are evaluated per env from env.mu.
 
+Discount (``gamma`` < 1). The RL policies maximise the *discounted* return Σ_k γ^k r_k, whose optimum is not
+the average-cost law above: its gain solves the DARE of (√γ A, √γ B) and its affine term is not the steady
+pair. Since r_k pairs u_k with x_{k+1}, Σ_k γ^k r_k is, up to the constant initial term, the standard discounted
+problem with stage cost x'(Q/γ)x + u'Ru. For V(x) = x'Xx + 2p'x + c the Bellman equation gives
+u = −Kx + k with K = γ(R + γB'XB)⁻¹B'XA and, per disturbance d, the linear system
+
+    (I − γA')p − γA'XB k = γA'X d,     γB'p + (R + γB'XB) k = −γB'X d,
+
+solved for d0 and d1 (k is affine in μ). ``LQR(gamma=0.99)`` is therefore the exact optimum of the objective
+our critics learn, for the linear model: how far its closed-loop fixed point lies from the steady pair tells
+whether the discount alone could explain a trained policy's steady-state offset (it moves the actions by
+≈ 7·10⁻⁴ at μ = 0.225, about 30 × less than the policies' offsets; README).
+
 Saturation. The linear law is clipped to the admissible set [−1, 1]^8 (paper §2.1); the env clips too.
 
 It is a linearisation about y_ref: from a chaotic initial state the saturated law relies on the (slow, growth
@@ -288,6 +301,21 @@ def steady_feedforward(env, mu):
     return (u[0], res[0]) if mu_arr.ndim == 0 else (u, res)
 
 
+def _discounted_design(model: LinearModel, Q: np.ndarray, R: np.ndarray, gamma: float) -> LQRDesign:
+    """The optimum of the discounted return (module docstring, "Discount") as an LQRDesign with x_s = 0 and
+    u_s = the affine term k(μ) = k0 + μ k1, so that u = u_s − K(x − x_s) = k − Kx."""
+    A, B, n = model.A, model.B, model.A.shape[0]
+    Qg = Q / gamma  # r_k pairs u_k with x_{k+1}
+    X = solve_dare(np.sqrt(gamma) * A, np.sqrt(gamma) * B, Qg, R)
+    S = R + gamma * B.T @ X @ B
+    K = gamma * np.linalg.solve(S, B.T @ X @ A)
+    lhs = np.block([[np.eye(n) - gamma * A.T, -gamma * A.T @ X @ B], [gamma * B.T, S]])
+    rhs = np.stack([np.concatenate([gamma * A.T @ X @ d, -gamma * B.T @ X @ d]) for d in (model.d0, model.d1)], 1)
+    k0, k1 = np.linalg.solve(lhs, rhs)[n:].T
+    zero = np.zeros(n)
+    return LQRDesign(model=model, X=X, K=K, x_s0=zero, x_s1=zero, u_s0=k0, u_s1=k1, target=f"discounted {gamma:g}")
+
+
 class LQR:
     """Saturated discrete-time LQR about the env's reference (derivation in the module docstring).
 
@@ -296,6 +324,8 @@ class LQR:
     target : "optimal" (cost-optimal steady pair (x_s, u_s) of the linear model, default) or "feedforward"
         (x_s = 0, u_s = least-squares feed-forward :func:`steady_feedforward`).
     q_scale, r_scale : multipliers of the reward-matched Q and R (1, 1 = exactly the reward's weights).
+    gamma : discount in (0, 1]: 1 (default) the average-cost regulator; < 1 the optimum of the discounted
+        return Σ γ^k r_k (module docstring, "Discount"), whose affine term replaces ``target``'s steady pair.
 
     The design (A, B, X, K, targets) is computed once per env configuration in float64 and cached; μ only
     shifts the target, so envs with different μ share K and the law is evaluated batched from env.mu.
@@ -303,13 +333,15 @@ class LQR:
 
     name = "lqr"
 
-    def __init__(self, target: str = "optimal", q_scale: float = 1.0, r_scale: float = 1.0):
+    def __init__(self, target: str = "optimal", q_scale: float = 1.0, r_scale: float = 1.0, gamma: float = 1.0):
         if target not in ("optimal", "feedforward"):
             raise ValueError(f"target must be 'optimal' or 'feedforward', got {target!r}")
         for nm, v in (("q_scale", q_scale), ("r_scale", r_scale)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{nm} must be a positive finite number, got {v!r}")
-        self.target, self.q_scale, self.r_scale = target, float(q_scale), float(r_scale)
+        if not (isinstance(gamma, (int, float)) and not isinstance(gamma, bool) and 0 < gamma <= 1):
+            raise ValueError(f"gamma must be a number in (0, 1] (1: the undiscounted regulator), got {gamma!r}")
+        self.target, self.q_scale, self.r_scale, self.gamma = target, float(q_scale), float(r_scale), float(gamma)
         self._cache: dict[tuple, LQRDesign] = {}
 
     def design(self, env) -> LQRDesign:
@@ -317,6 +349,9 @@ class LQR:
         if key not in self._cache:
             model = linear_model(env)
             Q, R = self.q_scale * model.Q, self.r_scale * model.R
+            if self.gamma < 1:
+                self._cache[key] = _discounted_design(model, Q, R, self.gamma)
+                return self._cache[key]
             X = solve_dare(model.A, model.B, Q, R)
             K = np.linalg.solve(R + model.B.T @ X @ model.B, model.B.T @ X @ model.A)
             if self.target == "optimal":

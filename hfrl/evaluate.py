@@ -29,6 +29,8 @@ their actor without exploration noise).
   what an action costs or gains later in the episode, which :func:`phase_returns` cannot.
 * :func:`action_value_check` — near the target, the true change of Q^π (by simulation) when one action moves,
   against a critic's estimate of it: whether the critics can see what separates a policy from LQR.
+* :func:`fixed_point` — where a policy holds the flow at μ (its closed-loop steady state): the cost per step
+  there, the action, and both split into Fourier modes (:func:`ring_modes`), to compare with LQR's.
 * :func:`record_rollout` — one long rollout for heatmaps: T_heat = 1000 control steps, u = 0 for the first
   ``control_from`` = 500 steps, then the policy (§2.4: "control activated after step 500").
 """
@@ -60,7 +62,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 N_EVAL_EPISODES: int = 10
 
 __all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
-           "handover_returns", "action_value_check",
+           "handover_returns", "action_value_check", "fixed_point", "ring_modes",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "DENSE_MU", "N_EVAL_EPISODES"]
 
 
@@ -319,6 +321,70 @@ def record_rollout(policy_for: PolicyFor, case: int = 1, mu: float = 0.0, T_heat
             "mu": mu_f[0], "case": int(case), "control_from": c0, "dt_ctrl": float(env.dt_ctrl), "seed": int(seed)}
 
 
+def _settle(policy_for: PolicyFor, case: int, mu: float, steps: int, clock: int, seed: int, device, kw: dict,
+            keep_rewards: bool = False):
+    """One env at μ from the test initial state of ``seed``, after ``steps`` control steps of the policy (an env
+    clock of ``clock`` steps, so it does not truncate): ``(env, obs, policy, rewards)``, ``rewards`` the float64
+    per-step rewards (or None)."""
+    env = KSControlEnv(num_envs=1, case=case, mu=mu, device=device, seed=seed, staggered=False, episode_steps=clock,
+                       **kw)
+    obs, _ = env.reset(seed=seed)
+    policy = policy_for(env)
+    rewards = []
+    with torch.no_grad():
+        for _ in range(steps):
+            obs, r, *_ = env.step(policy(obs))
+            if keep_rewards:
+                rewards.append(r.to(torch.float64))
+    return env, obs, policy, (torch.cat(rewards).cpu() if keep_rewards and rewards else None)
+
+
+def ring_modes(u) -> list[float]:
+    """Amplitudes of a pattern on n equally spaced points (the actuator ring, or the grid) by Fourier mode
+    m = 0 … n/2: ``amp[m]`` = c for u_i = c cos(2π m i / n + φ) (the DFT coefficient |û_m| / n, doubled for
+    0 < m < n/2). Accepts a 1-d array or tensor; returns plain floats."""
+    v = np.asarray(u.detach().cpu().double() if isinstance(u, torch.Tensor) else u, dtype=np.float64)
+    if v.ndim != 1 or v.size < 2 or not np.all(np.isfinite(v)):
+        raise ValueError(f"u must be a finite 1-d pattern of at least 2 values, got shape {v.shape}")
+    n = v.size
+    amp = np.abs(np.fft.rfft(v)) / n
+    amp[1:(n + 1) // 2] *= 2  # a cosine's power is split between m and n − m
+    return amp.tolist()
+
+
+def fixed_point(policy_for: PolicyFor, *, case: int = 1, mu: float = 0.0, settle_steps: int = 600,
+                average_steps: int = 100, seed: int = TEST_SEED, device="cpu", episode_steps: int = 250,
+                env_kwargs: dict | None = None) -> dict:
+    """Where a policy holds the flow: its closed-loop steady state at μ.
+
+    The policy acts for ``settle_steps`` control steps from a test initial state (the first of
+    :func:`final_test`'s seed by default). Returns plain floats and lists: ``cost_per_step`` (−reward at the
+    per-step scale of an ``episode_steps`` episode, mean over the last ``average_steps``), the final field ``y``
+    and action ``u`` = π(y), ``state_rms`` (rms of y − y_ref), ``drift`` (rms change of y in the last step: ≈ 0
+    at a fixed point, large if the policy does not settle), and ``u_modes`` / ``e_modes``: :func:`ring_modes` of
+    u over the actuators and of y − y_ref over the grid (m = 0 … N/2)."""
+    _check_policy_for(policy_for)
+    mu_f = _check_mu_list("mu", mu)
+    if len(mu_f) != 1:
+        raise ValueError(f"mu must be a single number, got {mu!r}")
+    S = _check_int("settle_steps", settle_steps)
+    W = _check_int("average_steps", average_steps)
+    if W > S:
+        raise ValueError(f"average_steps must be at most settle_steps={S}, got {W}")
+    T = _check_int("episode_steps", episode_steps)
+    env, obs, policy, r = _settle(policy_for, case, mu_f[0], S - 1, S + 1, seed, device, _check_env_kwargs(env_kwargs),
+                                  keep_rewards=True)
+    with torch.no_grad():
+        u_prev = policy(obs)
+        y, r_last, *_ = env.step(u_prev)
+        u = policy(y)
+    r = torch.cat([r, r_last.to(torch.float64).cpu()]) if r is not None else r_last.to(torch.float64).cpu()
+    e = (y - env.reference)[0]
+    return {"mu": mu_f[0], "cost_per_step": float(-r[-W:].mean() * (S + 1) / T), "y": y[0].tolist(),
+            "u": u[0].tolist(), "state_rms": float(e.pow(2).mean().sqrt()),
+            "drift": float((y - obs).pow(2).mean().sqrt()), "u_modes": ring_modes(u[0]), "e_modes": ring_modes(e)}
+
+
 def action_value_check(policy_for: PolicyFor, q_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
                        | None = None, *, case: int = 1, mu: float = 0.0, direction: torch.Tensor | None = None,
                        eps: Sequence[float] = (0.02, -0.02, 0.1), gamma: float = 0.99, reward_factor: float = 1.0,
@@ -350,13 +416,8 @@ def action_value_check(policy_for: PolicyFor, q_fn: Callable[[torch.Tensor, torc
     kw = _check_env_kwargs(env_kwargs)
     T = _check_int("episode_steps", episode_steps)
     long = S + H + 1  # one env clock for the whole check: it never truncates; rewards rescaled to T below
-    env = KSControlEnv(num_envs=1, case=case, mu=mu_f[0], device=device, seed=seed, staggered=False,
-                       episode_steps=long, **kw)
-    obs, _ = env.reset(seed=seed)
-    policy = policy_for(env)
+    env, obs, policy, _ = _settle(policy_for, case, mu_f[0], S, long, seed, device, kw)
     with torch.no_grad():
-        for _ in range(S):
-            obs, *_ = env.step(policy(obs))
         a0 = policy(obs)
         u_lqr = LQR().policy_for(env)(obs)
     d = (u_lqr - a0) if direction is None else torch.as_tensor(direction, dtype=a0.dtype, device=a0.device).reshape(1, -1)

@@ -407,6 +407,40 @@ def action_value_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[
     return pd.DataFrame(rows)
 
 
+def fixed_point_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[float] = (0.0, 0.075, 0.15, 0.225),
+                      baselines: Optional[Mapping[str, Any]] = None, n_modes: int = 5, **kw):
+    """:func:`hfrl.evaluate.fixed_point` of one run's final policy per entry of ``runs_by_policy`` and of each
+    controller in ``baselines`` (name → ``policy_for``, e.g. ``{"lqr γ 0.99": LQR(gamma=0.99).policy_for}``),
+    against LQR's at each μ of ``mus`` — where each settles and what holding that state costs. One row per
+    (policy, μ): ``cost_per_step``, ``minus_lqr_150`` (LQR's steady cost minus the policy's, × 150 steps: the
+    return a 100–250 steady phase loses to it; < 0 = worse), ``state_rms``, ``drift``, ``du`` = ‖u − u_LQR‖
+    between the two fixed points' actions and ``du_m0`` … the actuator-ring mode amplitudes of u − u_LQR
+    (:func:`hfrl.evaluate.ring_modes`; m = 2 carries the feed-forward against μ cos(4πx/L), m = 4 is the
+    alternating pattern). The runs' protocol (case, env settings, episode length) comes from the first run.
+    Seconds per policy and μ, so not cached."""
+    import pandas as pd
+    from .baselines import LQR
+    from .evaluate import fixed_point, ring_modes
+
+    if not runs_by_policy:
+        raise ValueError("runs_by_policy must name at least one completed run")
+    cfg0 = next(iter(runs_by_policy.values()))
+    opts = dict(case=cfg0.case, episode_steps=cfg0.episode_steps, env_kwargs=cfg0.env_settings, **kw)
+    controllers = {name: _policy_for(cfg, "trained") for name, cfg in runs_by_policy.items()}
+    controllers.update(baselines or {})
+    rows = []
+    for m in mus:
+        ref = fixed_point(LQR().policy_for, mu=m, **opts)
+        for name, pf in controllers.items():
+            fp = fixed_point(pf, mu=m, **opts)
+            du = np.asarray(fp["u"]) - np.asarray(ref["u"])
+            rows.append({"policy": name, "mu": m, "cost_per_step": fp["cost_per_step"],
+                         "minus_lqr_150": 150 * (ref["cost_per_step"] - fp["cost_per_step"]),
+                         "state_rms": fp["state_rms"], "drift": fp["drift"], "du": float(np.linalg.norm(du)),
+                         **{f"du_m{i}": a for i, a in enumerate(ring_modes(du)[:n_modes])}})
+    return pd.DataFrame(rows)
+
+
 def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines: Optional[Mapping[str, Any]] = None,
                   paper: Optional[Mapping[Any, tuple]] = None):
     """Paper-style summary (Tables 2/3): per group — seeds, training time (summed over seeds, like Table 3),

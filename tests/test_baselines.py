@@ -117,6 +117,54 @@ def test_optimal_target_is_an_equilibrium_and_cheaper_than_feedforward():
         assert cost(xs, us) <= cost(xf, uf) + 1e-12
 
 
+@pytest.mark.parametrize("case", [1, 2])
+def test_discounted_lqr_is_the_limit_of_the_finite_horizon_recursion(case):
+    """LQR(gamma) against an independent computation: the discounted finite-horizon Riccati recursion with the
+    affine term, iterated backwards from V = 0 until it converges, gives the same gain K and affine term k(μ)
+    (stage cost x'(Q/γ)x + u'Ru: the reward pairs u_k with x_{k+1}). Case 2 has a non-zero d0 (the
+    reference's own imbalance) besides μ d1."""
+    g, mu = 0.95, 0.1
+    env = _env(case)
+    d = LQR(gamma=g).design(env)
+    m = d.model
+    A, B, Q, R = m.A, m.B, m.Q / g, m.R
+    dist = m.d0 + mu * m.d1
+    P, p = np.zeros_like(A), np.zeros(A.shape[0])
+    for _ in range(2000):
+        S = R + g * B.T @ P @ B
+        K = g * np.linalg.solve(S, B.T @ P @ A)
+        k = -g * np.linalg.solve(S, B.T @ (P @ dist + p))
+        Acl = A - B @ K
+        P, p = Q + K.T @ R @ K + g * Acl.T @ P @ Acl, -K.T @ R @ k + g * Acl.T @ (P @ (B @ k + dist) + p)
+    assert np.abs(K - d.K).max() < 1e-9 * np.abs(K).max()
+    assert np.abs(k - (d.u_s0 + mu * d.u_s1)).max() < 1e-9 * np.abs(k).max()
+    assert not np.allclose(d.K, LQR().design(env).K)  # the discount changes the gain
+
+
+def test_discounted_lqr_fixed_point_approaches_the_steady_pair_as_gamma_goes_to_one():
+    """The closed-loop fixed point of the discounted optimum costs more per step than the steady pair (which
+    minimises the stage cost among equilibria) and moves towards it ∝ (1 − γ); γ = 1 is the default design."""
+    env = _env(1)
+    ref = LQR().design(env)
+    m, mu = ref.model, 0.225
+    us = ref.u_s0 + mu * ref.u_s1
+    offsets = []
+    for g in (0.99, 0.995):
+        d = LQR(gamma=g).design(env)
+        k = d.u_s0 + mu * d.u_s1
+        x = np.linalg.solve(np.eye(len(m.A)) - m.A + m.B @ d.K, m.B @ k + m.d0 + mu * m.d1)
+        u = k - d.K @ x
+        xs = ref.x_s0 + mu * ref.x_s1
+        assert x @ m.Q @ x + u @ m.R @ u > xs @ m.Q @ xs + us @ m.R @ us
+        offsets.append(np.linalg.norm(u - us))
+    assert 0.4 < offsets[1] / offsets[0] < 0.6
+    one = LQR(gamma=1.0).design(env)
+    assert np.array_equal(one.K, ref.K) and np.array_equal(one.u_s1, ref.u_s1)
+    for bad in (0.0, 1.5, -0.1, True, "0.9"):
+        with pytest.raises(ValueError, match="gamma"):
+            LQR(gamma=bad)
+
+
 def test_solve_dare_rejects_bad_shapes():
     with pytest.raises(ValueError, match="shapes"):
         solve_dare(np.eye(3), np.ones((2, 1)), np.eye(3), np.eye(1))

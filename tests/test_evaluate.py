@@ -246,3 +246,42 @@ def test_action_value_check_against_lqr_optimality():
     assert b["true_dq"][0] > 0 > b["true_dq"][1] and b["critic_dq"] is None, b
     with pytest.raises(ValueError, match="direction"):
         ev.action_value_check(lqr, mu=0.0, direction=torch.zeros(8), settle_steps=1, horizon=1)
+
+
+def test_ring_modes_hand_worked():
+    """A cosine of mode m and amplitude c on n points has amp[m] = c and nothing else; a constant is mode 0, the
+    alternating pattern (−1)^i the last mode n/2."""
+    i = np.arange(8)
+    for m, c in ((1, 0.3), (2, 0.25), (3, 0.1)):
+        amp = ev.ring_modes(c * np.cos(2 * np.pi * m * i / 8 + 0.4))
+        assert amp[m] == pytest.approx(c, abs=1e-12) and sum(amp) == pytest.approx(c, abs=1e-12)
+    assert ev.ring_modes(np.full(8, -0.2)) == pytest.approx([0.2, 0, 0, 0, 0], abs=1e-12)
+    assert ev.ring_modes(torch.tensor([(-1.0) ** k * 0.05 for k in i])) == pytest.approx([0, 0, 0, 0, 0.05], abs=1e-12)
+    assert len(ev.ring_modes(np.arange(64.0))) == 33
+    for bad in (np.ones((2, 4)), [1.0], [0.0, float("nan")]):
+        with pytest.raises(ValueError, match="u must be"):
+            ev.ring_modes(bad)
+
+
+def test_fixed_point_of_lqr_is_the_linear_models_optimal_steady_state():
+    """Physics check of evaluate.fixed_point: under LQR the nonlinear flow settles (drift ≈ 0) at the steady pair
+    (x_s, u_s) of the linear model, up to the nonlinear term's O(μ) relative correction, and holding it costs the
+    stage cost x_s'Qx_s + u_s'Ru_s per step (at the reward's 1/(2·250) scale). The uncontrolled flow is chaotic
+    and never settles (negative control for ``drift``)."""
+    errs = []
+    for mu in (0.02, 0.1):
+        fp = ev.fixed_point(LQR().policy_for, mu=mu, settle_steps=300, average_steps=50)
+        env = KSControlEnv(num_envs=1, case=1, mu=mu)
+        d = LQR().design(env)
+        v = env.ks.to_spectral(torch.tensor(fp["y"], dtype=torch.float64)[None])[0].numpy()[d.model.active]
+        xs, us = d.x_s0 + mu * d.x_s1, d.u_s0 + mu * d.u_s1
+        errs.append(np.linalg.norm(v - xs) / np.linalg.norm(xs))
+        assert errs[-1] < 1e-3 and np.linalg.norm(np.asarray(fp["u"]) - us) < 1e-3 * np.linalg.norm(us)
+        assert fp["cost_per_step"] == pytest.approx((xs @ d.model.Q @ xs + us @ d.model.R @ us) / 500, rel=1e-3)
+        assert fp["drift"] < 1e-6 and fp["state_rms"] > 0
+        assert fp["u_modes"][2] == pytest.approx(max(fp["u_modes"]))  # the feed-forward against μ cos(4πx/L)
+    assert 3 < errs[1] / errs[0] < 7  # the nonlinear correction grows ∝ μ
+    chaos = ev.fixed_point(Uncontrolled().policy_for, mu=0.0, settle_steps=300, average_steps=50)
+    assert chaos["drift"] > 1e-2 and chaos["state_rms"] > 0.5
+    with pytest.raises(ValueError, match="average_steps"):
+        ev.fixed_point(Uncontrolled().policy_for, settle_steps=5, average_steps=6)

@@ -112,6 +112,21 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     chk = sweep.action_value_check(cfg, 0.0, settle_steps=2, horizon=3)
     assert list(av.eps) == chk["eps"] and list(av.true_dQ) == chk["true_dq"] and list(av.critic_dQ) == chk["critic_dq"]
     assert av.state_rms.iloc[0] != sweep.action_value_check(cfg, 0.0, settle_steps=4, horizon=3)["state_rms"]
+    # the fixed-point table: each policy's own fixed point, against LQR's (which is 0 apart from itself)
+    from hfrl.baselines import LQR
+    from hfrl.evaluate import fixed_point
+    fpt = sweep.fixed_point_table({"concat": cfg}, mus=(0.0, 0.1), baselines={"lqr": LQR().policy_for},
+                                  settle_steps=6, average_steps=3)
+    assert list(fpt.policy) == ["concat", "lqr"] * 2 and list(fpt.mu) == [0.0, 0.0, 0.1, 0.1]
+    own = fixed_point(sweep._policy_for(cfg, "trained"), mu=0.1, settle_steps=6, average_steps=3,
+                      episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
+    lqr_fp = fixed_point(LQR().policy_for, mu=0.1, settle_steps=6, average_steps=3, episode_steps=cfg.episode_steps,
+                         env_kwargs=cfg.env_settings)
+    row = fpt.iloc[2]
+    assert row.cost_per_step == own["cost_per_step"]
+    assert row.minus_lqr_150 == pytest.approx(150 * (lqr_fp["cost_per_step"] - own["cost_per_step"]))
+    assert row.du == pytest.approx(np.linalg.norm(np.subtract(own["u"], lqr_fp["u"])))
+    assert (fpt[fpt.policy == "lqr"][["minus_lqr_150", "du", "du_m2", "du_m4"]] == 0).all().all()
 
 
 def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
