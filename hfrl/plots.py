@@ -162,6 +162,34 @@ def phase_gap(ax, table, reference: str = "lqr", title: str = ""):
     return ax
 
 
+def fixed_point_modes(axes, table, title: str = ""):
+    """One panel per μ: grouped bars of how far each policy's steady action lies from LQR's, by actuator-ring
+    mode (m = 2: the feed-forward against the forcing; m = 4: the alternating pattern), with the policy's steady
+    cost per 150 steps against LQR's in the legend.
+
+    ``axes``: a sequence of Axes, one per μ of ``table`` (:func:`hfrl.sweep.fixed_point_table`); returns it."""
+    modes = sorted(int(c[4:]) for c in table.columns if c.startswith("du_m"))
+    mus = list(dict.fromkeys(table["mu"]))
+    if len(axes) != len(mus):
+        raise ValueError(f"axes: need one per μ of the table ({len(mus)}), got {len(axes)}")
+    labels = list(dict.fromkeys(table["policy"]))
+    width = 0.8 / max(len(labels), 1)
+    for ax, mu in zip(axes, mus):
+        rows = table[table["mu"] == mu].set_index("policy")
+        for i, label in enumerate(labels):
+            x = np.arange(len(modes)) + (i - (len(labels) - 1) / 2) * width
+            ax.bar(x, [rows.loc[label, f"du_m{m}"] for m in modes], width,
+                   label=f"{label} ({rows.loc[label, 'minus_lqr_150']:+.4f})")
+        ax.set_xticks(np.arange(len(modes)), [f"m = {m}" for m in modes])
+        ax.set_title(f"μ = {mu:+.3f}")
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7, title="return − LQR's per 150 steps", title_fontsize=7)
+    axes[0].set_ylabel("|u − u_LQR| at the fixed point, by actuator mode")
+    if title:
+        axes[0].figure.suptitle(title)
+    return axes
+
+
 def handover_gap(ax, table, reference: str = "lqr", title: str = ""):
     """Per policy: the return of "the policy for the first k control steps, then the other controller" minus
     the other controller's alone, against k — mean over μ, band worst–best μ (above 0 = the policy's first k

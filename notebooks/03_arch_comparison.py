@@ -25,10 +25,11 @@
 # Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
 # completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
 # GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
-# `executor = "slurm"`); `cpu` = 2 seeds, GS = 1, B = 256, 3.84·10⁵ env steps, small hypernetworks, two runs
-# at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each;
-# seed-to-seed differences of ±0.02 in the test mean are common at this scale, hence two seeds, not one);
-# `smoke` = CI.
+# `executor = "slurm"`); `cpu` = 4 seeds, GS = 1, B = 256, 3.84·10⁵ env steps, small hypernetworks, two runs
+# at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each).
+# Four seeds, not two, since session 16: the seeds of one policy span 0.0014–0.0016 in the test mean, while a
+# change of the profile moved one seed by 0.006 (session 15), so two seeds cannot separate differences of
+# 0.001–0.002, the size of everything left between the policies and LQR; `smoke` = CI.
 #
 # The `cpu` profile departs from Table 4 in measured places (README "What we tried"; `hfrl/config.py` lists
 # each with its figure). The critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`)
@@ -91,7 +92,7 @@ from hfrl.paper import TABLE3
 
 profile = resolve_profile(profile)
 gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
-defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
+defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1, 2, 3]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
 encoders = list(encoders or ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
 gs_list = list(gs_list or defaults["gs"])
 seeds = list(seeds or defaults["seeds"])
@@ -248,3 +249,31 @@ for _, r in best.iterrows():
 av_steps = dict(settle_steps=20, horizon=30) if profile == "smoke" else {}
 print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_value_case{case}_{profile}",
                        floatfmt="{:.2e}"))
+
+# %% [markdown]
+# ## Where each policy settles: the fixed point against LQR's
+# The critics' blind spot above is at the steady state, so here is what the policies actually hold there. Each
+# policy (seed 0) and LQR run 600 control steps from the same test initial state at μ (`sweep.fixed_point_table`).
+# The bars show how far the policy's steady action lies from LQR's, split into Fourier modes m of the 8-point
+# actuator ring: m = 2 carries the feed-forward that cancels the forcing μ cos(4πx/L), and m = 4 is the
+# alternating pattern (+, −, +, …), which mostly drives the stable field mode 4 (decay rate k⁴ − k² = 0.39). The
+# legend gives what holding that state costs against LQR over a 150-step steady phase (return units; < 0 = worse).
+#
+# The optimum of the *discounted* objective that the critics learn (γ of the run) is not LQR's average-cost law,
+# so `LQR(gamma=γ)`, the exact discounted optimum of the linear model, is in the table too. If its fixed point lay
+# as far from LQR's as the policies' do, the discount would explain their steady-state loss; it lies ≈ 30 × closer.
+
+# %%
+from hfrl.baselines import LQR
+
+fp_mus = (0.0, 0.075, 0.15, 0.225)
+fp_steps = dict(settle_steps=8, average_steps=4) if profile == "smoke" else {}
+gamma = first[encoders[0]].gamma
+fpt = sweep.fixed_point_table(first, mus=fp_mus, baselines={f"lqr γ {gamma:g}": LQR(gamma=gamma).policy_for},
+                              **fp_steps)
+fig, axes = plt.subplots(1, len(fp_mus), figsize=(5 * len(fp_mus), 4), sharey=True)
+plots.fixed_point_modes(axes, fpt, title=f"steady action minus LQR's by actuator mode, seed {seeds[0]}, case {case}")
+plots.save(fig, f"03_fixed_point_case{case}_{profile}")
+print(plots.save_table(fpt.drop(columns=["drift"]), f"03_fixed_point_case{case}_{profile}", floatfmt="{:.2e}"))
+print(f"largest drift over the last step: {fpt.drift.max():.1e} (≈ 0: every controller has settled)")
+

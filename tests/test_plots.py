@@ -55,3 +55,20 @@ def test_handover_gap_draws_the_handover_table():
     # per-μ means minus k = 0's: k = 3: (+0.1, −0.1) → 0; k = 10: (+0.1, −0.2) → −0.05
     np.testing.assert_allclose(line.get_ydata(), [0.0, -0.05], atol=1e-12)
     plt.close(fig)
+
+
+def test_fixed_point_modes_bars_are_the_tables_mode_amplitudes():
+    import pandas as pd
+
+    rows = [{"policy": p, "mu": m, "minus_lqr_150": -0.001 * k, "du_m0": 0.0, "du_m1": 0.0, "du_m2": 0.01 * k * (m > 0),
+             "du_m3": 0.0, "du_m4": 0.005 * k} for m in (0.0, 0.2) for k, p in enumerate(["lqr", "concat"])]
+    fig, axes = plt.subplots(1, 2)
+    plots.fixed_point_modes(axes, pd.DataFrame(rows))
+    for ax, m in zip(axes, (0.0, 0.2)):
+        lqr_bars, concat_bars = [c for c in ax.containers if isinstance(c, matplotlib.container.BarContainer)]
+        np.testing.assert_allclose([b.get_height() for b in lqr_bars], 0.0)
+        np.testing.assert_allclose([b.get_height() for b in concat_bars], [0, 0, 0.01 * (m > 0), 0, 0.005])
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["lqr (-0.0000)", "concat (-0.0010)"]
+    with pytest.raises(ValueError, match="one per μ"):
+        plots.fixed_point_modes(axes[:1], pd.DataFrame(rows))
+    plt.close(fig)
