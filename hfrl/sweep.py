@@ -546,14 +546,15 @@ def verdict(table, baselines: Mapping[str, Any], policy_col: str = "encoder", pa
         means[name] = float(per_mu.mean())
         wins = sum(per_mu[c] >= lqr[c] for c in mu_cols)
         gap = float((per_mu - np.array([lqr[c] for c in mu_cols])).mean())
-        lines.append(f"- {name}: mean test return {means[name]:.3f} vs LQR {np.mean(list(lqr.values())):.3f}"
+        # 4 decimals: what is left between the policies and LQR is 0.001-0.005
+        lines.append(f"- {name}: mean test return {means[name]:.4f} vs LQR {np.mean(list(lqr.values())):.4f}"
                      f"{'' if unc is None else f' (uncontrolled {unc:.3f})'}; at least as good as LQR at {wins}/{len(mu_cols)}"
-                     f" test μ (mean gap {gap:+.3f}){_paired_counts(paired, name)}.")
+                     f" test μ (mean gap {gap:+.4f}){_paired_counts(paired, name)}.")
     beat = [n for n in means if n != "concat" and means[n] >= np.mean(list(lqr.values()))]
     lines.append(f"- Encoders that match or beat LQR on the mean test return: {', '.join(beat) if beat else 'none'}.")
     if "concat" in means:
         better = [n for n in means if n != "concat" and means[n] > means["concat"]]
-        lines.append(f"- Hypernetwork encoders better than `concat` (no hypernetwork, {means['concat']:.3f}): "
+        lines.append(f"- Hypernetwork encoders better than `concat` (no hypernetwork, {means['concat']:.4f}): "
                      f"{', '.join(better) if better else 'none'}.")
     return "\n".join(lines)
 

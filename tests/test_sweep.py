@@ -179,7 +179,8 @@ def test_verdict_counts_per_mu_and_paired_classes():
     mlp, concat = [line for line in text.splitlines() if line.startswith("- mlp")][0], text.splitlines()[1]
     assert "at 1/2 test μ" in mlp and "worse than LQR beyond 2 SE at 0, level at 1, better at 1" in mlp
     assert "at 1/2 test μ" in concat and "worse than LQR beyond 2 SE at 1, level at 1, better at 0" in concat
-    assert text.splitlines()[-1].endswith("(no hypernetwork, -1.500): none.")  # mlp's mean is −1.567
+    assert text.splitlines()[-1].endswith("(no hypernetwork, -1.5000): none.")  # mlp's mean is −1.5667
+    assert "mlp: mean test return -1.5667 vs LQR -1.5000" in mlp and "(mean gap -0.0667)" in mlp
 
 
 def test_phase_and_handover_tables_hand_worked():
