@@ -71,8 +71,8 @@ u = −Kx + k with K = γ(R + γB'XB)⁻¹B'XA and, per disturbance d, the linea
 
 solved for d0 and d1 (k is affine in μ). ``LQR(gamma=0.99)`` is therefore the exact optimum of the objective
 our critics learn, for the linear model: how far its closed-loop fixed point lies from the steady pair tells
-whether the discount alone could explain a trained policy's steady-state offset (it moves the actions by
-≈ 7·10⁻⁴ at μ = 0.225, about 30 × less than the policies' offsets; README).
+whether the discount alone could explain a trained policy's steady-state offset (it moves the steady action
+by ≈ 7·10⁻⁴ at μ = 0.225, 40–70 × less than the trained policies' offsets; README).
 
 Saturation. The linear law is clipped to the admissible set [−1, 1]^8 (paper §2.1); the env clips too.
 

@@ -261,7 +261,8 @@ print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_
 #
 # The optimum of the *discounted* objective that the critics learn (γ of the run) is not LQR's average-cost law,
 # so `LQR(gamma=γ)`, the exact discounted optimum of the linear model, is in the table too. If its fixed point lay
-# as far from LQR's as the policies' do, the discount would explain their steady-state loss; it lies ≈ 30 × closer.
+# as far from LQR's as the policies' do, the discount would explain their steady-state loss; it lies an order of
+# magnitude or more closer.
 
 # %%
 from hfrl.baselines import LQR
