@@ -453,6 +453,10 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   objective, gains 0.0003-0.0010 for every policy; adopting it means retraining all 24 cpu runs).
     #   Session 15: actor_q "target" (the Polyak-averaged critics): 4 seeds concat −0.4846 → −0.4842, mlp −0.4860 →
     #   −0.4869, and concat 0.05-0.06 worse in cases 2-3 (README "What we tried").
+    #   Session 16: exploration 0.5 with plain critics — concat, or a generated actor with plain_part "critics" —
+    #   is level with LQR at 8 (concat, mlp; worse at μ = 0) or all 9 (fourier, kan) test μ over four seeds, but
+    #   the generated critics do not gain from it (session 9), so the profile, whose encoders generate their
+    #   critics as the paper's do, keeps 0.3.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
