@@ -261,8 +261,8 @@ print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_
 #
 # The optimum of the *discounted* objective that the critics learn (γ of the run) is not LQR's average-cost law,
 # so `LQR(gamma=γ)`, the exact discounted optimum of the linear model, is in the table too. If its fixed point lay
-# as far from LQR's as the policies' do, the discount would explain their steady-state loss; it lies an order of
-# magnitude or more closer.
+# as far from LQR's as the policies' do, the discount would explain their steady-state loss; the last line of
+# the output says how much closer it lies.
 
 # %%
 from hfrl.baselines import LQR
@@ -277,4 +277,8 @@ plots.fixed_point_modes(axes, fpt, title=f"steady action minus LQR's by actuator
 plots.save(fig, f"03_fixed_point_case{case}_{profile}")
 print(plots.save_table(fpt.drop(columns=["drift"]), f"03_fixed_point_case{case}_{profile}", floatfmt="{:.2e}"))
 print(f"largest drift over the last step: {fpt.drift.max():.1e} (≈ 0: every controller has settled)")
+is_disc = fpt.policy.str.startswith("lqr γ")
+ratio = (fpt[~is_disc].groupby("mu").du.min() / fpt[is_disc].set_index("mu").du).drop(0.0, errors="ignore")
+print(f"at μ ≠ 0 the policies' steady actions lie {ratio.min():.0f}× (closest policy) or more farther from LQR's "
+      f"than the discounted optimum's")
 
