@@ -321,22 +321,20 @@ def record_rollout(policy_for: PolicyFor, case: int = 1, mu: float = 0.0, T_heat
             "mu": mu_f[0], "case": int(case), "control_from": c0, "dt_ctrl": float(env.dt_ctrl), "seed": int(seed)}
 
 
-def _settle(policy_for: PolicyFor, case: int, mu: float, steps: int, clock: int, seed: int, device, kw: dict,
-            keep_rewards: bool = False):
+def _settle(policy_for: PolicyFor, case: int, mu: float, steps: int, clock: int, seed: int, device, kw: dict):
     """One env at μ from the test initial state of ``seed``, after ``steps`` control steps of the policy (an env
-    clock of ``clock`` steps, so it does not truncate): ``(env, obs, policy, rewards)``, ``rewards`` the float64
-    per-step rewards (or None)."""
+    clock of ``clock`` steps, so it does not truncate): ``(env, obs, policy, rewards)``, ``rewards`` the (steps,)
+    float64 per-step rewards on the CPU."""
     env = KSControlEnv(num_envs=1, case=case, mu=mu, device=device, seed=seed, staggered=False, episode_steps=clock,
                        **kw)
     obs, _ = env.reset(seed=seed)
     policy = policy_for(env)
-    rewards = []
+    rewards = [torch.zeros(0, dtype=torch.float64, device=env.device)]
     with torch.no_grad():
         for _ in range(steps):
             obs, r, *_ = env.step(policy(obs))
-            if keep_rewards:
-                rewards.append(r.to(torch.float64))
-    return env, obs, policy, (torch.cat(rewards).cpu() if keep_rewards and rewards else None)
+            rewards.append(r.to(torch.float64))
+    return env, obs, policy, torch.cat(rewards).cpu()
 
 
 def ring_modes(u) -> list[float]:
@@ -372,13 +370,12 @@ def fixed_point(policy_for: PolicyFor, *, case: int = 1, mu: float = 0.0, settle
     if W > S:
         raise ValueError(f"average_steps must be at most settle_steps={S}, got {W}")
     T = _check_int("episode_steps", episode_steps)
-    env, obs, policy, r = _settle(policy_for, case, mu_f[0], S - 1, S + 1, seed, device, _check_env_kwargs(env_kwargs),
-                                  keep_rewards=True)
+    # S − 1 steps, then the last one by hand: the drift compares the fields before and after it
+    env, obs, policy, r = _settle(policy_for, case, mu_f[0], S - 1, S + 1, seed, device, _check_env_kwargs(env_kwargs))
     with torch.no_grad():
-        u_prev = policy(obs)
-        y, r_last, *_ = env.step(u_prev)
+        y, r_last, *_ = env.step(policy(obs))
         u = policy(y)
-    r = torch.cat([r, r_last.to(torch.float64).cpu()]) if r is not None else r_last.to(torch.float64).cpu()
+    r = torch.cat([r, r_last.to(torch.float64).cpu()])
     e = (y - env.reference)[0]
     return {"mu": mu_f[0], "cost_per_step": float(-r[-W:].mean() * (S + 1) / T), "y": y[0].tolist(),
             "u": u[0].tolist(), "state_rms": float(e.pow(2).mean().sqrt()),
