@@ -21,7 +21,10 @@ their actor without exploration noise).
 * :func:`final_test` — the 9 test values MU_TEST (7 seen, 0.1125 interpolation, −0.25 extrapolation; §2.5),
   several episodes each, plus a dense sweep μ ∈ [−0.3, 0.3] for the generalisation curve, seeds
   :data:`TEST_SEED` / :data:`DENSE_SEED`. Returns a JSON-serialisable dict of plain floats and lists;
-  a non-finite return raises ``RuntimeError`` (it never goes into a results file).
+  a non-finite return raises ``RuntimeError`` (it never goes into a results file). With
+  ``episodes_per_mu=WIDE_EPISODES``, ``seed=WIDE_SEED`` and no dense sweep it is the *wide* test
+  (:func:`hfrl.sweep.wide_test`): the same 9 μ on many fresh initial states, for paired comparisons that can
+  resolve gaps of 10⁻³ (a profile's few test states are shared by every policy and seed).
 * :func:`phase_returns` — the return of each phase of an episode (transient, decay, steady state) per μ, to
   see where one policy gains or loses against another (e.g. against LQR).
 * :func:`handover_returns` — episodes in which one controller acts for the first k control steps and another
@@ -56,6 +59,9 @@ TEST_SEED: int = 20250
 DENSE_SEED: int = 20251
 #: seed of the heatmap rollouts
 ROLLOUT_SEED: int = 777
+#: seed and initial states per μ of the wide test (hfrl.sweep.wide_test), apart from every other seed here
+WIDE_SEED: int = 20252
+WIDE_EPISODES: int = 64
 #: dense sweep of the generalisation curve
 DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 #: number of periodic-evaluation episodes (paper: 10)
@@ -63,7 +69,8 @@ N_EVAL_EPISODES: int = 10
 
 __all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
            "handover_returns", "action_value_check", "fixed_point", "ring_modes",
-           "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "DENSE_MU", "N_EVAL_EPISODES"]
+           "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "WIDE_SEED", "WIDE_EPISODES", "DENSE_MU",
+           "N_EVAL_EPISODES"]
 
 
 def _check_int(name: str, v, lo: int = 1) -> int:

@@ -162,6 +162,29 @@ def phase_gap(ax, table, reference: str = "lqr", title: str = ""):
     return ax
 
 
+def paired_gaps(ax, paired, title: str = ""):
+    """Per policy and test μ: the paired return minus LQR's on the same episodes, with whiskers of ± z standard
+    errors (z = ``paired.attrs["z"]``, default 2): a whisker that stays below 0 is "worse", above 0 "better".
+    Policies are spread slightly along μ so their whiskers do not overlap.
+
+    ``paired``: :func:`hfrl.sweep.paired_lqr_gaps`; returns ``ax``."""
+    z = float(paired.attrs.get("z", 2.0))
+    labels = list(dict.fromkeys(paired["policy"]))
+    mus = sorted(set(paired["mu"]))
+    step = min(np.diff(mus).min() if len(mus) > 1 else 0.1, 0.1)
+    for i, label in enumerate(labels):
+        rows = paired[paired["policy"] == label].sort_values("mu")
+        x = rows["mu"].to_numpy() + (i - (len(labels) - 1) / 2) * 0.6 * step / max(len(labels), 1)
+        ax.errorbar(x, rows["gap"].to_numpy(float), yerr=z * rows["se"].to_numpy(float), fmt="o", ms=3, capsize=2,
+                    label=f"{label} ({int(rows['episodes'].iloc[0])} episodes × {int(rows['seeds'].iloc[0])} seeds)")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xlabel("μ")
+    ax.set_ylabel(f"return − LQR's, same episodes (± {z:g} SE)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
 def fixed_point_modes(axes, table, title: str = ""):
     """One panel per μ: grouped bars of how far each policy's steady action lies from LQR's, by actuator-ring
     mode (m = 2: the feed-forward against the forcing; m = 4: the alternating pattern), with the policy's steady

@@ -208,9 +208,14 @@ class RunStore:
                     "device_name": _device_name(cfg.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
             atomic_write(self.config_path, json.dumps(meta, indent=2, sort_keys=True))
 
+    def wide_test_path(self, episodes_per_mu: int, seed: int) -> Path:
+        """Where :func:`hfrl.sweep.wide_test` caches the run's test on ``episodes_per_mu`` states per μ."""
+        return self.path / f"wide_test_E{int(episodes_per_mu)}_s{int(seed)}.json"
+
     def clear(self) -> None:
         """Remove results (for force=True); the folder itself stays."""
-        for p in (self.config_path, self.metrics_path, self.checkpoint_path, self.test_path):
+        for p in (self.config_path, self.metrics_path, self.checkpoint_path, self.test_path,
+                  *self.path.glob("wide_test_*.json")):
             if p.exists():
                 p.unlink()
         if self.rollouts_dir.is_dir():

@@ -14,8 +14,9 @@ the three cases of §3.3) — locally or on SLURM through submitit.
   array_parallelism, cpus_per_task, mem_gb, …).
 * A failing run is reported with its folder and the path of its log/traceback; the other runs' results are
   kept and tabulated (``status`` column).
-* :func:`baseline_table` evaluates (and caches) the uncontrolled / random / LQR baselines on the same test
-  protocol, so every results table can carry them.
+* :func:`baseline_results` evaluates (and caches) the uncontrolled / random / LQR baselines on the same test
+  protocol, so every results table can carry them; :func:`wide_test` tests a run or a baseline on many more
+  initial states per μ (cached too), for paired comparisons that resolve gaps of 10⁻³.
 """
 
 from __future__ import annotations
@@ -238,6 +239,16 @@ def _protocol_key(cfg: TrainConfig) -> str:
     return hashlib.sha1(json.dumps(proto, sort_keys=True).encode()).hexdigest()[:10]
 
 
+def _cached_json(path: Path, compute, force: bool = False) -> Dict[str, Any]:
+    """The JSON at ``path``, or ``compute()`` written there atomically (always with ``force``)."""
+    if path.exists() and not force:
+        return json.loads(path.read_text())
+    res = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    runs.atomic_write(path, json.dumps(res, indent=1))
+    return res
+
+
 def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "random", "lqr"),
                      force: bool = False) -> Dict[str, Dict[str, Any]]:
     """``final_test`` results of the classical baselines on exactly the protocol a run of ``cfg`` is tested
@@ -246,22 +257,51 @@ def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "
     from .baselines import BASELINES
     from .evaluate import final_test
 
-    env_kwargs = cfg.env_settings
     key = _protocol_key(cfg)
     out = {}
     for name in names:
         if name not in BASELINES:
             raise ValueError(f"unknown baseline {name!r}; allowed: {sorted(BASELINES)}")
-        path = runs.runs_root() / "baselines" / f"{name}_case{cfg.case}_{key}.json"
-        if path.exists() and not force:
-            out[name] = json.loads(path.read_text())
-            continue
-        res = final_test(BASELINES[name]().policy_for, cfg.case, episodes_per_mu=cfg.test_episodes,
-                         episode_steps=cfg.episode_steps, env_kwargs=env_kwargs, device="cpu")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        runs.atomic_write(path, json.dumps(res, indent=1))
-        out[name] = res
+        out[name] = _cached_json(
+            runs.runs_root() / "baselines" / f"{name}_case{cfg.case}_{key}.json",
+            lambda: final_test(BASELINES[name]().policy_for, cfg.case, episodes_per_mu=cfg.test_episodes,
+                               episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings, device="cpu"), force)
     return out
+
+
+def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Optional[int] = None,
+              seed: Optional[int] = None, force: bool = False) -> Dict[str, Any]:
+    """The final test's 9 μ on many more initial states than the run's ``test_episodes``: ``episodes_per_mu``
+    fresh states per μ (default :data:`hfrl.evaluate.WIDE_EPISODES`, 64) from ``seed`` (default
+    :data:`hfrl.evaluate.WIDE_SEED`, apart from the training, evaluation and test seeds), no dense sweep. For
+    the run's final policy (``"trained"``, the run must be complete) or a baseline (``"lqr"`` …), on the run's
+    env settings and episode length; a :func:`hfrl.evaluate.final_test` dict, cached as JSON in the run folder
+    (baselines: under ``runs/baselines/``). :func:`paired_lqr_gaps` takes it like a ``test.json``.
+
+    Why: a profile's few test states per μ (``cpu``: 4) are the same for every policy and seed, so pairing on
+    them cannot resolve the 10⁻³ gaps left between the policies and LQR. On 4 states `concat` at exploration
+    0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 6 (README, session 17)."""
+    from .baselines import BASELINES
+    from .evaluate import WIDE_EPISODES, WIDE_SEED, final_test
+
+    E = WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu
+    s = WIDE_SEED if seed is None else seed
+    if isinstance(E, bool) or not isinstance(E, (int, np.integer)) or E < 1:
+        raise ValueError(f"episodes_per_mu must be a positive int, got {E!r}")
+    if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+        raise ValueError(f"seed must be a non-negative int, got {s!r}")
+    if policy == "trained":
+        store = runs.RunStore(runs.run_dir_for(cfg))
+        if not store.is_complete_for(cfg):
+            raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
+        path = store.wide_test_path(E, s)
+    elif policy in BASELINES:
+        path = runs.runs_root() / "baselines" / f"{policy}_case{cfg.case}_{_protocol_key(cfg)}_wide_E{int(E)}_s{int(s)}.json"
+    else:
+        raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
+    return _cached_json(path, lambda: final_test(_policy_for(cfg, policy), cfg.case, episodes_per_mu=int(E), dense_mu=None,
+                                                 seed=int(s), episode_steps=cfg.episode_steps,
+                                                 env_kwargs=cfg.env_settings, device="cpu"), force)
 
 
 def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_from: Optional[int] = None,
@@ -579,8 +619,9 @@ def _paired_counts(paired, name) -> str:
     c = paired_counts(paired[paired["policy"] == name]).iloc[0]
     if c.worse + c.level + c.better == 0:  # every μ "n/a"
         return "; no standard error on one test episode"
-    return (f"; on the same episodes worse than LQR beyond {paired.attrs.get('z', 2.0):g} SE at {c.worse}, level at "
-            f"{c.level}, better at {c.better}")
+    E = int(paired.loc[paired["policy"] == name, "episodes"].max())
+    return (f"; on the same {E} episodes per μ, worse than LQR beyond {paired.attrs.get('z', 2.0):g} SE at {c.worse}, "
+            f"level at {c.level}, better at {c.better}")
 
 
 def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:

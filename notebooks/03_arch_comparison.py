@@ -82,6 +82,7 @@ slurm_partition = None
 slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
+wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 
 # %%
 import matplotlib.pyplot as plt
@@ -174,7 +175,8 @@ print(md)
 # than on the policy. Every policy and LQR see the *same* test episodes, so the table below pairs them:
 # per μ, the return minus LQR's episode by episode (averaged over seeds), ± its standard error over the
 # episodes, and whether it lies more than 2 SE below ("worse") or above ("better") LQR or is within that
-# ("level": the test cannot tell them apart). The verdict counts these classes beside the raw per-μ count.
+# ("level": the test cannot tell them apart). The verdict counts these classes, on the wide test below, beside
+# the raw per-μ count.
 
 # %%
 done_cfgs = [c for c in configs if sweep.load_test(c) is not None]
@@ -183,8 +185,34 @@ paired = sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in done_cfgs if c.e
 if not paired.empty:
     print(plots.save_table(sweep.paired_wide(paired, encoders), f"03_lqr_paired_case{case}_{profile}"))
 
+# %% [markdown]
+# ### The same pairing on 64 fresh initial states per μ (the wide test)
+# The final test has few initial states per μ (`cpu`: 4), and every policy and seed sees the same ones. Their
+# spread of d = return − LQR's sets the standard error, and with 4 states (3 degrees of freedom) that estimate
+# is itself rough, so "level" above often means "not resolved". The wide test (`sweep.wide_test`, cached in each
+# run folder) plays the same 9 μ from 64 other initial states each (seed `hfrl.evaluate.WIDE_SEED`, used
+# nowhere else) and pairs the policies with LQR on those. The verdict below counts its classes. Left: the
+# final test's pairing; right: the wide test's; whiskers ± 2 SE, so a whisker that stays below 0 is "worse".
+
 # %%
-text = sweep.verdict(table, baselines, paired=paired)
+from hfrl.evaluate import WIDE_EPISODES
+
+wide_E = int(wide_episodes or (2 if profile == "smoke" else WIDE_EPISODES))
+wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
+paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done_cfgs if c.encoder == e]
+                                     for e in encoders}, wide_lqr)
+if not paired_wide.empty:
+    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"03_lqr_paired_wide_case{case}_{profile}"))
+    print(sweep.paired_counts(paired_wide).to_string(index=False))
+    fig, axes = plt.subplots(1, 2, figsize=(15, 4.2), sharey=True)
+    plots.paired_gaps(axes[0], paired, title=f"final test: return − LQR's on its {paired.episodes.max()} states per μ")
+    plots.paired_gaps(axes[1], paired_wide, title=f"wide test: return − LQR's on {wide_E} other states per μ")
+    for ax in axes:
+        ax.legend(fontsize=7)
+    plots.save(fig, f"03_lqr_paired_case{case}_{profile}")
+
+# %%
+text = sweep.verdict(table, baselines, paired=paired_wide)
 from hfrl.runs import atomic_write
 from hfrl.config import figures_dir
 atomic_write(figures_dir() / f"03_verdict_case{case}_{profile}.md", text + "\n")

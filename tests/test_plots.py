@@ -72,3 +72,22 @@ def test_fixed_point_modes_bars_are_the_tables_mode_amplitudes():
     with pytest.raises(ValueError, match="one per μ"):
         plots.fixed_point_modes(axes[:1], pd.DataFrame(rows))
     plt.close(fig)
+
+
+def test_paired_gaps_points_and_whiskers_are_the_paired_frames():
+    # 2 μ × 3 episodes, one seed; the paired gap and SE by hand
+    lqr = {"test_mu": [0.1, 0.0], "episodes_per_mu": 3, "seed": 5, "returns": [[-1.0, -1.0, -1.0], [-2.0, -2.0, -2.0]]}
+    pol = dict(lqr, returns=[[-1.1, -1.0, -0.9], [-2.3, -2.0, -2.0]])
+    paired = sweep.paired_lqr_gaps({"mlp": [pol]}, lqr, z=3.0)
+    fig, ax = plt.subplots()
+    plots.paired_gaps(ax, paired)
+    (cont,) = ax.containers
+    line, caps, (bars,) = cont.lines
+    # sorted by μ: μ = 0 (−0.3, 0, 0 → gap −0.1, sd 0.1732, SE 0.1), then μ = 0.1 (gap 0, SE 0.0577)
+    np.testing.assert_allclose(line.get_xdata(), [0.0, 0.1])
+    np.testing.assert_allclose(line.get_ydata(), [-0.1, 0.0], atol=1e-12)
+    se = np.array([np.std([-0.3, 0, 0], ddof=1), np.std([-0.1, 0, 0.1], ddof=1)]) / np.sqrt(3)
+    np.testing.assert_allclose([sorted(seg[:, 1]) for seg in bars.get_segments()],
+                               [[-0.1 - 3 * se[0], -0.1 + 3 * se[0]], [-3 * se[1], 3 * se[1]]], atol=1e-12)
+    assert "3 episodes × 1 seeds" in ax.get_legend_handles_labels()[1][0]
+    plt.close(fig)

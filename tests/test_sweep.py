@@ -129,6 +129,53 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     assert (fpt[fpt.policy == "lqr"][["minus_lqr_150", "du", "du_m2", "du_m4"]] == 0).all().all()
 
 
+
+def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_dir, monkeypatch):
+    """``wide_test`` with the run's own episodes and seed reproduces its test.json and LQR's cached test
+    exactly (the same protocol); by default it draws WIDE_EPISODES other states per μ; it is cached in the run
+    folder (a second call computes nothing), cleared with the run, and pairs with LQR's wide test."""
+    from hfrl import evaluate, runs
+
+    cfg = make_config("smoke", encoder="concat", **TINY)
+    with pytest.raises(FileNotFoundError, match="not complete"):
+        sweep.wide_test(cfg)
+    sweep.run_sweep([cfg], executor="local", progress=False)
+    own = sweep.wide_test(cfg, episodes_per_mu=cfg.test_episodes, seed=evaluate.TEST_SEED)
+    assert own["returns"] == sweep.load_test(cfg)["returns"]
+    lqr_own = sweep.wide_test(cfg, "lqr", episodes_per_mu=cfg.test_episodes, seed=evaluate.TEST_SEED)
+    assert lqr_own["returns"] == sweep.baseline_results(cfg, names=("lqr",))["lqr"]["returns"]
+    E = 3
+    wide = sweep.wide_test(cfg, episodes_per_mu=E)
+    assert wide["seed"] == evaluate.WIDE_SEED and wide["episodes_per_mu"] == E and wide["dense"] is None
+    assert np.shape(wide["returns"]) == (len(cfg_mu := sweep.load_test(cfg)["test_mu"]), E)
+    assert wide["test_mu"] == cfg_mu
+    store = runs.RunStore(runs.run_dir_for(cfg))
+    assert store.wide_test_path(E, evaluate.WIDE_SEED).is_file()
+    # cached: the second call does not evaluate (final_test would raise), force does
+    def recomputed(*args, **kwargs):
+        raise AssertionError("recomputed")
+
+    with monkeypatch.context() as m:
+        m.setattr(evaluate, "final_test", recomputed)
+        assert sweep.wide_test(cfg, episodes_per_mu=E) == wide
+        with pytest.raises(AssertionError, match="recomputed"):
+            sweep.wide_test(cfg, episodes_per_mu=E, force=True)
+    lqr = sweep.wide_test(cfg, "lqr", episodes_per_mu=E)
+    paired = sweep.paired_lqr_gaps({"concat": [wide]}, lqr)
+    want = np.asarray(wide["returns"]) - np.asarray(lqr["returns"])
+    assert list(paired.episodes) == [E] * len(cfg_mu)
+    assert paired.gap.to_numpy() == pytest.approx(want.mean(1), rel=0, abs=1e-12)
+    # the 4-state test and the wide one draw different states, so they cannot be paired with each other
+    with pytest.raises(ValueError, match="same test episodes"):
+        sweep.paired_lqr_gaps({"concat": [wide]}, sweep.baseline_results(cfg, names=("lqr",))["lqr"])
+    for bad, match in ((dict(episodes_per_mu=0), "episodes_per_mu"), (dict(episodes_per_mu=2.5), "episodes_per_mu"),
+                       (dict(seed=-1), "seed"), (dict(policy="nope"), "policy must be")):
+        with pytest.raises(ValueError, match=match):
+            sweep.wide_test(cfg, **bad)
+    store.clear()  # force=True retraining removes the wide tests with the other results
+    assert not store.wide_test_path(E, evaluate.WIDE_SEED).exists()
+
+
 def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
     return {"test_mu": list(mu), "episodes_per_mu": len(returns[0]), "seed": seed, "returns": returns,
             "per_mu_mean": [float(np.mean(r)) for r in returns]}
@@ -177,7 +224,8 @@ def test_verdict_counts_per_mu_and_paired_classes():
                            "test_mu_+0.1000": float(np.mean(t[0]["returns"][1]))} for n, t in runs_.items()])
     text = sweep.verdict(table, {"lqr": lqr}, paired=sweep.paired_lqr_gaps(runs_, lqr))
     mlp, concat = [line for line in text.splitlines() if line.startswith("- mlp")][0], text.splitlines()[1]
-    assert "at 1/2 test μ" in mlp and "worse than LQR beyond 2 SE at 0, level at 1, better at 1" in mlp
+    assert "at 1/2 test μ" in mlp and "on the same 3 episodes per μ, worse than LQR beyond 2 SE at 0, level at 1, " \
+        "better at 1" in mlp
     assert "at 1/2 test μ" in concat and "worse than LQR beyond 2 SE at 1, level at 1, better at 0" in concat
     assert text.splitlines()[-1].endswith("(no hypernetwork, -1.5000): none.")  # mlp's mean is −1.5667
     assert "mlp: mean test return -1.5667 vs LQR -1.5000" in mlp and "(mean gap -0.0667)" in mlp
