@@ -456,6 +456,25 @@ def test_critic_mu_input_is_one_more_input_column():
             build_agent(critic_mu_input=True, **kw)
 
 
+def test_plain_critic_layers_stacks_hidden_layers_in_the_plain_critics_only():
+    """plain_critic_layers = 2: each plain critic computes Linear → act → Linear → act → Linear (by hand below),
+    the actor is unchanged, 1 is the default module layout (so older checkpoints load), and generated critics
+    refuse another depth."""
+    torch.manual_seed(3)
+    kw = dict(hidden=16, widths=(8,), hidden_act="silu")
+    one, two = build_agent("concat", **kw), build_agent("concat", plain_critic_layers=2, **kw)
+    assert [type(m).__name__ for m in one.critic_nets[0]] == ["Linear", "SiLU", "Linear"]
+    assert len(two.critic_nets[0]) == 5 and two.actor_net[0].weight.shape == one.actor_net[0].weight.shape
+    obs, act, mu = torch.randn(5, 64), torch.rand(5, 8) * 2 - 1, torch.linspace(-3, 3, 5)
+    L1, L2, L3 = two.critic_nets[1][0], two.critic_nets[1][2], two.critic_nets[1][4]
+    x = torch.cat([obs, act, mu[:, None] * two.config.concat_mu_scale], 1)
+    torch.testing.assert_close(two.q_values(obs, act, mu)[1], L3(F.silu(L2(F.silu(L1(x))))))
+    hyb = build_agent("kan", plain_part="critics", plain_critic_layers=3, **kw)
+    assert sum(isinstance(m, torch.nn.Linear) for m in hyb.critic_hypers[0]) == 4
+    for bad in (dict(encoder="mlp", plain_critic_layers=2), dict(encoder="concat", plain_critic_layers=0)):
+        with pytest.raises(ValueError, match="plain_critic_layers"):
+            build_agent(**bad, **kw)
+
 @pytest.mark.parametrize("plain", ["actor", "critics"])
 def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
     """plain_part swaps one part for concat's plain MLP: with concat's and a hypernetwork agent's weights copied
