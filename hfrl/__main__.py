@@ -3,7 +3,7 @@
     python -m hfrl train --profile cpu --encoder kan --gs 2 --seed 0 --case 1 [--set field=value ...] [--force]
     python -m hfrl evaluate RUN_DIR
     python -m hfrl baselines --case 1
-    python -m hfrl compare [RUN_DIR ...] [--profile cpu]
+    python -m hfrl compare [RUN_DIR ...] [--profile cpu] [--wide [E]]
 
 ``train`` resolves a :class:`hfrl.config.TrainConfig` (profile + options), trains it with
 :func:`hfrl.trainer.train` (resuming a killed run, reusing a completed one) and prints the run folder.
@@ -119,12 +119,26 @@ def cmd_baselines(args) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive int, got {text!r}")
+    return v
+
+
 def cmd_compare(args) -> int:
     from .plots import table_markdown
     from .sweep import compare_runs
 
     try:
-        table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z)
+        if args.wide == 0:  # --wide without a number (E itself must be >= 1)
+            from .evaluate import WIDE_EPISODES
+
+            args.wide = WIDE_EPISODES
+        table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z, wide_episodes=args.wide)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -193,6 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--profile", default="auto", choices=["auto", "smoke", "cpu", "paper"],
                    help="the profile the overrides are read against (default: auto, as train)")
     c.add_argument("--z", type=float, default=2.0, help="standard errors for worse / better (default: 2)")
+    c.add_argument("--wide", nargs="?", type=_positive_int, const=0, default=None, metavar="E",
+                   help="pair on the wide test instead of the runs' final test: E fresh initial states per test mu "
+                        "(default E: 64, hfrl.evaluate.WIDE_EPISODES; computed once per run and cached in its "
+                        "folder, seconds per run)")
     c.add_argument("--csv", metavar="FILE", help="also write the table as CSV to FILE")
     c.set_defaults(func=cmd_compare)
     return p

@@ -457,6 +457,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   is level with LQR at 8 (concat, mlp; worse at μ = 0) or all 9 (fourier, kan) test μ over four seeds, but
     #   the generated critics do not gain from it (session 9), so the profile, whose encoders generate their
     #   critics as the paper's do, keeps 0.3.
+    #   Session 17: on the wide test (sweep.wide_test, 64 states per μ) those are worse than LQR at 5-6 of 9 μ, and
+    #   this profile's policies at 7-9; for concat at exploration 0.5, lr 1.5e-4, 2 × the env steps and a buffer of
+    #   1e5 or 4e5 were all worse (README "What we tried").
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

@@ -641,15 +641,17 @@ def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:
     return out
 
 
-def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto", z: float = 2.0):
-    """Finished runs grouped by variant and compared with LQR on their own test episodes.
+def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto", z: float = 2.0,
+                 wide_episodes: Optional[int] = None):
+    """Finished runs grouped by variant and compared with LQR on the same episodes: the runs' final test, or
+    with ``wide_episodes`` = E the wide test on E states per μ (:func:`wide_test`, computed where not cached).
 
     A variant is a policy (:func:`policy_label`), critic, case and GS with one :func:`config_delta` from
-    ``profile``; its runs differ only in the seed. Per variant: the seeds, each seed's test mean and their
-    mean, LQR's mean, and :func:`paired_lqr_gaps` pooled over the seeds (at how many test μ it is worse /
-    level / better than LQR beyond ``z`` SE — ``n/a`` with one test episode — and the mean gap).
-    ``run_dirs`` defaults to every finished run in the run store. ValueError for a folder that is not a
-    finished run (no config.json or test.json)."""
+    ``profile``; its runs differ only in the seed. Per variant: the seeds, each seed's mean return on those
+    episodes (``test_mean_per_seed``) and their mean, LQR's mean, the episodes per μ, and :func:`paired_lqr_gaps`
+    pooled over the seeds (at how many test μ it is worse / level / better than LQR beyond ``z`` SE — ``n/a``
+    with one episode — and the mean gap). ``run_dirs`` defaults to every finished run in the run store.
+    ValueError for a folder that is not a finished run (no config.json or test.json)."""
     import pandas as pd
 
     if run_dirs is None:
@@ -663,21 +665,25 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
             raise ValueError(f"run_dirs: {d} is not a finished run (it needs config.json and test.json)")
         delta = ", ".join(f"{k}={json.dumps(v)}" for k, v in config_delta(cfg, profile).items())
         key = (policy_label(cfg), cfg.critic, cfg.case, cfg.gs, delta or "(profile)")
+        if wide_episodes is not None:
+            test = wide_test(cfg, episodes_per_mu=wide_episodes)
         groups.setdefault(key, []).append((cfg, test))
     rows = []
     by_case = sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][3], kv[0][4]))  # case, policy, gs
     for (policy, critic, case, gs, variant), items in by_case:
         items.sort(key=lambda it: it[0].seed)
-        lqr = baseline_results(items[0][0], names=("lqr",))["lqr"]
+        lqr = (baseline_results(items[0][0], names=("lqr",))["lqr"] if wide_episodes is None
+               else wide_test(items[0][0], "lqr", episodes_per_mu=wide_episodes))
         c = paired_counts(paired_lqr_gaps({policy: [t for _, t in items]}, lqr, z=z)).iloc[0]
         means = [float(np.mean(t["returns"])) for _, t in items]
         rows.append({"case": case, "policy": policy, "critic": critic, "gs": gs, "variant": variant,
                      "seeds": " ".join(str(cfg.seed) for cfg, _ in items),
                      "test_mean_per_seed": " ".join(f"{m:.4f}" for m in means), "test_mean": float(np.mean(means)),
-                     "lqr_mean": float(np.mean(lqr["returns"])), "worse": int(c.worse), "level": int(c.level),
+                     "lqr_mean": float(np.mean(lqr["returns"])), "episodes": int(lqr["episodes_per_mu"]),
+                     "worse": int(c.worse), "level": int(c.level),
                      "better": int(c.better), "n/a": int(c["n/a"]), "mean_gap": float(c.mean_gap)})
     cols = ["case", "policy", "critic", "gs", "variant", "seeds", "test_mean_per_seed", "test_mean", "lqr_mean",
-            "worse", "level", "better", "n/a", "mean_gap"]
+            "episodes", "worse", "level", "better", "n/a", "mean_gap"]
     return pd.DataFrame(rows, columns=cols)
 
 

@@ -44,6 +44,11 @@ def test_train_smoke_prints_run_folder_then_reuses_and_evaluates(tmp_path):
     assert cmp.returncode == 0, cmp.stderr
     row = next(l for l in cmp.stdout.splitlines() if l.startswith("| 1 | kan |"))
     assert "agent_kwargs.hidden=8" in row and "rollout_mu=[]" in row and "| 3 |" in row
+    for wide, E in ((["--wide", "3"], 3), (["--wide"], 64)):  # pairs on the wide test, cached in the run folder
+        w = _run(["compare", "--profile", "smoke", *wide], tmp_path)
+        assert w.returncode == 0, w.stderr
+        assert (run_dir / f"wide_test_E{E}_s20252.json").is_file()
+        assert f"| {E} |" in next(l for l in w.stdout.splitlines() if l.startswith("| 1 | kan |"))
     bad = _run(["compare", str(tmp_path)], tmp_path)
     assert bad.returncode == 2 and "not a finished run" in bad.stderr
 

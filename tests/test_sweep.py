@@ -282,6 +282,16 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
         assert r["worse"] + r["level"] + r["better"] + r["n/a"] == 9 and r["n/a"] == 0
         assert r["mean_gap"] == pytest.approx(r["test_mean"] - r["lqr_mean"], abs=1e-9)
     only = sweep.compare_runs([table["run_dir"].iloc[2]], profile="smoke")
-    assert len(only) == 1 and only["seeds"].iloc[0] == "0"
+    assert len(only) == 1 and only["seeds"].iloc[0] == "0" and only["episodes"].iloc[0] == 2
+    # on the wide test: the same grouping, paired on the wide tests of the runs and of LQR
+    wide = sweep.compare_runs(profile="smoke", wide_episodes=3)
+    wb = {frozenset(r["variant"].split(", ")): r for _, r in wide.iterrows()}[frozenset(common)]
+    w_runs = [sweep.wide_test(c, episodes_per_mu=3) for c in base]
+    w_lqr = sweep.wide_test(base[0], "lqr", episodes_per_mu=3)
+    assert wb["episodes"] == 3 and wb["seeds"] == "0 1"
+    assert wb["test_mean"] == pytest.approx(np.mean([np.mean(t["returns"]) for t in w_runs]))
+    assert wb["lqr_mean"] == pytest.approx(np.mean(w_lqr["returns"]))
+    assert wb["mean_gap"] == pytest.approx(wb["test_mean"] - wb["lqr_mean"], abs=1e-9)
+    assert wb["test_mean"] != b["test_mean"]  # other episodes than the final test's
     with pytest.raises(ValueError, match="run_dirs: .* not a finished run"):
         sweep.compare_runs([runs_dir], profile="smoke")
