@@ -142,9 +142,10 @@ class HyperConfig:
     # which of the critics' μ̃-dependent parameters take ``critic_mu_dependent_lr`` / ``_eps``: "all" (encoder and
     # head matrices), "encoder" (the encoder only: z(μ̃) learns slowly, the heads' A at the full lr) or "heads"
     critic_mu_dependent_on: str = "all"
-    # hidden layers (each `hidden` wide) of the plain critics (concat, plain_part "critics"): 1 is the generated
-    # critics' depth (Table 5); 2 asks whether a deeper critic resolves the near-target Q more finely (session 17)
-    plain_critic_layers: int = 1
+    # hidden layers (each `hidden` wide) of the critics, generated or plain: 1 (Table 5). A deeper critic resolves
+    # the nearly quadratic Q near the target more finely: concat at exploration 0.5 came 3 × closer to LQR on the
+    # wide test with 2 (README session 17); each extra generated layer adds a head of hidden² × z entries
+    critic_hidden_layers: int = 1
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -162,7 +163,8 @@ class HyperConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 bad(name, "an int >= 0")
-        for name in ("n_quantiles", "hidden", "obs_dim", "act_dim", "fourier_features", "kan_basis", "plain_critic_layers"):
+        for name in ("n_quantiles", "hidden", "obs_dim", "act_dim", "fourier_features", "kan_basis",
+                     "critic_hidden_layers"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 bad(name, "an int >= 1")
@@ -214,9 +216,6 @@ class HyperConfig:
             bad("plain_part", "one of " + ", ".join(PLAIN_PARTS))
         if self.encoder == "concat" and self.plain_part != "none":
             bad("plain_part", "'none' with encoder 'concat' (its actor and critics are all plain already)")
-        if self.plain_critic_layers != 1 and not (self.encoder == "concat" or self.plain_part == "critics"):
-            bad("plain_critic_layers", "1 with generated critics (their depth is Table 5's); other depths need plain "
-                                       "critics (encoder 'concat' or plain_part 'critics')")
         if self.encoder == "concat" or self.plain_part == "critics":  # the critic-only fields need generated critics
             for name, default in (("critic_mu_dependent_init", None), ("critic_mu_dependent_lr", None),
                                   ("critic_mu_dependent_eps", None), ("critic_scale_heads", True),
@@ -252,8 +251,11 @@ class HyperConfig:
 
     @property
     def critic_layers(self) -> List[Tuple[int, int, str]]:
+        """(fan_in, fan_out, activation) per generated critic layer: ``critic_hidden_layers`` hidden layers."""
         fan_in = self.obs_dim + self.act_dim + int(self.critic_mu_input)
-        return [(fan_in, self.hidden, self.hidden_act), (self.hidden, self.critic_out, "identity")]
+        hidden = [(fan_in, self.hidden, self.hidden_act)] + [(self.hidden, self.hidden, self.hidden_act)] * (
+            self.critic_hidden_layers - 1)
+        return hidden + [(self.hidden, self.critic_out, "identity")]
 
 
 def make_config(encoder: str = "mlp", critic: str = "tqc", **overrides) -> HyperConfig:
@@ -891,7 +893,7 @@ def _plain_critics(cfg: HyperConfig) -> nn.ModuleList:
     act = nn.ReLU if cfg.hidden_act == "relu" else nn.SiLU
 
     def one():
-        widths = [cfg.obs_dim + cfg.act_dim + 1] + [cfg.hidden] * cfg.plain_critic_layers
+        widths = [cfg.obs_dim + cfg.act_dim + 1] + [cfg.hidden] * cfg.critic_hidden_layers
         layers = [m for a, b in zip(widths, widths[1:]) for m in (nn.Linear(a, b), act())]
         return nn.Sequential(*layers, nn.Linear(cfg.hidden, cfg.critic_out))
 

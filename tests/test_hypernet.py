@@ -456,24 +456,34 @@ def test_critic_mu_input_is_one_more_input_column():
             build_agent(critic_mu_input=True, **kw)
 
 
-def test_plain_critic_layers_stacks_hidden_layers_in_the_plain_critics_only():
-    """plain_critic_layers = 2: each plain critic computes Linear → act → Linear → act → Linear (by hand below),
-    the actor is unchanged, 1 is the default module layout (so older checkpoints load), and generated critics
-    refuse another depth."""
+def test_critic_hidden_layers_deepens_plain_and_generated_critics_alike():
+    """critic_hidden_layers = 2: a plain critic computes Linear → act → Linear → act → Linear, and a generated one
+    applies its three generated layers the same way (both by hand below); the actor is unchanged, and 1 is the
+    default layout (so older checkpoints load)."""
     torch.manual_seed(3)
     kw = dict(hidden=16, widths=(8,), hidden_act="silu")
-    one, two = build_agent("concat", **kw), build_agent("concat", plain_critic_layers=2, **kw)
+    one, two = build_agent("concat", **kw), build_agent("concat", critic_hidden_layers=2, **kw)
     assert [type(m).__name__ for m in one.critic_nets[0]] == ["Linear", "SiLU", "Linear"]
     assert len(two.critic_nets[0]) == 5 and two.actor_net[0].weight.shape == one.actor_net[0].weight.shape
-    obs, act, mu = torch.randn(5, 64), torch.rand(5, 8) * 2 - 1, torch.linspace(-3, 3, 5)
+    obs, act, mu = torch.randn(5, 64), torch.rand(5, 8) * 2 - 1, torch.tensor([0.0, 1.0, 1.0, 2.0, 3.0])
     L1, L2, L3 = two.critic_nets[1][0], two.critic_nets[1][2], two.critic_nets[1][4]
     x = torch.cat([obs, act, mu[:, None] * two.config.concat_mu_scale], 1)
     torch.testing.assert_close(two.q_values(obs, act, mu)[1], L3(F.silu(L2(F.silu(L1(x))))))
-    hyb = build_agent("kan", plain_part="critics", plain_critic_layers=3, **kw)
+    hyb = build_agent("kan", plain_part="critics", critic_hidden_layers=3, **kw)
     assert sum(isinstance(m, torch.nn.Linear) for m in hyb.critic_hypers[0]) == 4
-    for bad in (dict(encoder="mlp", plain_critic_layers=2), dict(encoder="concat", plain_critic_layers=0)):
-        with pytest.raises(ValueError, match="plain_critic_layers"):
-            build_agent(**bad, **kw)
+    gen = build_agent("mlp", critic_hidden_layers=2, **kw).eval()
+    assert [(i, o) for i, o, _ in gen.config.critic_layers] == [(72, 16), (16, 16), (16, 25)]
+    assert [(i, o) for i, o, _ in gen.config.actor_layers] == [(i, o) for i, o, _ in build_agent("mlp", **kw).config.actor_layers]
+    w = gen.critic_weights(mu)[0]
+    idx = w.index_of(mu)
+    h = torch.cat([obs, act], 1)
+    for k, (W, b, sc) in enumerate(w.layers):
+        h = sc[idx] * torch.einsum("boi,bi->bo", W[idx], h) + b[idx]
+        h = F.silu(h) if k < 2 else h
+    torch.testing.assert_close(gen.q1(obs, act, mu), h)
+    with pytest.raises(ValueError, match="critic_hidden_layers"):
+        build_agent("concat", critic_hidden_layers=0, **kw)
+
 
 @pytest.mark.parametrize("plain", ["actor", "critics"])
 def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
