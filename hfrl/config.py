@@ -459,7 +459,11 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   critics as the paper's do, keeps 0.3.
     #   Session 17: on the wide test (sweep.wide_test, 64 states per μ) those are worse than LQR at 5-6 of 9 μ, and
     #   this profile's policies at 7-9; for concat at exploration 0.5, lr 1.5e-4, 2 × the env steps and a buffer of
-    #   1e5 or 4e5 were all worse (README "What we tried").
+    #   1e5 or 4e5 were all worse (README "What we tried"). agent_kwargs.critic_hidden_layers 2 (deeper critics,
+    #   generated or plain) took the mlp hypernetwork above LQR on the mean of both tests (seeds 0 / 1: wide-test
+    #   gap −0.0066 → +0.0009; final test −0.4866 / −0.4859 → −0.4808 / −0.4803) at ≈ 19 min a run; not yet in
+    #   the profile, which would retrain every run of notebooks 02-04 and 06 (runs trained with that --set have
+    #   the hash the changed profile will give, so the store reuses them).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

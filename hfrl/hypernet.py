@@ -143,8 +143,8 @@ class HyperConfig:
     # head matrices), "encoder" (the encoder only: z(μ̃) learns slowly, the heads' A at the full lr) or "heads"
     critic_mu_dependent_on: str = "all"
     # hidden layers (each `hidden` wide) of the critics, generated or plain: 1 (Table 5). A deeper critic resolves
-    # the nearly quadratic Q near the target more finely: concat at exploration 0.5 came 3 × closer to LQR on the
-    # wide test with 2 (README session 17); each extra generated layer adds a head of hidden² × z entries
+    # the nearly quadratic Q near the target more finely: with 2 the mlp hypernetwork's wide-test gap to LQR went
+    # from −0.0066 to +0.0009 (README session 17); each extra generated layer adds a head of hidden² × z entries
     critic_hidden_layers: int = 1
 
     def __post_init__(self):

@@ -270,17 +270,18 @@ def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "
 
 
 def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Optional[int] = None,
-              seed: Optional[int] = None, force: bool = False) -> Dict[str, Any]:
+              seed: Optional[int] = None, force: bool = False, run_dir: Optional[Any] = None) -> Dict[str, Any]:
     """The final test's 9 μ on many more initial states than the run's ``test_episodes``: ``episodes_per_mu``
     fresh states per μ (default :data:`hfrl.evaluate.WIDE_EPISODES`, 64) from ``seed`` (default
     :data:`hfrl.evaluate.WIDE_SEED`, apart from the training, evaluation and test seeds), no dense sweep. For
     the run's final policy (``"trained"``, the run must be complete) or a baseline (``"lqr"`` …), on the run's
     env settings and episode length; a :func:`hfrl.evaluate.final_test` dict, cached as JSON in the run folder
-    (baselines: under ``runs/baselines/``). :func:`paired_lqr_gaps` takes it like a ``test.json``.
+    (``run_dir``, default the store's folder of ``cfg``; baselines: under ``runs/baselines/``).
+    :func:`paired_lqr_gaps` takes it like a ``test.json``.
 
     Why: a profile's few test states per μ (``cpu``: 4) are the same for every policy and seed, so pairing on
     them cannot resolve the 10⁻³ gaps left between the policies and LQR. On 4 states `concat` at exploration
-    0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 6 (README, session 17)."""
+    0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 5 (README, session 17)."""
     from .baselines import BASELINES
     from .evaluate import WIDE_EPISODES, WIDE_SEED, final_test
 
@@ -291,15 +292,19 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
     if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
         raise ValueError(f"seed must be a non-negative int, got {s!r}")
     if policy == "trained":
-        store = runs.RunStore(runs.run_dir_for(cfg))
+        from .trainer import load_trained
+
+        store = runs.RunStore(runs.run_dir_for(cfg) if run_dir is None else run_dir)
         if not store.is_complete_for(cfg):
             raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
         path = store.wide_test_path(E, s)
+        make_policy = lambda: load_trained(store.path, device="cpu").policy_for()  # noqa: E731 (loaded only if not cached)
     elif policy in BASELINES:
         path = runs.runs_root() / "baselines" / f"{policy}_case{cfg.case}_{_protocol_key(cfg)}_wide_E{int(E)}_s{int(s)}.json"
+        make_policy = lambda: BASELINES[policy]().policy_for  # noqa: E731
     else:
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
-    return _cached_json(path, lambda: final_test(_policy_for(cfg, policy), cfg.case, episodes_per_mu=int(E), dense_mu=None,
+    return _cached_json(path, lambda: final_test(make_policy(), cfg.case, episodes_per_mu=int(E), dense_mu=None,
                                                  seed=int(s), episode_steps=cfg.episode_steps,
                                                  env_kwargs=cfg.env_settings, device="cpu"), force)
 
@@ -666,7 +671,7 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
         delta = ", ".join(f"{k}={json.dumps(v)}" for k, v in config_delta(cfg, profile).items())
         key = (policy_label(cfg), cfg.critic, cfg.case, cfg.gs, delta or "(profile)")
         if wide_episodes is not None:
-            test = wide_test(cfg, episodes_per_mu=wide_episodes)
+            test = wide_test(cfg, episodes_per_mu=wide_episodes, run_dir=d)
         groups.setdefault(key, []).append((cfg, test))
     rows = []
     by_case = sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][3], kv[0][4]))  # case, policy, gs

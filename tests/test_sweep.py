@@ -293,5 +293,15 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     assert wb["lqr_mean"] == pytest.approx(np.mean(w_lqr["returns"]))
     assert wb["mean_gap"] == pytest.approx(wb["test_mean"] - wb["lqr_mean"], abs=1e-9)
     assert wb["test_mean"] != b["test_mean"]  # other episodes than the final test's
+    # a run folder outside the store: its wide test is computed from, and cached in, that folder
+    import shutil
+    moved = shutil.copytree(table["run_dir"].iloc[2], runs_dir.parent / "elsewhere" / "run")
+    shutil.rmtree(table["run_dir"].iloc[2])
+    (moved / "wide_test_E3_s20252.json").unlink()  # copied along: computed again from the moved checkpoint
+    far = sweep.compare_runs([moved], profile="smoke", wide_episodes=3)
+    assert far["episodes"].iloc[0] == 3 and (moved / "wide_test_E3_s20252.json").is_file()
+    assert far["test_mean"].iloc[0] == pytest.approx(wide_v := {frozenset(r["variant"].split(", ")): r for _, r in
+                                                                wide.iterrows()}[frozenset(common | {'actor_q="target"'})]["test_mean"])
+    assert wide_v != wb["test_mean"]
     with pytest.raises(ValueError, match="run_dirs: .* not a finished run"):
         sweep.compare_runs([runs_dir], profile="smoke")
