@@ -129,7 +129,6 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     assert (fpt[fpt.policy == "lqr"][["minus_lqr_150", "du", "du_m2", "du_m4"]] == 0).all().all()
 
 
-
 def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_dir, monkeypatch):
     """``wide_test`` with the run's own episodes and seed reproduces its test.json and LQR's cached test
     exactly (the same protocol); by default it draws WIDE_EPISODES other states per μ; it is cached in the run
