@@ -283,29 +283,22 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
     them cannot resolve the 10⁻³ gaps left between the policies and LQR. On 4 states `concat` at exploration
     0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 5 (README, session 17)."""
     from .baselines import BASELINES
-    from .evaluate import WIDE_EPISODES, WIDE_SEED, final_test
+    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, final_test
 
-    E = WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu
-    s = WIDE_SEED if seed is None else seed
-    if isinstance(E, bool) or not isinstance(E, (int, np.integer)) or E < 1:
-        raise ValueError(f"episodes_per_mu must be a positive int, got {E!r}")
-    if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
-        raise ValueError(f"seed must be a non-negative int, got {s!r}")
+    E = _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu)
+    s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
     if policy == "trained":
-        from .trainer import load_trained
-
         store = runs.RunStore(runs.run_dir_for(cfg) if run_dir is None else run_dir)
         if not store.is_complete_for(cfg):
             raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
         path = store.wide_test_path(E, s)
-        make_policy = lambda: load_trained(store.path, device="cpu").policy_for()  # noqa: E731 (loaded only if not cached)
     elif policy in BASELINES:
-        path = runs.runs_root() / "baselines" / f"{policy}_case{cfg.case}_{_protocol_key(cfg)}_wide_E{int(E)}_s{int(s)}.json"
-        make_policy = lambda: BASELINES[policy]().policy_for  # noqa: E731
+        path = runs.runs_root() / "baselines" / f"{policy}_case{cfg.case}_{_protocol_key(cfg)}_wide_E{E}_s{s}.json"
     else:
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
-    return _cached_json(path, lambda: final_test(make_policy(), cfg.case, episodes_per_mu=int(E), dense_mu=None,
-                                                 seed=int(s), episode_steps=cfg.episode_steps,
+    # the policy is loaded only when the result is not cached
+    return _cached_json(path, lambda: final_test(_policy_for(cfg, policy, run_dir), cfg.case, episodes_per_mu=E,
+                                                 dense_mu=None, seed=s, episode_steps=cfg.episode_steps,
                                                  env_kwargs=cfg.env_settings, device="cpu"), force)
 
 
@@ -341,22 +334,24 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
     return out
 
 
-def _load_completed(cfg: TrainConfig):
-    """The Trainer of a completed run's final state, on CPU (FileNotFoundError if the run is not complete)."""
+def _load_completed(cfg: TrainConfig, run_dir=None):
+    """The Trainer of a completed run's final state, on CPU (FileNotFoundError if the run is not complete), from
+    ``run_dir`` (default: the store's folder of ``cfg``)."""
     from .trainer import load_trained
 
-    store = runs.RunStore(runs.run_dir_for(cfg))
+    store = runs.RunStore(runs.run_dir_for(cfg) if run_dir is None else run_dir)
     if not store.is_complete():
         raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
     return load_trained(store.path, device="cpu")
 
 
-def _policy_for(cfg: TrainConfig, policy: str):
-    """``policy_for`` of a completed run's final policy (``"trained"``) or of a baseline, on CPU."""
+def _policy_for(cfg: TrainConfig, policy: str, run_dir=None):
+    """``policy_for`` of a completed run's final policy (``"trained"``, from ``run_dir`` if given) or of a
+    baseline, on CPU."""
     from .baselines import BASELINES
 
     if policy == "trained":
-        return _load_completed(cfg).policy_for()
+        return _load_completed(cfg, run_dir).policy_for()
     if policy not in BASELINES:
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
     return BASELINES[policy]().policy_for
