@@ -461,15 +461,18 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   this profile's policies at 7-9; for concat at exploration 0.5, lr 1.5e-4, 2 × the env steps and a buffer of
     #   1e5 or 4e5 were all worse (README "What we tried"). agent_kwargs.critic_hidden_layers 2 (deeper critics,
     #   generated or plain) took the mlp hypernetwork above LQR on the mean of both tests (seeds 0 / 1: wide-test
-    #   gap −0.0066 → +0.0009; final test −0.4866 / −0.4859 → −0.4808 / −0.4803) at ≈ 19 min a run; not yet in
-    #   the profile, which would retrain every run of notebooks 02-04 and 06 (runs trained with that --set have
-    #   the hash the changed profile will give, so the store reuses them).
+    #   gap −0.0066 → +0.0009; final test −0.4866 / −0.4859 → −0.4808 / −0.4803) at ≈ 19 min a run.
+    # * critic_hidden_layers 2 (session 18; Table 5 has one hidden layer per critic): two hidden layers of 256 in
+    #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): see
+    #   README Results; with one layer −0.0062 (mlp), −0.0073 (fourier), −0.0067 (kan), −0.0045 (concat). It
+    #   doubles a hypernetwork run's time (≈ 10 → 19-20 min, two side by side) and adds a 256 × 256 head per
+    #   generated critic, so the parameter counts are no longer Table 5's (the paper profile keeps 1).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
                 tau=0.005, explore_noise=0.3, kappa=0.01, symmetry="equivariant", mu_flip=True,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
-                                  fourier_features=32, kan_basis=4, mu_dependent_init=0.1)),
+                                  fourier_features=32, kan_basis=4, mu_dependent_init=0.1, critic_hidden_layers=2)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
     "smoke": dict(num_envs=8, batch_size=32, buffer_size=4096, total_env_steps=8 * 40, eval_every=8 * 20,
                   random_fraction=0.25, episode_steps=16, burn_in=8, eval_episodes=2, test_episodes=1,

@@ -65,6 +65,14 @@
 # sample favours the hypernetworks: GS 4 (notebook 02) or twice the lr (6·10⁻⁴, README session 12) brings the MLP
 # hypernetwork level with `concat` or closer to LQR, while `concat` gets worse at either. So the profile keeps
 # Table 4's lr, 3·10⁻⁴, and GS 1.
+# Session 18 made every critic deeper: two hidden layers of 256 (`agent_kwargs.critic_hidden_layers = 2`),
+# generated or plain, where Table 5's critics have one. This departs from the paper's critic and from its
+# parameter counts (the `paper` profile keeps one layer). On the wide test below (64 fresh states per μ,
+# four seeds) it took the mean gap to LQR from −0.0062 / −0.0073 / −0.0067 (MLP / Fourier / KAN, one layer)
+# to +0.0002 / −0.0001 / +0.0005, level with LQR on the mean, and `concat`'s from −0.0045 to −0.0039; on the
+# final test's 4 states `concat` got worse (−0.4846 → −0.4865) and the hypernetworks better (≈ −0.4866 →
+# −0.481). It is still worse than LQR beyond 2 SE at 3–4 of the 9 μ, by ≈ 0.001 at the inner μ. A hypernetwork
+# run takes ≈ 17–20 min instead of ≈ 10 (two side by side).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
