@@ -247,6 +247,8 @@ def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
                     cells.append("")
                 elif c in ("gs", "seeds", "seed", "case"):
                     cells.append(str(int(v)))
+                elif c == "mu":  # a parameter value, not a measurement: fixed point, whatever floatfmt says
+                    cells.append(f"{v:+.4f}")
                 else:
                     cells.append(floatfmt.format(v))
             else:

@@ -5,6 +5,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from hfrl import plots, sweep  # noqa: E402
@@ -91,3 +92,13 @@ def test_paired_gaps_points_and_whiskers_are_the_paired_frames():
                                [[-0.1 - 3 * se[0], -0.1 + 3 * se[0]], [-3 * se[1], 3 * se[1]]], atol=1e-12)
     assert "3 episodes × 1 seeds" in ax.get_legend_handles_labels()[1][0]
     plt.close(fig)
+
+
+def test_table_markdown_formats_mu_as_a_parameter_and_counts_as_integers():
+    """floatfmt applies to measurements; the μ column keeps four signed decimals and counts stay integers."""
+    df = pd.DataFrame({"policy": ["mlp", "lqr"], "mu": [0.225, 0.0], "seeds": [4.0, float("nan")],
+                       "du": [3.19e-2, 1.2e-28]})
+    lines = plots.table_markdown(df, floatfmt="{:.2e}").splitlines()
+    assert lines[0] == "| policy | mu | seeds | du |"
+    assert lines[2] == "| mlp | +0.2250 | 4 | 3.19e-02 |"
+    assert lines[3] == "| lqr | +0.0000 |  | 1.20e-28 |"
