@@ -463,8 +463,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   generated or plain) took the mlp hypernetwork above LQR on the mean of both tests (seeds 0 / 1: wide-test
     #   gap −0.0066 → +0.0009; final test −0.4866 / −0.4859 → −0.4808 / −0.4803) at ≈ 19 min a run.
     # * critic_hidden_layers 2 (session 18; Table 5 has one hidden layer per critic): two hidden layers of 256 in
-    #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): see
-    #   README Results; with one layer −0.0062 (mlp), −0.0073 (fourier), −0.0067 (kan), −0.0045 (concat). It
+    #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): mlp
+    #   +0.0002, fourier −0.0001, kan +0.0005, concat −0.0039; with one layer −0.0062, −0.0073, −0.0067, −0.0045. It
     #   doubles a hypernetwork run's time (≈ 10 → 19-20 min, two side by side) and adds a 256 × 256 head per
     #   generated critic, so the parameter counts are no longer Table 5's (the paper profile keeps 1).
     #   With it, exploration 0.5 (session 18, README "What we tried"): mlp 4 seeds wide-test gap +0.0002 → +0.0015,
