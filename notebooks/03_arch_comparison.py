@@ -70,9 +70,11 @@
 # parameter counts (the `paper` profile keeps one layer). On the wide test below (64 fresh states per μ,
 # four seeds) it took the mean gap to LQR from −0.0062 / −0.0073 / −0.0067 (MLP / Fourier / KAN, one layer)
 # to +0.0002 / −0.0001 / +0.0005, level with LQR on the mean, and `concat`'s from −0.0045 to −0.0039; on the
-# final test's 4 states `concat` got worse (−0.4846 → −0.4865) and the hypernetworks better (≈ −0.4866 →
-# −0.481). It is still worse than LQR beyond 2 SE at 3–4 of the 9 μ, by ≈ 0.001 at the inner μ. A hypernetwork
-# run takes ≈ 17–20 min instead of ≈ 10 (two side by side).
+# final test's 4 states `concat` got worse (−0.4846 → −0.4865) and the hypernetworks better (≈ −0.487 →
+# −0.481). They are still worse than LQR beyond 2 SE at 3–4 of the 9 μ, by ≈ 0.001 at the inner μ. A
+# hypernetwork run takes ≈ 17–20 min instead of ≈ 10 (two side by side). With exploration noise 0.5 as well
+# (`explore_noise`, not yet in the profile) the MLP hypernetwork is nowhere worse than LQR beyond 2 SE on the
+# wide test over four seeds; Fourier and KAN are still worse at 3 of 9 μ (two seeds; README, session 18).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
