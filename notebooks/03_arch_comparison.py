@@ -74,7 +74,7 @@
 # −0.481). They are still worse than LQR beyond 2 SE at 3–4 of the 9 μ, by ≈ 0.001 at the inner μ. A
 # hypernetwork run takes ≈ 17–20 min instead of ≈ 10 (two side by side). With exploration noise 0.5 as well
 # (`explore_noise`, not yet in the profile) the MLP hypernetwork is nowhere worse than LQR beyond 2 SE on the
-# wide test over four seeds; Fourier and KAN are still worse at 3 of 9 μ (three seeds; README, session 18).
+# wide test over four seeds; Fourier and KAN are still worse at 2 and 3 of 9 μ (four seeds; README, session 18).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
