@@ -271,7 +271,11 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     cmp = sweep.compare_runs(profile="smoke")
     assert len(cmp) == 2
     common = {"random_fraction=0.5", "total_env_steps=64", "eval_every=64", "test_episodes=2", "rollout_mu=[]"}
-    rows = {frozenset(r["variant"].split(", ")): r for _, r in cmp.iterrows()}  # the overrides, in field order
+
+    def by_variant(df):  # the overrides, in field order, as a set
+        return {frozenset(r["variant"].split(", ")): r for _, r in df.iterrows()}
+
+    rows = by_variant(cmp)
     assert set(rows) == {frozenset(common), frozenset(common | {'actor_q="target"'})}
     b, v = rows[frozenset(common)], rows[frozenset(common | {'actor_q="target"'})]
     assert b["seeds"] == "0 1" and v["seeds"] == "0"
@@ -284,7 +288,8 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     assert len(only) == 1 and only["seeds"].iloc[0] == "0" and only["episodes"].iloc[0] == 2
     # on the wide test: the same grouping, paired on the wide tests of the runs and of LQR
     wide = sweep.compare_runs(profile="smoke", wide_episodes=3)
-    wb = {frozenset(r["variant"].split(", ")): r for _, r in wide.iterrows()}[frozenset(common)]
+    wide_rows = by_variant(wide)
+    wb, wv = wide_rows[frozenset(common)], wide_rows[frozenset(common | {'actor_q="target"'})]
     w_runs = [sweep.wide_test(c, episodes_per_mu=3) for c in base]
     w_lqr = sweep.wide_test(base[0], "lqr", episodes_per_mu=3)
     assert wb["episodes"] == 3 and wb["seeds"] == "0 1"
@@ -299,8 +304,7 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     (moved / "wide_test_E3_s20252.json").unlink()  # copied along: computed again from the moved checkpoint
     far = sweep.compare_runs([moved], profile="smoke", wide_episodes=3)
     assert far["episodes"].iloc[0] == 3 and (moved / "wide_test_E3_s20252.json").is_file()
-    assert far["test_mean"].iloc[0] == pytest.approx(wide_v := {frozenset(r["variant"].split(", ")): r for _, r in
-                                                                wide.iterrows()}[frozenset(common | {'actor_q="target"'})]["test_mean"])
-    assert wide_v != wb["test_mean"]
+    assert far["test_mean"].iloc[0] == pytest.approx(wv["test_mean"])
+    assert wv["test_mean"] != wb["test_mean"]
     with pytest.raises(ValueError, match="run_dirs: .* not a finished run"):
         sweep.compare_runs([runs_dir], profile="smoke")
