@@ -357,25 +357,45 @@ def _policy_for(cfg: TrainConfig, policy: str, run_dir=None):
     return BASELINES[policy]().policy_for
 
 
-def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None) -> Dict[str, Any]:
+def _diagnostic_states(cfg: TrainConfig, states: str, episodes_per_mu: Optional[int]) -> Dict[str, int]:
+    """Episodes per μ and seed of a diagnostic: the run's final test (``states="test"``: ``test_episodes`` from
+    ``TEST_SEED``) or the wide test's states (``"wide"``: ``episodes_per_mu``, default ``WIDE_EPISODES``, from
+    ``WIDE_SEED``, the initial states of :func:`wide_test`)."""
+    from .evaluate import TEST_SEED, WIDE_EPISODES, WIDE_SEED, _check_int
+
+    if states == "test":
+        if episodes_per_mu is not None:
+            raise ValueError(f"episodes_per_mu applies to states='wide' only; the test states are the run's "
+                             f"test_episodes = {cfg.test_episodes}, got episodes_per_mu={episodes_per_mu!r}")
+        return {"episodes_per_mu": cfg.test_episodes, "seed": TEST_SEED}
+    if states == "wide":
+        return {"episodes_per_mu": _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None
+                                              else episodes_per_mu), "seed": WIDE_SEED}
+    raise ValueError(f"states must be 'test' (the final test's) or 'wide' (the wide test's), got {states!r}")
+
+
+def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None, states: str = "test",
+                    episodes_per_mu: Optional[int] = None) -> Dict[str, Any]:
     """:func:`hfrl.evaluate.phase_returns` of the run's final policy or of a baseline (``policy="lqr"`` …) on the
-    run's test protocol (test μ, ``test_episodes``, the final test's seed and env settings): the return of the
-    transient, decay and steady-state phases per μ — where a policy gains or loses against LQR. Seconds per
-    policy, so not cached."""
+    run's test μ, episode length and env settings, from the final test's initial states (``states="test"``) or the
+    wide test's (``"wide"``, ``episodes_per_mu`` of them per μ, default 64): the return of the transient, decay and
+    steady-state phases per μ — where a policy gains or loses against LQR. Seconds per policy, so not cached."""
     from .evaluate import phase_returns
 
-    return phase_returns(_policy_for(cfg, policy), case=cfg.case, episodes_per_mu=cfg.test_episodes,
-                         windows=windows, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
+    return phase_returns(_policy_for(cfg, policy), case=cfg.case, windows=windows, episode_steps=cfg.episode_steps,
+                         env_kwargs=cfg.env_settings, **_diagnostic_states(cfg, states, episodes_per_mu))
 
 
-def handover_breakdown(cfg: TrainConfig, switch_steps=(0, 5, 25, 250), first: str = "trained", then: str = "lqr") -> Dict[str, Any]:
-    """:func:`hfrl.evaluate.handover_returns` on the run's test protocol: ``first`` (the run's final policy or a
-    baseline name) acts for the first k control steps, ``then`` for the rest, for each k in ``switch_steps``.
-    Seconds per switch step, so not cached."""
+def handover_breakdown(cfg: TrainConfig, switch_steps=(0, 5, 25, 250), first: str = "trained", then: str = "lqr",
+                       states: str = "test", episodes_per_mu: Optional[int] = None) -> Dict[str, Any]:
+    """:func:`hfrl.evaluate.handover_returns` on the run's test μ and env settings, from the states
+    :func:`phase_breakdown` names: ``first`` (the run's final policy or a baseline name) acts for the first k
+    control steps, ``then`` for the rest, for each k in ``switch_steps``. Seconds per switch step, so not cached."""
     from .evaluate import handover_returns
 
     return handover_returns(_policy_for(cfg, first), _policy_for(cfg, then), switch_steps, case=cfg.case,
-                            episodes_per_mu=cfg.test_episodes, episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)
+                            episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings,
+                            **_diagnostic_states(cfg, states, episodes_per_mu))
 
 
 def _gap_stats(d) -> Dict[str, float]:

@@ -129,6 +129,29 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     assert (fpt[fpt.policy == "lqr"][["minus_lqr_150", "du", "du_m2", "du_m4"]] == 0).all().all()
 
 
+def test_phase_and_handover_on_the_wide_states_are_the_wide_test_episodes(runs_dir):
+    """``states="wide"`` plays the wide test's initial states: the phase totals are ``wide_test``'s per-μ means
+    (a separate path through ``final_test``), per episode for the hand-over, and they differ from the run's own
+    test states; a bad ``states`` or an ``episodes_per_mu`` the test states cannot take is refused."""
+    cfg = make_config("smoke", encoder="concat", **TINY)
+    sweep.run_sweep([cfg], executor="local", progress=False)
+    E, T = 3, cfg.episode_steps
+    wide, wide_lqr = sweep.wide_test(cfg, episodes_per_mu=E), sweep.wide_test(cfg, "lqr", episodes_per_mu=E)
+    ph = sweep.phase_breakdown(cfg, windows=((0, 4), (4, T)), states="wide", episodes_per_mu=E)
+    assert ph["total"] == pytest.approx(wide["per_mu_mean"], rel=0, abs=1e-12)
+    assert np.add(*ph["returns"]) == pytest.approx(wide["per_mu_mean"], rel=0, abs=1e-9)
+    assert ph["total"] != pytest.approx(sweep.load_test(cfg)["per_mu_mean"], rel=0, abs=1e-9)
+    ho = sweep.handover_breakdown(cfg, switch_steps=(0, T), states="wide", episodes_per_mu=E)
+    assert np.asarray(ho["returns"][0]) == pytest.approx(np.asarray(wide_lqr["returns"]), rel=0, abs=1e-12)
+    assert np.asarray(ho["returns"][1]) == pytest.approx(np.asarray(wide["returns"]), rel=0, abs=1e-12)
+    with pytest.raises(ValueError, match="states must be"):
+        sweep.phase_breakdown(cfg, states="train")
+    with pytest.raises(ValueError, match="episodes_per_mu applies to states='wide'"):
+        sweep.handover_breakdown(cfg, switch_steps=(0, T), episodes_per_mu=E)
+    with pytest.raises(ValueError, match="episodes_per_mu"):
+        sweep.phase_breakdown(cfg, states="wide", episodes_per_mu=0)
+
+
 def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_dir, monkeypatch):
     """``wide_test`` with the run's own episodes and seed reproduces its test.json and LQR's cached test
     exactly (the same protocol); by default it draws WIDE_EPISODES other states per μ; it is cached in the run
