@@ -534,7 +534,8 @@ def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines:
         rows.append(r)
     for name, t in (baselines or {}).items():
         per_mu = np.asarray(t["per_mu_mean"], dtype=float)
-        rows.append({"policy": name, "seeds": 0, "test_min": float(per_mu.min()), "test_max": float(per_mu.max()),
+        # no "seeds": a baseline is not trained, so the column stays blank for it (0 read as "no runs")
+        rows.append({"policy": name, "test_min": float(per_mu.min()), "test_max": float(per_mu.max()),
                      "test_mean": float(per_mu.mean()), "test_sd": float(per_mu.std())})
     return pd.DataFrame(rows)
 

@@ -82,6 +82,34 @@ def test_mean_ci_matches_t_distribution():
     assert sweep.mean_ci([2.0]) == (2.0, 0.0)
 
 
+def test_summary_table_against_a_hand_worked_two_seed_table():
+    """Two complete seeds of one group (a failed run left out) and one baseline: seeds, summed time, means
+    and population σ over seeds, the test range over seeds and μ, the test σ as the seeds' mean σ over μ;
+    the baseline row has test columns only and a blank ``seeds`` (it is not a run)."""
+    import pandas as pd
+
+    from hfrl.plots import table_markdown
+
+    table = pd.DataFrame([
+        dict(encoder="mlp", critic="tqc", gs=1, status="complete", train_wall_s=10.0, final_train=-1.0,
+             final_eval=-0.5, test_mu_a=-0.2, test_mu_b=-0.6),
+        dict(encoder="mlp", critic="tqc", gs=1, status="complete", train_wall_s=30.0, final_train=-3.0,
+             final_eval=-0.7, test_mu_a=-0.4, test_mu_b=-0.4),
+        dict(encoder="mlp", critic="tqc", gs=1, status="failed", train_wall_s=5.0, final_train=-9.0,
+             final_eval=-9.0, test_mu_a=-9.0, test_mu_b=-9.0)])
+    out = sweep.summary_table(table, baselines={"lqr": {"per_mu_mean": [-0.1, -0.3]}})
+    r, b = out.iloc[0], out.iloc[1]
+    assert (r.policy, r.encoder, r.gs, r.seeds, r.time_s) == ("mlp-tqc", "mlp", 1, 2, 40.0)
+    assert (r.final_train, r.final_train_sd) == pytest.approx((-2.0, 1.0))
+    assert (r.final_eval, r.final_eval_sd) == pytest.approx((-0.6, 0.1))
+    assert (r.test_min, r.test_max, r.test_mean) == pytest.approx((-0.6, -0.2, -0.4))
+    assert r.test_sd == pytest.approx((0.2 + 0.0) / 2)  # σ over μ: seed 0 ±0.2, seed 1 0
+    assert b.policy == "lqr" and np.isnan(b.seeds) and np.isnan(b.final_train)
+    assert (b.test_min, b.test_max, b.test_mean, b.test_sd) == pytest.approx((-0.3, -0.1, -0.2, 0.1))
+    lqr_line = table_markdown(out).split("\n")[-1].split(" | ")
+    assert lqr_line[list(out.columns).index("seeds")] == ""
+
+
 def test_mean_ci_beyond_the_table_uses_t_not_z():
     v = [0.0, 1.0] * 6  # n = 12, df = 11: t = 2.201 (tables), not 1.96
     m, h = sweep.mean_ci(v)
