@@ -230,9 +230,9 @@ print(text)
 
 # %% [markdown]
 # ## Where the gap to LQR comes from: the phases of an episode
-# The wide test's episodes (its 9 μ and `wide_E` initial states per μ, those of the paired table above; the final
-# test's 4 states per μ are easier and show too little), split into the transient from the chaotic initial state
-# (control steps 0–25), its decay (25–100) and the regulated steady state (100–250). Bars: each policy's return in that phase minus LQR's, averaged over the 9 test μ (whiskers:
+# The same test episodes (same μ, initial states and seeds as the table), split into the transient from
+# the chaotic initial state (control steps 0–25), its decay (25–100) and the regulated steady state
+# (100–250). Bars: each policy's return in that phase minus LQR's, averaged over the 9 test μ (whiskers:
 # min–max over μ); above 0 = better than LQR. In the `cpu` profile's runs (README) the tanh-output policies,
 # which saturate the actuators as LQR does, match it in the transient; what is left is the decay and the
 # steady state, where LQR holds the exact optimal offset of its linear model and a learned policy settles
@@ -240,12 +240,11 @@ print(text)
 
 # %%
 first = {e: next(c for c in configs if c.encoder == e and c.gs == gs0) for e in encoders}
-wide_states = dict(states="wide", episodes_per_mu=wide_E)  # the wide test's states: where the per-μ gaps are resolved
-phases = {e: sweep.phase_breakdown(c, **wide_states) for e, c in first.items()}
-phases["lqr"] = sweep.phase_breakdown(configs[0], policy="lqr", **wide_states)
+phases = {e: sweep.phase_breakdown(c) for e, c in first.items()}
+phases["lqr"] = sweep.phase_breakdown(configs[0], policy="lqr")
 phase_tab = sweep.phase_table(phases, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
-plots.phase_gap(ax, phase_tab, title=f"return − LQR's by episode phase, wide-test states, seed {seeds[0]}, case {case}")
+plots.phase_gap(ax, phase_tab, title=f"return − LQR's by episode phase, GS = {gs0}, seed {seeds[0]}, case {case}")
 ax.legend(fontsize=8)
 plots.save(fig, f"03_phase_gap_case{case}_{profile}")
 print(plots.save_table(phase_tab, f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
@@ -254,17 +253,16 @@ print(plots.save_table(phase_tab, f"03_phase_gap_case{case}_{profile}", floatfmt
 # ## Which of the policy's actions cost it the gap: hand-over to LQR after k steps
 # A phase's return also carries what earlier actions did to the state, so the split above cannot say whose
 # actions are worse where. Here the policy acts for the first k control steps and LQR for the rest, on the same
-# wide-test episodes (`sweep.handover_breakdown`). The curve is that return minus LQR's alone: where it rises with
+# test episodes (`sweep.handover_breakdown`). The curve is that return minus LQR's alone: where it rises with
 # k, the policy's actions in those steps are better than LQR's; where it falls, worse. At k = 250 it is the
 # policy's own gap to LQR.
 
 # %%
 ks = [0, 1, 2, 3, 5, 8, 10, 15, 25, 50, 100, 250] if profile != "smoke" else [0, 3, make_config(profile).episode_steps]
-handovers = {e: sweep.handover_breakdown(c, switch_steps=ks, **wide_states) for e, c in first.items()}
+handovers = {e: sweep.handover_breakdown(c, switch_steps=ks) for e, c in first.items()}
 ho = sweep.handover_table(handovers, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
-plots.handover_gap(ax, ho, title=f"policy for k steps, then LQR (wide-test states): return − LQR's, seed {seeds[0]}, "
-                                  f"case {case}")
+plots.handover_gap(ax, ho, title=f"policy for k steps, then LQR: return − LQR's, seed {seeds[0]}, case {case}")
 ax.legend(fontsize=8)
 plots.save(fig, f"03_handover_case{case}_{profile}")
 print(plots.save_table(ho, f"03_handover_case{case}_{profile}", floatfmt="{:.4f}"))
