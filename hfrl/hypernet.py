@@ -331,12 +331,15 @@ class SNLinear(nn.Module):
             y = _MatmulIntoGrad.apply(xa, self.weight, self)  # (U+1, m): last row is W v
         else:
             y = xa @ self.weight.t()
-        wv = y[-1]
+        # split, not y[:-1] and y[-1]: their backward would zero-fill two full (U+1, m) gradients and add them
+        # (10 % of a cpu-profile step with two-layer critics); split's backward places both parts, the same values
+        yw, wv = torch.split(y, [y.shape[0] - 1, 1])
+        wv = wv.reshape(-1)
         u = F.normalize(wv.detach(), dim=0, eps=1e-12)
         sigma = torch.dot(u, wv)
         if self.training and torch.is_grad_enabled():
             self._power_step(u)  # one power iteration per training forward (= per generate call)
-        return torch.addcmul(self.bias, y[:-1], (self.gain / sigma).expand(1))
+        return torch.addcmul(self.bias, yw, (self.gain / sigma).expand(1))
 
 
 #: CPU weights at least this large get their gradient written into a persistent per-module buffer (below)
