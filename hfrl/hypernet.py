@@ -331,8 +331,8 @@ class SNLinear(nn.Module):
             y = _MatmulIntoGrad.apply(xa, self.weight, self)  # (U+1, m): last row is W v
         else:
             y = xa @ self.weight.t()
-        # split, not y[:-1] and y[-1]: their backward would zero-fill two full (U+1, m) gradients and add them
-        # (10 % of a cpu-profile step with two-layer critics); split's backward places both parts, the same values
+        # split, not y[:-1] and y[-1]: their backward zero-fills two full (U+1, m) gradients and adds them (9 % of
+        # the profiler's self time in a loaded cpu-profile step); split's backward places both parts, same values
         yw, wv = torch.split(y, [y.shape[0] - 1, 1])
         wv = wv.reshape(-1)
         u = F.normalize(wv.detach(), dim=0, eps=1e-12)
