@@ -474,7 +474,7 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
-                tau=0.005, explore_noise=0.3, kappa=0.01, symmetry="equivariant", mu_flip=True,
+                tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
                                   fourier_features=32, kan_basis=4, mu_dependent_init=0.1, critic_hidden_layers=2)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
