@@ -467,10 +467,10 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   +0.0002, fourier −0.0001, kan +0.0005, concat −0.0039; with one layer −0.0062, −0.0073, −0.0067, −0.0045. It
     #   doubles a hypernetwork run's time (≈ 10 → 19-20 min, two side by side) and adds a 256 × 256 head per
     #   generated critic, so the parameter counts are no longer Table 5's (the paper profile keeps 1).
-    #   With it, exploration 0.5 (session 18, README "What we tried"): mlp 4 seeds wide-test gap +0.0002 → +0.0015,
-    #   nowhere worse than LQR beyond 2 SE; fourier / kan 4 seeds +0.0009 / +0.0013 but still worse at 2 / 3 of 9 μ.
-    #   Not yet in the profile: the switch needs notebook 03's 16 runs retrained (session 18's store did not carry
-    #   over; README "What we tried", session 19, also for exploration 0.7, 3-layer critics, B 512, n-step 3).
+    # * explore_noise 0.5 (session 20; 0.3 before): with the deeper critics it took the wide-test gap of mlp from
+    #   +0.0002 to +0.0015 (4 seeds, nowhere worse than LQR beyond 2 SE), fourier / kan to +0.0009 / +0.0013
+    #   (session 18, README "What we tried"). Exploration 0.7, 3-layer critics, B 512, n-step 3 and less target
+    #   smoothing did not go further (session 19). Notebook 03's 16 runs were retrained with it in session 20.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

@@ -53,7 +53,8 @@
 # the exploration noise is larger (`explore_noise`), which gives the critics larger action contrasts to fit.
 # On `concat` (4 seeds) κ took the test mean from −0.524 to −0.498, the symmetry to −0.491, exploration 0.3
 # (instead of 0.1) to −0.485. More exploration (0.5, or FastTD3-style per-env noise scales `explore_noise_min`)
-# helped `concat` a little more but not the hypernetworks, so the profile keeps 0.3 (README, session 7).
+# helped `concat` a little more but not the hypernetworks (one-layer critics), so the profile kept 0.3 (README,
+# session 7) until session 20, below.
 # Session 8 added two aimed at the hypernetworks. `mu_flip`: the other four elements of the symmetry group
 # (quarter-domain shift, plain reflection, …) map the problem at μ to the one at −μ, so every transition
 # also trains the policy at −μ and the actor is averaged over all 8 elements (π(g·y; −μ) = g·π(y; μ)).
@@ -72,9 +73,11 @@
 # to +0.0002 / −0.0001 / +0.0005, level with LQR on the mean, and `concat`'s from −0.0045 to −0.0039; on the
 # final test's 4 states `concat` got worse (−0.4846 → −0.4865) and the hypernetworks better (≈ −0.487 →
 # −0.481). They are still worse than LQR beyond 2 SE at 3–4 of the 9 μ, by ≈ 0.001 at the inner μ. A
-# hypernetwork run takes ≈ 17–20 min instead of ≈ 10 (two side by side). With exploration noise 0.5 as well
-# (`explore_noise`, not yet in the profile) the MLP hypernetwork is nowhere worse than LQR beyond 2 SE on the
-# wide test over four seeds; Fourier and KAN are still worse at 2 and 3 of 9 μ (four seeds; README, session 18).
+# hypernetwork run takes ≈ 17–25 min instead of ≈ 10 (two side by side, depending on the machine).
+# Since session 20 the exploration noise is 0.5 (`explore_noise`; 0.3 before). With the deeper critics it took
+# the wide-test mean gap of the MLP hypernetwork from +0.0002 to +0.0015 and of Fourier / KAN by about as much
+# (four seeds each, session 18, README "What we tried"); 0.7, three-layer critics, batch 512, 3-step returns
+# and less target smoothing did not go further (session 19).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
@@ -230,18 +233,20 @@ print(text)
 
 # %% [markdown]
 # ## Where the gap to LQR comes from: the phases of an episode
-# The same test episodes (same μ, initial states and seeds as the table), split into the transient from
-# the chaotic initial state (control steps 0–25), its decay (25–100) and the regulated steady state
-# (100–250). Bars: each policy's return in that phase minus LQR's, averaged over the 9 test μ (whiskers:
-# min–max over μ); above 0 = better than LQR. In the `cpu` profile's runs (README) the tanh-output policies,
-# which saturate the actuators as LQR does, match it in the transient; what is left is the decay and the
-# steady state, where LQR holds the exact optimal offset of its linear model and a learned policy settles
-# slightly off it.
+# The wide test's episodes (its 64 initial states per μ, the same for every policy and LQR; the final test's 4
+# per μ are easier states), split into the transient from the chaotic initial state (control steps 0–25), its
+# decay (25–100) and the regulated steady state (100–250). Bars: each policy's return in that phase minus LQR's,
+# averaged over the 9 test μ (whiskers: min–max over μ); above 0 = better than LQR. In the `cpu` profile's runs
+# (README) the tanh-output policies, which saturate the actuators as LQR does, gain on it in the transient; what
+# is left is the decay and the steady state, where LQR holds the exact optimal offset of its linear model and a
+# learned policy settles slightly off it.
 
 # %%
 first = {e: next(c for c in configs if c.encoder == e and c.gs == gs0) for e in encoders}
-phases = {e: sweep.phase_breakdown(c) for e, c in first.items()}
-phases["lqr"] = sweep.phase_breakdown(configs[0], policy="lqr")
+# on the wide test's states: the final test's 4 per μ are easy ones (README) and cannot resolve what is left
+diag = dict(states="wide", episodes_per_mu=wide_E)
+phases = {e: sweep.phase_breakdown(c, **diag) for e, c in first.items()}
+phases["lqr"] = sweep.phase_breakdown(configs[0], policy="lqr", **diag)
 phase_tab = sweep.phase_table(phases, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
 plots.phase_gap(ax, phase_tab, title=f"return − LQR's by episode phase, GS = {gs0}, seed {seeds[0]}, case {case}")
@@ -252,14 +257,14 @@ print(plots.save_table(phase_tab, f"03_phase_gap_case{case}_{profile}", floatfmt
 # %% [markdown]
 # ## Which of the policy's actions cost it the gap: hand-over to LQR after k steps
 # A phase's return also carries what earlier actions did to the state, so the split above cannot say whose
-# actions are worse where. Here the policy acts for the first k control steps and LQR for the rest, on the same
-# test episodes (`sweep.handover_breakdown`). The curve is that return minus LQR's alone: where it rises with
+# actions are worse where. Here the policy acts for the first k control steps and LQR for the rest, on the wide
+# test's episodes (`sweep.handover_breakdown`). The curve is that return minus LQR's alone: where it rises with
 # k, the policy's actions in those steps are better than LQR's; where it falls, worse. At k = 250 it is the
 # policy's own gap to LQR.
 
 # %%
 ks = [0, 1, 2, 3, 5, 8, 10, 15, 25, 50, 100, 250] if profile != "smoke" else [0, 3, make_config(profile).episode_steps]
-handovers = {e: sweep.handover_breakdown(c, switch_steps=ks) for e, c in first.items()}
+handovers = {e: sweep.handover_breakdown(c, switch_steps=ks, **diag) for e, c in first.items()}
 ho = sweep.handover_table(handovers, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
 plots.handover_gap(ax, ho, title=f"policy for k steps, then LQR: return − LQR's, seed {seeds[0]}, case {case}")
