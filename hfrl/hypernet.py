@@ -32,8 +32,8 @@ b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (n
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
-and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on`` and ``critic_scale_heads`` (see
-:class:`HyperConfig`; README "What we tried", sessions 9–11, and notebook 06).
+and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on``, ``critic_scale_heads`` and
+``critic_shared_hidden`` (see :class:`HyperConfig`; README "What we tried", sessions 9–11 and 21, notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
@@ -146,6 +146,11 @@ class HyperConfig:
     # the nearly quadratic Q near the target more finely: with 2 the mlp hypernetwork's wide-test gap to LQR went
     # from −0.0066 to +0.0009 (README session 17); each extra generated layer adds a head of hidden² × z entries
     critic_hidden_layers: int = 1
+    # True: the critics' hidden-to-hidden layers (critic_hidden_layers ≥ 2) keep one W_ℓ shared by every μ̃ (a
+    # plain parameter in place of the hidden² × z head) while b_ℓ and s_ℓ stay generated, so μ̃ acts on those
+    # layers through a per-neuron scale and shift only (not in the paper; removes ≈ 2/3 of a cpu-profile
+    # agent's parameters and most of its update time, README session 21)
+    critic_shared_hidden: bool = False
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -209,7 +214,7 @@ class HyperConfig:
                 and self.critic_mu_dependent_eps is None:
             bad("critic_mu_dependent_on", "'all' unless the critics have a slow group to place (critic_mu_dependent_lr "
                                           "or mu_dependent_lr < 1, or critic_mu_dependent_eps)")
-        for name in ("critic_scale_heads", "critic_mu_input"):
+        for name in ("critic_scale_heads", "critic_mu_input", "critic_shared_hidden"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
         if self.plain_part not in PLAIN_PARTS:
@@ -219,10 +224,13 @@ class HyperConfig:
         if self.encoder == "concat" or self.plain_part == "critics":  # the critic-only fields need generated critics
             for name, default in (("critic_mu_dependent_init", None), ("critic_mu_dependent_lr", None),
                                   ("critic_mu_dependent_eps", None), ("critic_scale_heads", True),
-                                  ("critic_mu_input", False), ("critic_mu_dependent_on", "all")):
+                                  ("critic_mu_input", False), ("critic_mu_dependent_on", "all"),
+                                  ("critic_shared_hidden", False)):
                 if getattr(self, name) != default:
                     bad(name, f"{default} with plain critics (encoder 'concat' or plain_part 'critics', which see μ̃ "
                               "as an input and have no heads)")
+        if self.critic_shared_hidden and self.critic_hidden_layers < 2:
+            bad("critic_shared_hidden", "False with critic_hidden_layers 1 (there is no hidden-to-hidden layer to share)")
 
     @property
     def critic_rho(self) -> float:
@@ -256,6 +264,11 @@ class HyperConfig:
         hidden = [(fan_in, self.hidden, self.hidden_act)] + [(self.hidden, self.hidden, self.hidden_act)] * (
             self.critic_hidden_layers - 1)
         return hidden + [(self.hidden, self.critic_out, "identity")]
+
+    @property
+    def critic_shared_layers(self) -> Tuple[int, ...]:
+        """Indices into :attr:`critic_layers` whose W_ℓ is shared by every μ̃ (``critic_shared_hidden``)."""
+        return tuple(range(1, self.critic_hidden_layers)) if self.critic_shared_hidden else ()
 
 
 def make_config(encoder: str = "mlp", critic: str = "tqc", **overrides) -> HyperConfig:
@@ -533,22 +546,37 @@ class GroupedWeights:
         return sum(W[0].numel() + b[0].numel() + s[0].numel() for W, b, s in self.layers)
 
 
+class SharedTensor(nn.Module):
+    """A head without a μ̃-dependent part: one tensor ``bias`` (fan_out,), uniform of std ``std``, returned for
+    every row of z — the W_ℓ of a layer shared by every μ̃ (``HyperConfig.critic_shared_hidden``). Named ``bias``
+    as the SN heads' μ̃-shared part is, so :func:`optimiser_groups` places it with those."""
+
+    def __init__(self, fan_out: int, std: float):
+        super().__init__()
+        self.bias = nn.Parameter(torch.empty(fan_out).uniform_(-math.sqrt(3.0) * std, math.sqrt(3.0) * std))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.bias.expand(z.shape[0], -1)
+
+
 class AffineHeads(nn.Module):
-    """One affine SN head per generated tensor (vec W_ℓ, b_ℓ, s_ℓ = 1 + A z + c); Appendix B."""
+    """One affine SN head per generated tensor (vec W_ℓ, b_ℓ, s_ℓ = 1 + A z + c); Appendix B. Layers listed in
+    ``shared`` get a :class:`SharedTensor` W_ℓ (fan-in-correct, the same for every μ̃) instead of a head."""
 
     def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None,
-                 scale: bool = True):
+                 scale: bool = True, shared: Sequence[int] = ()):
         super().__init__()
         n, sn, it = cfg.z_dim, cfg.spectral_norm, cfg.sn_init_iters
         self.shapes = [(i, o) for i, o, _ in layers]
         self.per_layer = 3 if scale else 2  # scale=False: no s heads, s_ℓ ≡ 1
         self.heads = nn.ModuleList()
         rho = cfg.mu_dependent_init if rho is None else rho
-        for fi, fo, _ in layers:
+        for li, (fi, fo, _) in enumerate(layers):
             g = cfg.init_gain / math.sqrt(fi)  # std of the generated W
-            shared = None if rho == 1 else math.sqrt(1.0 - rho * rho) * g  # std of the μ-shared part
-            self.heads.append(SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho * g, zero_bias=True,
-                                       bias_std=shared))
+            shared_std = None if rho == 1 else math.sqrt(1.0 - rho * rho) * g  # std of the μ-shared part
+            self.heads.append(SharedTensor(fo * fi, g) if li in shared else
+                              SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho * g, zero_bias=True,
+                                       bias_std=shared_std))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.b_init_std, zero_bias=True))
             if scale:
                 self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.s_init_std, zero_bias=True))
@@ -578,24 +606,28 @@ class KANHeads(AffineHeads):
     z), and costs one head-size GEMM like the affine heads.
     """
 
-    def __init__(self, layers, cfg: HyperConfig, rho: Optional[float] = None, scale: bool = True):
-        super().__init__(layers, cfg, rho, scale)
+    def __init__(self, layers, cfg: HyperConfig, rho: Optional[float] = None, scale: bool = True,
+                 shared: Sequence[int] = ()):
+        super().__init__(layers, cfg, rho, scale, shared)
         K, n = cfg.kan_basis, cfg.z_dim
         self.basis = SinusoidalBasis(K, cfg.kan_eps)
         a = math.sqrt(3.0 / K)  # unit-variance φ_j at init
-        self.betas = nn.ParameterList(nn.Parameter(torch.empty(n, K).uniform_(-a, a)) for _ in self.heads)
+        self._takes_z = [not isinstance(h, SharedTensor) for h in self.heads]  # a shared W has no edge functions
+        self.betas = nn.ParameterList(nn.Parameter(torch.empty(n, K).uniform_(-a, a)) for t in self._takes_z if t)
 
     def head_inputs(self, z):
         psi = self.basis(z)  # (U, K, n) — z is LayerNorm output, ≈ N(0, 1) per entry
-        return [torch.einsum("ukn,nk->un", psi, beta) for beta in self.betas]
+        betas = iter(self.betas)
+        return [torch.einsum("ukn,nk->un", psi, next(betas)) if t else z for t in self._takes_z]
 
 
 class HyperNetwork(nn.Module):
     """encoder(μ̃) → z → heads → :class:`GroupedWeights` of one generated target network (``rho``: the heads'
-    ``mu_dependent_init``, None for the config's; ``scale`` False: no s heads, s_ℓ ≡ 1)."""
+    ``mu_dependent_init``, None for the config's; ``scale`` False: no s heads, s_ℓ ≡ 1; ``shared``: indices of
+    layers whose W_ℓ is one tensor for every μ̃)."""
 
     def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None,
-                 scale: bool = True):
+                 scale: bool = True, shared: Sequence[int] = ()):
         super().__init__()
         self.layer_spec = list(layers)
         if cfg.encoder == "mlp":
@@ -606,7 +638,7 @@ class HyperNetwork(nn.Module):
             self.encoder = KANEncoder(cfg)
         else:
             raise ValueError(f"encoder must be one of mlp, fourier, kan for a HyperNetwork, got {cfg.encoder!r}")
-        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho, scale)
+        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho, scale, shared)
 
     def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
         ref = next(self.parameters())
@@ -796,7 +828,8 @@ class HyperAgent(nn.Module):
         self._critics_are_plain = cfg.plain_part == "critics"
         self.actor_hyper = _plain_actor(cfg) if self._actor_is_plain else HyperNetwork(cfg.actor_layers, cfg)
         self.critic_hypers = _plain_critics(cfg) if self._critics_are_plain else \
-            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg, cfg.critic_rho, cfg.critic_scale_heads) for _ in range(2))
+            nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg, cfg.critic_rho, cfg.critic_scale_heads,
+                                       cfg.critic_shared_layers) for _ in range(2))
 
     # parameter groups for the two AdamW optimisers
     def actor_parameters(self) -> Iterator[nn.Parameter]:
