@@ -151,6 +151,9 @@ class HyperConfig:
     # layers through a per-neuron scale and shift only (not in the paper; removes ≈ 2/3 of a cpu-profile
     # agent's parameters and most of its update time, README session 21)
     critic_shared_hidden: bool = False
+    # with critic_shared_hidden: rank r of a μ̃-dependent part of those shared layers, W_ℓ(μ̃) = C + U diag(a(z)) Vᵀ
+    # (U, V shared, a = head(z) ∈ R^r); 0: none. Applied factored to the whole batch, never materialised per μ̃
+    critic_hidden_rank: int = 0
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -231,6 +234,9 @@ class HyperConfig:
                               "as an input and have no heads)")
         if self.critic_shared_hidden and self.critic_hidden_layers < 2:
             bad("critic_shared_hidden", "False with critic_hidden_layers 1 (there is no hidden-to-hidden layer to share)")
+        r = self.critic_hidden_rank
+        if not isinstance(r, int) or isinstance(r, bool) or r < 0 or (r > 0 and not self.critic_shared_hidden):
+            bad("critic_hidden_rank", "an int >= 0, and 0 unless critic_shared_hidden is True")
 
     @property
     def critic_rho(self) -> float:
@@ -524,14 +530,16 @@ class KANEncoder(nn.Module):
 class GroupedWeights:
     """Generated weights of one target network for U unique μ̃ values (sorted ascending).
 
-    ``layers[ℓ] = (W (U, out, in), b (U, out), s (U, out))``; sample i uses group ``index_of(mu_i)``.
+    ``layers[ℓ] = (W (U, out, in), b (U, out), s (U, out))``; sample i uses group ``index_of(mu_i)``. A layer
+    whose W is shared by every μ̃ (:class:`SharedHead`) has W 2-D (out, in) and, with a μ̃-dependent low-rank
+    part, three more tensors: ``(C, b, s, U (out, r), V (in, r), a (U, r))``, W(μ̃_g) = C + U diag(a_g) Vᵀ.
     """
 
     mu: torch.Tensor
     layers: List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
     def detach(self) -> "GroupedWeights":
-        return GroupedWeights(self.mu, [(W.detach(), b.detach(), s.detach()) for W, b, s in self.layers])
+        return GroupedWeights(self.mu, [tuple(t.detach() for t in layer) for layer in self.layers])
 
     def index_of(self, mu_tilde: torch.Tensor) -> torch.Tensor:
         """Group index per sample; ValueError if a μ̃ was not generated."""
@@ -543,28 +551,43 @@ class GroupedWeights:
         return idx
 
     def n_params(self) -> int:
-        return sum(W[0].numel() + b[0].numel() + s[0].numel() for W, b, s in self.layers)
+        return sum((W.numel() if W.dim() == 2 else W[0].numel()) + b[0].numel() + s[0].numel()
+                   for W, b, s, *_ in self.layers)
 
 
-class SharedTensor(nn.Module):
-    """A head without a μ̃-dependent part: one tensor ``bias`` (fan_out,), uniform of std ``std``, returned for
-    every row of z — the W_ℓ of a layer shared by every μ̃ (``HyperConfig.critic_shared_hidden``). Named ``bias``
-    as the SN heads' μ̃-shared part is, so :func:`optimiser_groups` places it with those."""
+class SharedHead(nn.Module):
+    """The W_ℓ "head" of a layer shared by every μ̃ (``HyperConfig.critic_shared_hidden``): one matrix C (stored
+    flat as ``bias``, uniform of std ``std``, so :func:`optimiser_groups` places it with the SN heads' μ̃-shared
+    parts) and, with ``rank`` r > 0, a μ̃-dependent part U diag(a(z)) Vᵀ with shared U (out, r), V (in, r) of unit
+    entries and a = SN head(z) of std ``rho_std``/√r, so that part starts at std ``rho_std`` per entry.
 
-    def __init__(self, fan_out: int, std: float):
+    ``forward(z)`` returns ``(C,)`` or ``(C, U, V, a)`` with C 2-D (out, in): a 2-D W marks a layer that
+    :func:`_net_fn` applies to the whole batch at once (one GEMM) instead of per μ̃ group."""
+
+    def __init__(self, fan_in: int, fan_out: int, std: float, rank: int = 0, z_dim: int = 1, rho_std: float = 0.0,
+                 sn: bool = True, init_iters: int = 3):
         super().__init__()
-        self.bias = nn.Parameter(torch.empty(fan_out).uniform_(-math.sqrt(3.0) * std, math.sqrt(3.0) * std))
+        self.fan_in, self.fan_out, self.rank = fan_in, fan_out, rank
+        a = math.sqrt(3.0)
+        self.bias = nn.Parameter(torch.empty(fan_out * fan_in).uniform_(-a * std, a * std))
+        if rank:
+            self.U = nn.Parameter(torch.empty(fan_out, rank).uniform_(-a, a))
+            self.V = nn.Parameter(torch.empty(fan_in, rank).uniform_(-a, a))
+            self.a_head = SNLinear(z_dim, rank, sn=sn, init_iters=init_iters, out_std=rho_std / math.sqrt(rank),
+                                   zero_bias=True)
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return self.bias.expand(z.shape[0], -1)
+    def forward(self, z: torch.Tensor):
+        C = self.bias.view(self.fan_out, self.fan_in)
+        return (C, self.U, self.V, self.a_head(z)) if self.rank else (C,)
 
 
 class AffineHeads(nn.Module):
     """One affine SN head per generated tensor (vec W_ℓ, b_ℓ, s_ℓ = 1 + A z + c); Appendix B. Layers listed in
-    ``shared`` get a :class:`SharedTensor` W_ℓ (fan-in-correct, the same for every μ̃) instead of a head."""
+    ``shared`` get a :class:`SharedHead` (a fan-in-correct W_ℓ shared by every μ̃, plus its rank-``rank`` μ̃-dependent
+    part) instead of a head; their layer tuples are (C, b, s) or (C, b, s, U, V, a), see :class:`GroupedWeights`."""
 
     def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None,
-                 scale: bool = True, shared: Sequence[int] = ()):
+                 scale: bool = True, shared: Sequence[int] = (), rank: int = 0):
         super().__init__()
         n, sn, it = cfg.z_dim, cfg.spectral_norm, cfg.sn_init_iters
         self.shapes = [(i, o) for i, o, _ in layers]
@@ -574,7 +597,7 @@ class AffineHeads(nn.Module):
         for li, (fi, fo, _) in enumerate(layers):
             g = cfg.init_gain / math.sqrt(fi)  # std of the generated W
             shared_std = None if rho == 1 else math.sqrt(1.0 - rho * rho) * g  # std of the μ-shared part
-            self.heads.append(SharedTensor(fo * fi, g) if li in shared else
+            self.heads.append(SharedHead(fi, fo, g, rank, n, rho * g, sn, it) if li in shared else
                               SNLinear(n, fo * fi, sn=sn, init_iters=it, out_std=rho * g, zero_bias=True,
                                        bias_std=shared_std))
             self.heads.append(SNLinear(n, fo, sn=sn, init_iters=it, out_std=cfg.b_init_std, zero_bias=True))
@@ -590,9 +613,12 @@ class AffineHeads(nn.Module):
         k = self.per_layer
         for li, (fi, fo) in enumerate(self.shapes):
             i = k * li
-            W = self.heads[i](xs[i]).view(-1, fo, fi)
+            if isinstance(self.heads[i], SharedHead):
+                W, *factors = self.heads[i](xs[i])
+            else:
+                W, factors = self.heads[i](xs[i]).view(-1, fo, fi), ()
             b = self.heads[i + 1](xs[i + 1])
-            out.append((W, b, 1.0 + self.heads[i + 2](xs[i + 2]) if k == 3 else torch.ones_like(b)))
+            out.append((W, b, 1.0 + self.heads[i + 2](xs[i + 2]) if k == 3 else torch.ones_like(b), *factors))
         return out
 
 
@@ -607,12 +633,13 @@ class KANHeads(AffineHeads):
     """
 
     def __init__(self, layers, cfg: HyperConfig, rho: Optional[float] = None, scale: bool = True,
-                 shared: Sequence[int] = ()):
-        super().__init__(layers, cfg, rho, scale, shared)
+                 shared: Sequence[int] = (), rank: int = 0):
+        super().__init__(layers, cfg, rho, scale, shared, rank)
         K, n = cfg.kan_basis, cfg.z_dim
         self.basis = SinusoidalBasis(K, cfg.kan_eps)
         a = math.sqrt(3.0 / K)  # unit-variance φ_j at init
-        self._takes_z = [not isinstance(h, SharedTensor) for h in self.heads]  # a shared W has no edge functions
+        # a shared W without a μ̃-dependent part takes no z, so it has no edge functions
+        self._takes_z = [not isinstance(h, SharedHead) or h.rank > 0 for h in self.heads]
         self.betas = nn.ParameterList(nn.Parameter(torch.empty(n, K).uniform_(-a, a)) for t in self._takes_z if t)
 
     def head_inputs(self, z):
@@ -624,10 +651,10 @@ class KANHeads(AffineHeads):
 class HyperNetwork(nn.Module):
     """encoder(μ̃) → z → heads → :class:`GroupedWeights` of one generated target network (``rho``: the heads'
     ``mu_dependent_init``, None for the config's; ``scale`` False: no s heads, s_ℓ ≡ 1; ``shared``: indices of
-    layers whose W_ℓ is one tensor for every μ̃)."""
+    layers whose W_ℓ is shared by every μ̃, ``rank`` their μ̃-dependent part's, :class:`SharedHead`)."""
 
     def __init__(self, layers: Sequence[Tuple[int, int, str]], cfg: HyperConfig, rho: Optional[float] = None,
-                 scale: bool = True, shared: Sequence[int] = ()):
+                 scale: bool = True, shared: Sequence[int] = (), rank: int = 0):
         super().__init__()
         self.layer_spec = list(layers)
         if cfg.encoder == "mlp":
@@ -638,7 +665,7 @@ class HyperNetwork(nn.Module):
             self.encoder = KANEncoder(cfg)
         else:
             raise ValueError(f"encoder must be one of mlp, fourier, kan for a HyperNetwork, got {cfg.encoder!r}")
-        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho, scale, shared)
+        self.heads = (KANHeads if cfg.encoder == "kan" else AffineHeads)(layers, cfg, rho, scale, shared, rank)
 
     def forward(self, mu_unique: torch.Tensor) -> GroupedWeights:
         ref = next(self.parameters())
@@ -679,22 +706,28 @@ class _Groups:
         is_sorted = (idx[1:] >= idx[:-1]).all() if idx.numel() > 1 else torch.ones((), dtype=torch.bool, device=idx.device)
         host = torch.cat([counts, is_sorted.to(counts.dtype).reshape(1)]).tolist()  # the one host sync
         self.counts, self.presorted = host[:-1], bool(host[-1])
+        self.rows = idx  # group of each row in group order (for layers applied to the whole batch)
         if not self.presorted:
             self.order = torch.argsort(idx, stable=True)
             self.inverse = torch.empty_like(self.order)
             self.inverse[self.order] = torch.arange(idx.numel(), device=idx.device)
+            self.rows = idx[self.order]
 
     def apply(self, x: torch.Tensor, fns: List[Callable[[torch.Tensor, int], torch.Tensor]]):
         """Each ``fn(rows, g)`` on group g's rows of x: (B, in), or (k, B, in) for k images of one batch (the
         symmetry group's, :meth:`hfrl.symmetry.KSSymmetry.average`), whose k·n rows of a group go through one
-        call — one GEMM per layer and group instead of k."""
+        call — one GEMM per layer and group instead of k. A ``fn`` marked ``layerwise`` instead takes the whole
+        (k, B, in) batch in group order and this grouping, and returns (k, B, out) (:func:`_layerwise_fn`)."""
         xk = x if x.dim() == 3 else x[None]
         k = xk.shape[0]
         if self.single:
-            outs = [fn(xk.reshape(-1, xk.shape[-1]), 0).reshape(k, xk.shape[1], -1) for fn in fns]
+            outs = [fn(xk, self) if getattr(fn, "layerwise", False) else
+                    fn(xk.reshape(-1, xk.shape[-1]), 0).reshape(k, xk.shape[1], -1) for fn in fns]
         else:
-            segs = (xk if self.presorted else xk.index_select(1, self.order)).split(self.counts, 1)
-            outs = [torch.cat([fn(seg.reshape(-1, seg.shape[-1]), g).reshape(k, seg.shape[1], -1)
+            xs = xk if self.presorted else xk.index_select(1, self.order)
+            segs = xs.split(self.counts, 1)
+            outs = [fn(xs, self) if getattr(fn, "layerwise", False) else
+                    torch.cat([fn(seg.reshape(-1, seg.shape[-1]), g).reshape(k, seg.shape[1], -1)
                                for g, seg in enumerate(segs) if seg.shape[1] > 0], 1) for fn in fns]
             if not self.presorted:
                 outs = [o.index_select(1, self.inverse) for o in outs]
@@ -702,6 +735,8 @@ class _Groups:
 
 
 def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
+    if any(layer[0].dim() == 2 for layer in weights.layers):  # a layer shared by every μ̃: whole-batch GEMMs
+        return _layerwise_fn(weights, acts)
     # fold the per-neuron scale into the rows of W once per call (U·P work instead of B·width), and unbind
     # per group once: indexing W[g] per group would make autograd zero-fill a full (U, out, in) gradient
     # per group (O(U²·P)); unbind's backward stacks the U slices once.
@@ -713,6 +748,33 @@ def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
             h = _act(a, torch.addmm(bs[g], h, Ws[g].t()))
         return h
 
+    return fn
+
+
+def _layerwise_fn(weights: GroupedWeights, acts: Sequence[str]):
+    """A generated network with layers shared by every μ̃ (2-D W, :class:`SharedHead`), applied layer by layer to
+    the whole batch: a shared layer is one GEMM for all groups, h' = σ(s_g ⊙ (C h + U (a_g ⊙ Vᵀh)) + b_g) with
+    each row's group g; the other layers per group, as :func:`_net_fn` applies them."""
+
+    def fn(xk, groups: "_Groups"):
+        pick = (lambda t: t) if groups.single else (lambda t: t.index_select(0, groups.rows))  # (U, n) → (B, n)
+        h, k = xk, xk.shape[0]
+        for layer, a in zip(weights.layers, acts):
+            W, b, s = layer[:3]
+            if W.dim() == 2:
+                y = h @ W.t()
+                if len(layer) == 6:  # the μ̃-dependent low-rank part, factored: B·r·(in + out) work
+                    U, V, c = layer[3:]
+                    y = y + ((h @ V) * pick(c)) @ U.t()
+                h = _act(a, torch.addcmul(pick(b), y, pick(s)))
+            else:
+                Ws, bs = (W * s[:, :, None]).unbind(0), b.unbind(0)
+                segs = [h] if groups.single else h.split(groups.counts, 1)
+                h = torch.cat([_act(a, torch.addmm(bs[g], seg.reshape(-1, seg.shape[-1]), Ws[g].t()))
+                               .reshape(k, seg.shape[1], -1) for g, seg in enumerate(segs) if seg.shape[1] > 0], 1)
+        return h
+
+    fn.layerwise = True
     return fn
 
 
@@ -829,7 +891,7 @@ class HyperAgent(nn.Module):
         self.actor_hyper = _plain_actor(cfg) if self._actor_is_plain else HyperNetwork(cfg.actor_layers, cfg)
         self.critic_hypers = _plain_critics(cfg) if self._critics_are_plain else \
             nn.ModuleList(HyperNetwork(cfg.critic_layers, cfg, cfg.critic_rho, cfg.critic_scale_heads,
-                                       cfg.critic_shared_layers) for _ in range(2))
+                                       cfg.critic_shared_layers, cfg.critic_hidden_rank) for _ in range(2))
 
     # parameter groups for the two AdamW optimisers
     def actor_parameters(self) -> Iterator[nn.Parameter]:
@@ -1075,7 +1137,9 @@ def naive_per_sample(agent: HyperAgent, x: torch.Tensor, mu_tilde: torch.Tensor,
     for hyp in hypers:
         w = hyp.heads(hyp.encoder(mu))  # per-sample weights, no deduplication
         h = x
-        for (W, b, s), (_, _, a) in zip(w, spec):
+        for (W, b, s, *f), (_, _, a) in zip(w, spec):
+            if W.dim() == 2:  # shared by every μ̃ (+ its low-rank μ̃-dependent part, materialised per sample)
+                W = W.expand(h.shape[0], -1, -1) + (torch.einsum("or,br,ir->boi", f[0], f[2], f[1]) if f else 0)
             h = _act(a, s * torch.bmm(W, h[:, :, None])[:, :, 0] + b)
         outs.append(h)
     return outs[0] if which == "actor" else torch.stack(outs)

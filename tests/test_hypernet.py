@@ -485,6 +485,53 @@ def test_critic_hidden_layers_deepens_plain_and_generated_critics_alike():
         build_agent("concat", critic_hidden_layers=0, **kw)
 
 
+@pytest.mark.parametrize("enc,rank", [("mlp", 0), ("kan", 0), ("mlp", 4), ("kan", 4)])
+def test_critic_shared_hidden_shares_w_and_generates_scale_and_shift(enc, rank):
+    """critic_shared_hidden: the critics' hidden-to-hidden W is one matrix C for every μ̃ (its head, hidden² × z
+    entries, and for KAN its β, are gone; with critic_hidden_rank r a shared U (out, r), V (in, r) and an r-output
+    head are added), b and s of that layer still vary with μ̃, the other layers are generated as before, and the
+    whole-batch application equals the per-sample reference (which materialises C + U diag(a) Vᵀ per sample),
+    on a batch in any order. C is a full-lr (μ̃-shared) parameter for optimiser_groups; the option needs
+    generated critics with ≥ 2 hidden layers, and a rank needs it."""
+    from hfrl.hypernet import naive_per_sample, optimiser_groups
+    kw = dict(hidden=16, widths=(8,), hidden_act="silu", kan_basis=3, critic_hidden_layers=3)
+    full, shared = build_agent(enc, **kw), build_agent(enc, critic_shared_hidden=True, critic_hidden_rank=rank, **kw)
+    assert shared.config.critic_shared_layers == (1, 2) and full.config.critic_shared_layers == ()
+    beta = 8 * 3 if enc == "kan" else 0  # a head's KAN β (z_dim × K)
+    per_layer = 8 * 16 * 16 + beta - (rank * (16 + 16) + 8 * rank + rank + (beta if rank else 0))
+    assert count_parameters(full)["trainable"] - count_parameters(shared)["trainable"] == 2 * 2 * per_layer
+    shared.eval()
+    mu = torch.tensor([7.0, 0.0, -3.0, 7.0, 2.0, 0.0])  # unsorted: the grouping's gather/scatter is exercised
+    w = shared.critic_weights(mu)[1]
+    for li in (1, 2):  # shared: one 2-D C for every μ̃
+        C = w.layers[li][0]
+        assert C.shape == (16, 16) and C.std().item() == pytest.approx(1 / 4, rel=0.25)  # 1/√16
+        assert len(w.layers[li]) == (6 if rank else 3)
+    generated = [w.layers[0][0], w.layers[3][0], *w.layers[1][1:3], *w.layers[2][1:3]] + ([w.layers[1][5]] if rank else [])
+    for t in generated:  # differs between μ̃
+        assert (t[0] - t[-1]).abs().max() > 1e-6
+    obs, act = torch.randn(6, 64), torch.rand(6, 8) * 2 - 1
+    torch.testing.assert_close(shared.q_values(obs, act, mu),
+                               naive_per_sample(shared, torch.cat([obs, act], 1), mu, "critics"))
+    one = torch.tensor([2.0] * 6)  # a single group
+    torch.testing.assert_close(shared.q_values(obs, act, one),
+                               naive_per_sample(shared, torch.cat([obs, act], 1), one, "critics"))
+    assert w.detach().n_params() == full.critic_weights(mu)[1].n_params()  # one generated critic's entries
+    agent = build_agent(enc, critic_shared_hidden=True, critic_hidden_rank=rank, critic_mu_dependent_lr=0.1, **kw)
+    fast = {id(p) for p in optimiser_groups(agent, "critics", 1e-3)[0]["params"]}
+    assert all(id(h.heads.heads[3 * li].bias) in fast for h in agent.critic_hypers for li in (1, 2))
+    with pytest.raises(ValueError, match="critic_shared_hidden"):
+        build_agent(enc, critic_shared_hidden=True, hidden=16, widths=(8,))  # one hidden layer: nothing to share
+    with pytest.raises(ValueError, match="critic_shared_hidden"):
+        build_agent("concat", critic_shared_hidden=True, critic_hidden_layers=2)
+    with pytest.raises(ValueError, match="critic_shared_hidden"):
+        build_agent(enc, critic_shared_hidden=1, critic_hidden_layers=2)
+    with pytest.raises(ValueError, match="critic_hidden_rank"):
+        build_agent(enc, critic_hidden_rank=2, critic_hidden_layers=2)  # a rank without shared layers
+    with pytest.raises(ValueError, match="critic_hidden_rank"):
+        build_agent(enc, critic_shared_hidden=True, critic_hidden_rank=-1, critic_hidden_layers=2)
+
+
 @pytest.mark.parametrize("plain", ["actor", "critics"])
 def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
     """plain_part swaps one part for concat's plain MLP: with concat's and a hypernetwork agent's weights copied
