@@ -154,6 +154,9 @@ class HyperConfig:
     # with critic_shared_hidden: rank r of a μ̃-dependent part of those shared layers, W_ℓ(μ̃) = C + U diag(a(z)) Vᵀ
     # (U, V shared, a = head(z) ∈ R^r); 0: none. Applied factored to the whole batch, never materialised per μ̃
     critic_hidden_rank: int = 0
+    # True: the actor's output layer also sees the state, u = out(W₂ h + W_s y + b₂) — a generated linear feedback
+    # path beside the hidden layer (a linear-skip policy; LQR's u = sat(−K y) is that path alone). Not in the paper
+    actor_skip: bool = False
 
     def __post_init__(self):
         def bad(name, allowed):
@@ -217,7 +220,7 @@ class HyperConfig:
                 and self.critic_mu_dependent_eps is None:
             bad("critic_mu_dependent_on", "'all' unless the critics have a slow group to place (critic_mu_dependent_lr "
                                           "or mu_dependent_lr < 1, or critic_mu_dependent_eps)")
-        for name in ("critic_scale_heads", "critic_mu_input", "critic_shared_hidden"):
+        for name in ("critic_scale_heads", "critic_mu_input", "critic_shared_hidden", "actor_skip"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
         if self.plain_part not in PLAIN_PARTS:
@@ -260,8 +263,9 @@ class HyperConfig:
 
     @property
     def actor_layers(self) -> List[Tuple[int, int, str]]:
-        """(fan_in, fan_out, activation) per generated actor layer."""
-        return [(self.obs_dim, self.hidden, self.hidden_act), (self.hidden, self.act_dim, self.actor_out)]
+        """(fan_in, fan_out, activation) per generated actor layer (``actor_skip``: the output layer takes [h, y])."""
+        return [(self.obs_dim, self.hidden, self.hidden_act),
+                (self.hidden + self.obs_dim * int(self.actor_skip), self.act_dim, self.actor_out)]
 
     @property
     def critic_layers(self) -> List[Tuple[int, int, str]]:
@@ -734,33 +738,39 @@ class _Groups:
         return outs if x.dim() == 3 else [o[0] for o in outs]
 
 
-def _net_fn(weights: GroupedWeights, acts: Sequence[str]):
+def _net_fn(weights: GroupedWeights, acts: Sequence[str], skip: bool = False):
+    """The generated network as a per-group ``fn(rows, g)`` (or a layerwise one, :func:`_layerwise_fn`); ``skip``:
+    the last layer takes [h, x], the hidden output and the network's input (``HyperConfig.actor_skip``)."""
     if any(layer[0].dim() == 2 for layer in weights.layers):  # a layer shared by every μ̃: whole-batch GEMMs
-        return _layerwise_fn(weights, acts)
+        return _layerwise_fn(weights, acts, skip)
     # fold the per-neuron scale into the rows of W once per call (U·P work instead of B·width), and unbind
     # per group once: indexing W[g] per group would make autograd zero-fill a full (U, out, in) gradient
     # per group (O(U²·P)); unbind's backward stacks the U slices once.
     folded = [(list((W * s[:, :, None]).unbind(0)), list(b.unbind(0))) for W, b, s in weights.layers]
 
+    last = len(folded) - 1
+
     def fn(x, g):
         h = x
-        for (Ws, bs), a in zip(folded, acts):
-            h = _act(a, torch.addmm(bs[g], h, Ws[g].t()))
+        for i, ((Ws, bs), a) in enumerate(zip(folded, acts)):
+            h = _act(a, torch.addmm(bs[g], torch.cat([h, x], -1) if skip and i == last else h, Ws[g].t()))
         return h
 
     return fn
 
 
-def _layerwise_fn(weights: GroupedWeights, acts: Sequence[str]):
+def _layerwise_fn(weights: GroupedWeights, acts: Sequence[str], skip: bool = False):
     """A generated network with layers shared by every μ̃ (2-D W, :class:`SharedHead`), applied layer by layer to
     the whole batch: a shared layer is one GEMM for all groups, h' = σ(s_g ⊙ (C h + U (a_g ⊙ Vᵀh)) + b_g) with
     each row's group g; the other layers per group, as :func:`_net_fn` applies them."""
 
     def fn(xk, groups: "_Groups"):
         pick = (lambda t: t) if groups.single else (lambda t: t.index_select(0, groups.rows))  # (U, n) → (B, n)
-        h, k = xk, xk.shape[0]
-        for layer, a in zip(weights.layers, acts):
+        h, k, last = xk, xk.shape[0], len(weights.layers) - 1
+        for i, (layer, a) in enumerate(zip(weights.layers, acts)):
             W, b, s = layer[:3]
+            if skip and i == last:
+                h = torch.cat([h, xk], -1)
             if W.dim() == 2:
                 y = h @ W.t()
                 if len(layer) == 6:  # the μ̃-dependent low-rank part, factored: B·r·(in + out) work
@@ -801,7 +811,7 @@ def _groups_for(mu_tilde: torch.Tensor, weights: GroupedWeights) -> _Groups:
 
 
 def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[GroupedWeights],
-                    acts: Sequence[str], groups: Optional["_Groups"] = None) -> List[torch.Tensor]:
+                    acts: Sequence[str], groups: Optional["_Groups"] = None, skip: bool = False) -> List[torch.Tensor]:
     """Apply one or more generated networks (same grouping) to x (B, in); returns a list of (B, out).
 
     ``groups``: the batch's grouping from :func:`batch_groups`, for a caller whose batches always have the
@@ -814,7 +824,7 @@ def apply_generated(x: torch.Tensor, mu_tilde: torch.Tensor, weights: Sequence[G
         groups = _groups_for(mu_tilde, weights[0])
     elif groups.batch != x.shape[-2]:
         raise ValueError(f"groups were built for a batch of {groups.batch} samples, got {x.shape[-2]}")
-    return groups.apply(x, [_net_fn(w, acts) for w in weights])
+    return groups.apply(x, [_net_fn(w, acts, skip) for w in weights])
 
 
 def batch_groups(mu_tilde: torch.Tensor, mu_unique: torch.Tensor) -> "_Groups":
@@ -865,7 +875,8 @@ class CachedPolicy:
         """Regenerate the actor weights (no host sync after the first call)."""
         self.weights = self.agent.actor_weights(self._mu_unique, presorted=True)
         if self.weights is not None:
-            self._fn = _net_fn(self.weights, [a for _, _, a in self.agent.config.actor_layers])
+            cfg = self.agent.config
+            self._fn = _net_fn(self.weights, [a for _, _, a in cfg.actor_layers], cfg.actor_skip)
             if self._groups is None:
                 self._groups = _Groups(self.weights.index_of(self.mu), self.weights.mu.numel())
         return self
@@ -927,7 +938,8 @@ class HyperAgent(nn.Module):
         mu = _mu_vector(mu_tilde, obs.shape[-2])
         if weights is None:
             weights = self.actor_weights(mu)
-        return apply_generated(obs, mu, [_unwrap(weights)], [a for _, _, a in cfg.actor_layers], groups)[0]
+        return apply_generated(obs, mu, [_unwrap(weights)], [a for _, _, a in cfg.actor_layers], groups,
+                               cfg.actor_skip)[0]
 
     def q_values(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
                  groups=None) -> torch.Tensor:
@@ -981,10 +993,24 @@ def _unique_sorted(mu: torch.Tensor, presorted: bool = False) -> torch.Tensor:
 
 
 # plain MLPs on [input, μ̃]: concat's networks, and HyperAgent's plain part (cfg.plain_part)
-def _plain_actor(cfg: HyperConfig) -> nn.Sequential:
+class _SkipActor(nn.Module):
+    """``out(W₂ σ(W₁ x) + W_s x)``: the plain actor with ``actor_skip``, its output layer on [h, x]."""
+
+    def __init__(self, net: nn.Sequential):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x):
+        h = self.net[1](self.net[0](x))
+        return self.net[3](self.net[2](torch.cat([h, x], -1)))
+
+
+def _plain_actor(cfg: HyperConfig) -> nn.Module:
     act = nn.ReLU if cfg.hidden_act == "relu" else nn.SiLU
-    return nn.Sequential(nn.Linear(cfg.obs_dim + 1, cfg.hidden), act(), nn.Linear(cfg.hidden, cfg.act_dim),
-                         nn.Softsign() if cfg.actor_out == "softsign" else nn.Tanh())
+    skip = (cfg.obs_dim + 1) * int(cfg.actor_skip)  # the output layer's extra inputs [y, μ̃]
+    net = nn.Sequential(nn.Linear(cfg.obs_dim + 1, cfg.hidden), act(), nn.Linear(cfg.hidden + skip, cfg.act_dim),
+                        nn.Softsign() if cfg.actor_out == "softsign" else nn.Tanh())
+    return _SkipActor(net) if cfg.actor_skip else net
 
 
 def _plain_critics(cfg: HyperConfig) -> nn.ModuleList:
@@ -1137,7 +1163,9 @@ def naive_per_sample(agent: HyperAgent, x: torch.Tensor, mu_tilde: torch.Tensor,
     for hyp in hypers:
         w = hyp.heads(hyp.encoder(mu))  # per-sample weights, no deduplication
         h = x
-        for (W, b, s, *f), (_, _, a) in zip(w, spec):
+        for i, ((W, b, s, *f), (_, _, a)) in enumerate(zip(w, spec)):
+            if which == "actor" and cfg.actor_skip and i == len(spec) - 1:
+                h = torch.cat([h, x], 1)
             if W.dim() == 2:  # shared by every μ̃ (+ its low-rank μ̃-dependent part, materialised per sample)
                 W = W.expand(h.shape[0], -1, -1) + (torch.einsum("or,br,ir->boi", f[0], f[2], f[1]) if f else 0)
             h = _act(a, s * torch.bmm(W, h[:, :, None])[:, :, 0] + b)

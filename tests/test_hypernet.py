@@ -532,6 +532,38 @@ def test_critic_shared_hidden_shares_w_and_generates_scale_and_shift(enc, rank):
         build_agent(enc, critic_shared_hidden=True, critic_hidden_rank=-1, critic_hidden_layers=2)
 
 
+@pytest.mark.parametrize("enc", ["mlp", "kan", "concat"])
+def test_actor_skip_adds_a_linear_path_from_the_state_to_the_output(enc):
+    """actor_skip: the output layer takes [h, y], so u = tanh(W₂ h + W_s y + b₂) (by hand below from the generated
+    or plain weights); k symmetry images and the cached per-env policy give the same actions; the critics are
+    untouched."""
+    torch.manual_seed(5)
+    kw = dict(hidden=16, widths=(8,), hidden_act="silu", actor_out="tanh")
+    agent = build_agent(enc, actor_skip=True, **kw).eval()
+    obs, mu = torch.randn(7, 64), torch.tensor([3.0, -1.0, 3.0, 0.0, -1.0, 3.0, 0.0])
+    u = agent.act(obs, mu)
+    if enc == "concat":
+        lin1, lin2 = agent.actor_net.net[0], agent.actor_net.net[2]
+        x = torch.cat([obs, mu[:, None] * agent.config.concat_mu_scale], 1)
+        assert lin2.weight.shape == (8, 16 + 65)
+        hand = torch.tanh(lin2(torch.cat([F.silu(lin1(x)), x], 1)))
+    else:
+        assert [(i, o) for i, o, _ in agent.config.actor_layers] == [(64, 16), (16 + 64, 8)]
+        w = agent.actor_weights(mu)
+        idx = w.index_of(mu)
+        (W1, b1, s1), (W2, b2, s2) = w.layers
+        h = F.silu(s1[idx] * torch.einsum("boi,bi->bo", W1[idx], obs) + b1[idx])
+        pre = torch.einsum("boi,bi->bo", W2[idx][:, :, :16], h) + torch.einsum("boi,bi->bo", W2[idx][:, :, 16:], obs)
+        hand = torch.tanh(s2[idx] * pre + b2[idx])
+    torch.testing.assert_close(u, hand)
+    torch.testing.assert_close(agent.act(torch.stack([obs, -obs]), mu)[1], agent.act(-obs, mu))
+    torch.testing.assert_close(agent.policy_for(mu)(obs), u)
+    plain = build_agent(enc, **kw)
+    assert sum(p.numel() for p in agent.critic_parameters()) == sum(p.numel() for p in plain.critic_parameters())
+    with pytest.raises(ValueError, match="actor_skip"):
+        build_agent(enc, actor_skip="yes", **kw)
+
+
 @pytest.mark.parametrize("plain", ["actor", "critics"])
 def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
     """plain_part swaps one part for concat's plain MLP: with concat's and a hypernetwork agent's weights copied
