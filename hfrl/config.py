@@ -108,6 +108,7 @@ MU_TRAIN: Tuple[float, ...] = tuple(round(-0.225 + 0.025 * k, 4) for k in range(
 MU_TEST: Tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.1125, -0.25)
 DTYPES = ("float32", "float64")
 REWARD_SCALES = ("return", "reward", "none")
+REWARD_MU_WEIGHTS = ("none", "lqr")
 AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
@@ -186,6 +187,12 @@ class TrainConfig:
     obs_norm: bool = True  # Welford z-score of observations (§2.4)
     reward_scale: str = "return"  # "return": ÷ running std of the discounted return; "reward"; "none"
     reward_gain: float = 1.0  # constant factor on the critic's rewards after reward_scale (1 = the paper)
+    # per-μ factor on the critics' rewards (not in the paper): "none"; "lqr": ÷ LQR's mean |return| at that μ
+    # (8 episodes per training μ at the run's start, averaged over ±μ, factors normalised to mean 1), so every μ's
+    # returns reach the critics on one scale — LQR's returns span −0.18 (μ = 0) … −0.8 (|μ| = 0.225), so
+    # otherwise the outer μ dominate the critic and actor losses. Each μ is its own MDP (μ is fixed within an
+    # episode), so a positive per-μ factor leaves every μ's optimal policy unchanged
+    reward_mu_weight: str = "none"
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
@@ -263,7 +270,8 @@ class TrainConfig:
 
         for name, allowed in (("case", CASES), ("encoder", ENCODERS), ("critic", CRITICS), ("dtype", DTYPES),
                               ("reward_scale", REWARD_SCALES), ("autocast", AUTOCAST), ("sampling", SAMPLING),
-                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES), ("actor_q", ACTOR_Q)):
+                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES), ("actor_q", ACTOR_Q),
+                              ("reward_mu_weight", REWARD_MU_WEIGHTS)):
             if getattr(self, name) not in allowed:
                 bad(name, f"one of {allowed}")
         if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
@@ -409,8 +417,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
     "paper": dict(device="auto"),
     # Two CPU cores, one torch thread per run (2 threads on a shared 2-core machine were measured 50× slower:
-    # oversubscription), ≈ 6.5 min per run (mlp). Small hypernetworks (z of 64 entries), the paper's target
-    # hidden width 256.
+    # oversubscription); a hypernetwork run takes 18–23 min two side by side (AMD EPYC, session 20), `concat` 3–4.
+    # Small hypernetworks (z of 64 entries), the paper's target hidden width 256.
     # Measured departures from Table 4 (issue 4; README "What we tried", test means over the 9 test μ):
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
     #   (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
@@ -520,7 +528,8 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     given_agent = set()  # agent_kwargs keys set explicitly
     for k, v in overrides.items():
         if isinstance(v, str) and k not in ("encoder", "critic", "device", "dtype", "reward_scale", "autocast", "sampling",
-                                                 "compile_agent", "compile_backend", "symmetry", "actor_q"):
+                                                 "compile_agent", "compile_backend", "symmetry", "actor_q",
+                                                 "reward_mu_weight"):
             v = _coerce(k, v)
         if k in ("agent_kwargs", "env_kwargs") and isinstance(v, dict):
             kw[k] = {**kw.get(k, {}), **v}

@@ -63,6 +63,8 @@ from .symmetry import KSSymmetry
 __all__ = ["Trainer", "RunResult", "train", "make_policy_for"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+#: initial states of the LQR episodes behind ``reward_mu_weight="lqr"`` (apart from the eval and test seeds)
+LQR_WEIGHT_SEED = 31337
 
 
 def resolve_device(device: str) -> torch.device:
@@ -206,6 +208,7 @@ class Trainer:
                               cfg.gamma, device=dev, dtype=self.dtype) if replay else None
         self.obs_rms = RunningMeanStd((self.env.N,), device=dev) if cfg.obs_norm else None
         self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
+        self.mu_weights = self._mu_weights() if cfg.reward_mu_weight != "none" else None  # (len(mu_all),)
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(cfg.seed + 1_000_003)
         # explore_noise_min set: per-env exploration std, redrawn at each env's episode start (FastTD3)
@@ -318,9 +321,39 @@ class Trainer:
         opt.step()
         sched.step()
 
-    def critic_rewards(self, reward_n: torch.Tensor) -> torch.Tensor:
-        """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain``."""
-        return reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
+    def critic_rewards(self, reward_n: torch.Tensor, mu: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain`` (× the
+        factor of each sample's μ̃ ``mu`` with ``reward_mu_weight``)."""
+        r = reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
+        if self.mu_weights is not None:
+            r = r * self.mu_weights[torch.searchsorted(self.mu_all, mu.to(self.mu_all.dtype))].to(self.dtype)
+        return r
+
+    def _mu_weights(self) -> torch.Tensor:
+        """``reward_mu_weight="lqr"``: per μ̃ of :attr:`mu_all`, 1 / LQR's mean |return| at that μ over 8 episodes
+        (seed :data:`LQR_WEIGHT_SEED`), averaged over ±μ where both are in the run, normalised to mean 1."""
+        from .baselines import LQR
+        from .evaluate import evaluate_policy
+
+        grid = [float(m) for m in self.cfg.mu_grid]
+        res = evaluate_policy(LQR().policy_for, case=self.cfg.case, mu_values=grid, episodes_per_mu=8,
+                              seed=LQR_WEIGHT_SEED, device=self.device, episode_steps=self.cfg.episode_steps,
+                              env_kwargs=self.env_kwargs)
+        cost = res["returns"].mean(1).abs()  # per grid μ
+        g = torch.tensor(grid, dtype=torch.float64) * float(self.env.mu_scale)  # the grid's μ̃
+        u = self.mu_all.detach().to("cpu", torch.float64)
+        # each μ̃ of the run is a grid value or (mu_flip) minus one; ±μ share the mean of their costs
+        pos = (u[:, None] - g[None]).abs().argmin(1)
+        neg = (-u[:, None] - g[None]).abs().argmin(1)
+        hit_p = (u - g[pos]).abs() < 1e-6 * (1 + u.abs())
+        hit_n = (-u - g[neg]).abs() < 1e-6 * (1 + u.abs())
+        if not bool((hit_p | hit_n).all()):
+            raise RuntimeError("reward_mu_weight: a μ̃ of the run is neither a grid value nor minus one")
+        c = torch.where(hit_p & hit_n, (cost[pos] + cost[neg]) / 2, torch.where(hit_p, cost[pos], cost[neg]))
+        if not bool(torch.isfinite(c).all()) or bool((c <= 0).any()):
+            raise RuntimeError(f"reward_mu_weight='lqr': LQR's mean returns per μ must be finite and < 0, got {c.tolist()}")
+        w = 1.0 / c
+        return (w / w.mean()).to(device=self.device, dtype=self.mu_all.dtype)
 
     def target_weights(self):
         """(actor, [critic 1, critic 2]) weights of the target hypernetworks on all μ̃ of the run. The targets
@@ -414,7 +447,7 @@ class Trainer:
             b = self.sym.augment(b, self.gen)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
         mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run
-        r = self.critic_rewards(b["reward_n"])
+        r = self.critic_rewards(b["reward_n"], mu)
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         self._optimise(loss_c, self.opt_critic, self.sched_critic, agent.critic_parameters)
         self.grad_steps += 1
