@@ -382,6 +382,38 @@ def test_compiled_env_step_matches_eager():
     assert (a - c).abs().max() < 1e-5 * a.abs().max()
 
 
+@pytest.mark.parametrize("flip", [False, True])
+def test_reward_mu_weight_lqr_divides_each_mus_rewards_by_lqrs_return_there(flip):
+    """reward_mu_weight="lqr": the critics' rewards at μ are × w(μ) ∝ 1 / |LQR's mean return at μ| (LQR's own
+    evaluation below, on the run's env), normalised to mean 1 over the run's μ̃; with mu_flip, μ and −μ share the
+    mean of their costs. An unknown value is refused by name."""
+    from hfrl.baselines import LQR
+    from hfrl.evaluate import evaluate_policy
+    from hfrl.trainer import LQR_WEIGHT_SEED
+
+    grid = (-0.2, -0.1, 0.0, 0.1, 0.2) if flip else (0.0, 0.1, 0.2)  # mu_flip needs a symmetric grid
+    extra = dict(symmetry="augment", mu_flip=True) if flip else {}
+    cfg = _cfg(encoder="concat", mu_grid=grid, reward_mu_weight="lqr", reward_gain=10.0, **extra)
+    tr = Trainer(cfg)
+    ret = evaluate_policy(LQR().policy_for, mu_values=list(grid), episodes_per_mu=8, seed=LQR_WEIGHT_SEED,
+                          episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)["returns"].mean(1).abs()
+    c = dict(zip(grid, ret.tolist()))
+    mus = grid
+    if flip:
+        c = {m: (c.get(m, c.get(-m)) + c.get(-m, c.get(m))) / 2 for m in mus}
+    w = torch.tensor([1 / c[m] for m in mus], dtype=torch.float64)
+    w = w / w.mean()
+    assert torch.allclose(tr.mu_all / tr.env.mu_scale, torch.tensor(mus, dtype=tr.mu_all.dtype), atol=1e-6)
+    torch.testing.assert_close(tr.mu_weights.double(), w, rtol=1e-5, atol=1e-6)
+    assert w.max() / w.min() > 1.2  # the outer μ cost LQR more (16-step episodes here): a real reweighting
+    r = torch.tensor([-0.5, -0.01, -0.3])
+    mu = tr.mu_all[torch.tensor([0, 1, len(mus) - 1])]
+    torch.testing.assert_close(tr.critic_rewards(r, mu), r * 10.0 * w[[0, 1, len(mus) - 1]].float())
+    assert Trainer(cfg.replace(reward_mu_weight="none")).mu_weights is None
+    with pytest.raises(ValueError, match="reward_mu_weight"):
+        cfg.replace(reward_mu_weight="per_mu")
+
+
 def test_config_hash_ignores_later_fields_at_their_default():
     from hfrl.runs import config_hash
 
@@ -389,7 +421,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
               "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
-              "actor_q"):
+              "actor_q", "reward_mu_weight"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -400,6 +432,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(time_limit=8)) != config_hash(cfg)
     assert config_hash(cfg.replace(explore_noise_final=0.01)) != config_hash(cfg)
     assert config_hash(cfg.replace(actor_q="mean")) != config_hash(cfg)
+    assert config_hash(cfg.replace(reward_mu_weight="lqr")) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
