@@ -32,8 +32,9 @@ b_ℓ ≈ 0 ± 0.01 (head biases start at zero). ``mu_dependent_init`` ρ < 1 (n
 biases as a shared random W and scales the μ-dependent part by ρ, so every μ̃ starts from nearly the same network.
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
-and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on``, ``critic_scale_heads`` and
-``critic_shared_hidden`` (see :class:`HyperConfig`; README "What we tried", sessions 9–11 and 21, notebook 06).
+and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on``, ``critic_scale_heads``,
+``critic_shared_hidden`` / ``critic_hidden_rank``, and ``actor_skip`` (see :class:`HyperConfig`; README "What we
+tried", sessions 9–11 and 21, notebook 06).
 
 How the trainer should call it (generate once per update):
     mu_u = torch.unique(mu)                         # or pass the batch; methods accept any subset of mu_u
