@@ -326,6 +326,9 @@ class Trainer:
         factor of each sample's μ̃ ``mu`` with ``reward_mu_weight``)."""
         r = reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
         if self.mu_weights is not None:
+            if mu is None:
+                raise ValueError("critic_rewards needs the samples' mu (μ̃) with reward_mu_weight="
+                                 f"{self.cfg.reward_mu_weight!r}")
             r = r * self.mu_weights[torch.searchsorted(self.mu_all, mu.to(self.mu_all.dtype))].to(self.dtype)
         return r
 

@@ -409,6 +409,8 @@ def test_reward_mu_weight_lqr_divides_each_mus_rewards_by_lqrs_return_there(flip
     r = torch.tensor([-0.5, -0.01, -0.3])
     mu = tr.mu_all[torch.tensor([0, 1, len(mus) - 1])]
     torch.testing.assert_close(tr.critic_rewards(r, mu), r * 10.0 * w[[0, 1, len(mus) - 1]].float())
+    with pytest.raises(ValueError, match="mu"):
+        tr.critic_rewards(r)
     assert Trainer(cfg.replace(reward_mu_weight="none")).mu_weights is None
     with pytest.raises(ValueError, match="reward_mu_weight"):
         cfg.replace(reward_mu_weight="per_mu")
