@@ -417,15 +417,15 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
     "paper": dict(device="auto"),
     # Two CPU cores, one torch thread per run (2 threads on a shared 2-core machine were measured 50× slower:
-    # oversubscription); a hypernetwork run takes 18–23 min two side by side (AMD EPYC, session 20), `concat` 3–4.
+    # oversubscription); a hypernetwork run takes ≈ 12 min two side by side (AMD EPYC, session 22), `concat` 2–3.
     # Small hypernetworks (z of 64 entries), the paper's target hidden width 256.
     # Measured departures from Table 4 (issue 4; README "What we tried", test means over the 9 test μ):
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
     #   (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
     #   left the controlled-state values in its noise (concat −3.29 → −0.90, plain TD3 −0.68 → −0.54);
-    # * GS 1, B 256, 384k env steps instead of GS 2, B 1024, 192k: as many updates (6000) over twice the env
-    #   steps, each on a quarter of the samples; with GS 2 / B 1024 runs drifted late (eval −0.53 → −1.02 at
-    #   256k steps);
+    # * GS 1, B 256, 384k env steps (288k since session 22) instead of GS 2, B 1024, 192k: as many updates
+    #   (6000) over twice the env steps, each on a quarter of the samples; with GS 2 / B 1024 runs drifted late
+    #   (eval −0.53 → −1.02 at 256k steps);
     # * TQC drops the top 2 of the 50 pooled atoms, not 5: with 5 a run collapsed in its last eval
     #   (−0.45 → −0.82; top 0 / 2: test −0.553 / −0.555);
     # * SiLU hidden layers in the generated networks (ReLU in the paper): smooth critics resolve the nearly
@@ -479,7 +479,12 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   +0.0002 to +0.0015 (4 seeds, nowhere worse than LQR beyond 2 SE), fourier / kan to +0.0009 / +0.0013
     #   (session 18, README "What we tried"). Exploration 0.7, 3-layer critics, B 512, n-step 3 and less target
     #   smoothing did not go further (session 19). Notebook 03's 16 runs were retrained with it in session 20.
-    "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=384_000, eval_every=32_000,
+    # * 288k env steps instead of 384k (session 22; 4500 updates): the cosine schedule anneals sooner, and a
+    #   hypernetwork run takes ≈ 12 min two side by side instead of 18-23 (issue 4's ≤ 15 min). mlp four seeds on
+    #   the wide test: mean gap to LQR +0.0015 → +0.0012; 576k (1.5 ×) was clearly worse (−0.0012, evals drifting
+    #   after 320-352k while the lr was still high). Sharing the critics' hidden layer (critic_shared_hidden) was
+    #   as fast but cost 0.0008 (session 21, README "What we tried").
+    "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
                 tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True,
