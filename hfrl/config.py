@@ -193,6 +193,10 @@ class TrainConfig:
     # otherwise the outer μ dominate the critic and actor losses. Each μ is its own MDP (μ is fixed within an
     # episode), so a positive per-μ factor leaves every μ's optimal policy unchanged
     reward_mu_weight: str = "none"
+    # share of every update's batch drawn among transitions in the first early_steps control steps of their
+    # episode (the transient; not in the paper). 0 → plain uniform sampling; needs sampling "uniform"
+    early_share: float = 0.0
+    early_steps: int = 25
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
@@ -375,7 +379,22 @@ class TrainConfig:
                               f"transitions with capacity {self.capacity_per_env} per env)")
         if self.sampling == "stratified" and self.batch_size % self.num_envs:
             bad("batch_size", f"a multiple of num_envs={self.num_envs} for sampling='stratified'")
+        if not isinstance(self.early_share, (int, float)) or isinstance(self.early_share, bool) \
+                or not 0 <= self.early_share < 1:
+            bad("early_share", "a number in [0, 1)")
+        if not is_int(self.early_steps) or self.early_steps < 1 or (self.early_share and
+                                                                     self.early_steps > self.episode_steps):
+            bad("early_steps", f"an int in [1, episode_steps={self.episode_steps}] (≥ 1 while early_share is 0)")
+        elif self.early_share and self.early_batch >= self.batch_size:
+            bad("early_share", f"small enough that round(early_share · batch_size) < batch_size={self.batch_size}")
+        if self.early_share and self.sampling != "uniform":
+            bad("early_share", "0 unless sampling='uniform' (stratified batches fix every sample's env)")
         return self
+
+    @property
+    def early_batch(self) -> int:
+        """Samples per batch drawn among the early transitions (round(early_share · batch_size))."""
+        return int(round(self.early_share * self.batch_size))
 
     # ------------------------------------------------------------------ serialisation
     def to_dict(self) -> Dict[str, Any]:

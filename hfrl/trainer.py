@@ -13,7 +13,8 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
 3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.normalizers`) —
    until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
    keeps the actor's effective feedback gain from drifting as the controlled states shrink);
-4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows; generate the *target* actor and critic
+4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows (with ``early_share`` that share of
+   them among transitions in the first ``early_steps`` control steps of their episode, not in the paper); generate the *target* actor and critic
    weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
    sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
@@ -205,7 +206,10 @@ class Trainer:
             self.opt_actor, T_max=max(1, n_updates // cfg.policy_delay), eta_min=cfg.actor_lr * cfg.lr_final_fraction)
         # replay=False (evaluation only, load_trained): no buffer (≈ 2 GB at the paper's 4·10⁶ transitions)
         self.rb = NStepReplay(cfg.capacity_per_env, cfg.num_envs, self.env.N, self.env.n_actuators, cfg.n_step,
-                              cfg.gamma, device=dev, dtype=self.dtype) if replay else None
+                              cfg.gamma, device=dev, dtype=self.dtype,
+                              early_steps=cfg.early_steps if cfg.early_share else None) if replay else None
+        # early_share: each env's control steps since its episode began (the age of the transition it adds next)
+        self._ep_age = torch.zeros(cfg.num_envs, dtype=torch.long, device=dev) if cfg.early_share else None
         self.obs_rms = RunningMeanStd((self.env.N,), device=dev) if cfg.obs_norm else None
         self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
         self.mu_weights = self._mu_weights() if cfg.reward_mu_weight != "none" else None  # (len(mu_all),)
@@ -292,7 +296,9 @@ class Trainer:
                     f"(env step {self.env_steps}); the actor has diverged — check the losses in metrics.csv, "
                     f"lower the learning rates or enable max_grad_norm") from e
             raise
-        self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde)
+        self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde, age=self._ep_age)
+        if self._ep_age is not None:
+            self._ep_age = torch.where(info["done"], torch.zeros_like(self._ep_age), self._ep_age + 1)
         if cfg.norm_freeze_steps is None or self.env_steps < cfg.norm_freeze_steps:
             if self.obs_rms is not None:
                 self.obs_rms.update(obs)
@@ -445,7 +451,7 @@ class Trainer:
         cfg, agent, target = self.cfg, self.agent, self.target
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()  # a new iteration: earlier CUDA-graph outputs are consumed
-        b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
+        b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs, early=cfg.early_batch)
         if self.sym is not None:  # each transition moved by a random element of the symmetry group (μ → ±μ)
             b = self.sym.augment(b, self.gen)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
@@ -543,7 +549,7 @@ class Trainer:
               "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
               "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else None,
               "rew_scaler": self.rew_scaler.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
-              "rng": rng, "acc": dict(self.acc), "noise_std": self._noise_std,
+              "rng": rng, "acc": dict(self.acc), "noise_std": self._noise_std, "ep_age": self._ep_age,
               "counters": {"step": self.step, "grad_steps": self.grad_steps, "actor_steps": self.actor_steps,
                            "n_evals": self.n_evals, "wall_s": self.wall_s},
               "buffer": self.rb.state_dict() if with_buffer and self.rb is not None else None}
@@ -579,6 +585,8 @@ class Trainer:
         self.acc = {k: v.to(self.device) for k, v in sd["acc"].items()}
         if self._noise_std is not None:
             self._noise_std = sd["noise_std"].to(self.device)
+        if self._ep_age is not None:
+            self._ep_age = sd["ep_age"].to(self.device)
         c = sd["counters"]
         self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
         self.n_evals, self.wall_s = int(c["n_evals"]), float(c["wall_s"])

@@ -140,3 +140,62 @@ def test_sample_with_given_envs_draws_exactly_those_envs():
         buf.sample(6, envs=envs.float())
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         buf.sample(4, envs=envs)
+
+
+def _aged_buffer(C=12, E=3, steps=20, ep_len=5):
+    """obs[:, 0] = env, obs[:, 1] = global step; env e's episodes start at steps ≡ e (mod ep_len), so its age at
+    step t is (t − e) mod ep_len (env 0's first episode starts at step 0, the others' mid-way)."""
+    buf = NStepReplay(C, E, obs_dim=2, act_dim=1, n_step=2, gamma=0.9, early_steps=2)
+    env_id = torch.arange(E)
+    for t in range(steps):
+        obs = torch.stack([env_id.float(), torch.full((E,), float(t))], 1)
+        age = (t - env_id) % ep_len
+        buf.add(obs, torch.zeros(E, 1), torch.zeros(E), obs, torch.zeros(E, dtype=torch.bool),
+                age == ep_len - 1, torch.zeros(E), age=age)
+    return buf
+
+
+def test_early_samples_come_only_from_young_windows_and_cover_them_uniformly():
+    C, E, steps, ep_len = 12, 3, 20, 5
+    buf = _aged_buffer(C, E, steps, ep_len)
+    n = 6000
+    s = buf.sample(n, torch.Generator().manual_seed(4), early=n // 2)
+    env, step = s["obs"][:, 0].long(), s["obs"][:, 1].long()
+    age = (step - env) % ep_len
+    # sampleable windows: the last C steps (8 … 19), minus the newest (its 2-step window is incomplete)
+    assert int(step.min()) >= steps - C and int(step.max()) <= steps - 2
+    assert bool((age[n // 2:] < 2).all())  # the early part: ages 0 and 1 only
+    young = {(e, t) for e in range(E) for t in range(steps - C, steps - 1) if (t - e) % ep_len < 2}
+    got = {(int(e), int(t)) for e, t in zip(env[n // 2:], step[n // 2:])}
+    assert got == young  # every young window is drawn …
+    counts = torch.tensor([sum(1 for e, t in zip(env[n // 2:], step[n // 2:]) if (int(e), int(t)) == w)
+                           for w in sorted(young)], dtype=torch.float64)
+    assert float(counts.std() / counts.mean()) < 0.25  # … about equally often (≈ 600 / 5 draws each)
+    assert float((age[: n // 2] < 2).double().mean()) == pytest.approx(len(young) / (E * (C - 1)), abs=0.03)
+
+
+def test_early_sampling_checks_its_arguments_and_round_trips_ages():
+    buf = _aged_buffer()
+    with pytest.raises(ValueError, match=r"early must be an int in \[0, batch_size=8\)"):
+        buf.sample(8, early=8)
+    with pytest.raises(ValueError, match="early > 0 needs"):
+        buf.sample(8, early=2, envs=torch.zeros(8, dtype=torch.long))
+    plain = NStepReplay(4, 1, obs_dim=1, act_dim=1, n_step=1)
+    with pytest.raises(ValueError, match="age must be given"):
+        plain.add(torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1), torch.zeros(1, 1), torch.zeros(1, dtype=torch.bool),
+                  torch.zeros(1, dtype=torch.bool), torch.zeros(1), age=torch.zeros(1, dtype=torch.long))
+    plain.add(torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1), torch.zeros(1, 1), torch.zeros(1, dtype=torch.bool),
+              torch.zeros(1, dtype=torch.bool), torch.zeros(1))
+    with pytest.raises(ValueError, match="early > 0 needs"):
+        plain.sample(2, early=1)
+    with pytest.raises(ValueError, match="age must be an integer tensor"):
+        buf.add(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3), torch.zeros(3, 2), torch.zeros(3, dtype=torch.bool),
+                torch.zeros(3, dtype=torch.bool), torch.zeros(3), age=torch.zeros(3))
+    with pytest.raises(ValueError, match="early_steps must be None or an int >= 1"):
+        NStepReplay(4, 1, early_steps=0)
+    b = NStepReplay(12, 3, obs_dim=2, act_dim=1, n_step=2, gamma=0.9, early_steps=2)
+    b.load_state_dict(buf.state_dict())
+    sa, sb = buf.sample(64, torch.Generator().manual_seed(9), early=20), b.sample(64, torch.Generator().manual_seed(9), early=20)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(ValueError, match="transition ages"):
+        NStepReplay(12, 3, obs_dim=2, act_dim=1, n_step=2).load_state_dict(buf.state_dict())

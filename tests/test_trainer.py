@@ -95,9 +95,10 @@ class _Kill(Exception):
     pass
 
 
-@pytest.mark.parametrize("noise_min", [None, 0.01])  # 0.01: per-env exploration stds, part of the resumed state
-def test_resume_after_kill_equals_uninterrupted(tmp_path, noise_min):
-    cfg = _cfg(total_env_steps=8 * 60, eval_every=8 * 15, encoder="mlp", explore_noise_min=noise_min)  # 4 evals
+# explore_noise_min: per-env exploration stds, early_share: per-env episode ages — both part of the resumed state
+@pytest.mark.parametrize("extra", [{}, {"explore_noise_min": 0.01}, {"early_share": 0.25, "early_steps": 4}])
+def test_resume_after_kill_equals_uninterrupted(tmp_path, extra):
+    cfg = _cfg(total_env_steps=8 * 60, eval_every=8 * 15, encoder="mlp", **extra)  # 4 evals
     full = train(cfg, run_dir=tmp_path / "full", progress=False)
 
     def kill_after_two(tr, row):
@@ -416,6 +417,33 @@ def test_reward_mu_weight_lqr_divides_each_mus_rewards_by_lqrs_return_there(flip
         cfg.replace(reward_mu_weight="per_mu")
 
 
+def test_early_share_ages_follow_each_envs_episodes_and_reach_the_batch():
+    """Every stored transition's age is its control steps since its episode began (0 after every end, also
+    the staggered first episodes'), and early_share puts that share of each batch among the young ones."""
+    cfg = _cfg(encoder="concat", final_test=False, early_share=0.25, early_steps=3)
+    tr = train(cfg, progress=False).trainer
+    rb, n = tr.rb, tr.step  # the smoke buffer never wraps: slot p holds vector step p
+    age, done = rb.age[:n].long(), (rb.terminated | rb.truncated)[:n]
+    assert bool((age[0] == 0).all())
+    want = torch.where(done[:-1], torch.zeros_like(age[1:]), age[:-1] + 1)
+    assert torch.equal(age[1:], want)
+    assert int(age[rb.truncated[:n]].max()) == cfg.episode_steps - 1  # a full episode ends at age T − 1
+    assert bool((age[rb.truncated[:n]] < cfg.episode_steps - 1).any())  # staggered clocks: shorter first episodes
+    assert cfg.early_batch == 8  # round(0.25 · 32)
+    b = rb.sample(cfg.batch_size, torch.Generator().manual_seed(0), early=cfg.early_batch)
+    young = rb.age[:n] < 3  # a sample's age, found by matching its observation in the buffer
+    match = (b["obs"][:, None, None, :] == rb.obs[None, :n]).all(-1)  # (B, n, E)
+    assert bool((match & young[None]).flatten(1).any(1)[-8:].all())
+    with pytest.raises(ValueError, match=r"early_share=1.0 is invalid; allowed: a number in \[0, 1\)"):
+        _cfg(early_share=1.0)
+    with pytest.raises(ValueError, match="early_share=0.25 is invalid; allowed: 0 unless sampling='uniform'"):
+        _cfg(early_share=0.25, early_steps=3, sampling="stratified")
+    with pytest.raises(ValueError, match=r"early_steps=17 is invalid; allowed: an int in \[1, episode_steps=16\]"):
+        _cfg(early_share=0.25, early_steps=17)
+    with pytest.raises(ValueError, match=r"round\(early_share · batch_size\) < batch_size=32"):
+        _cfg(early_share=0.99, early_steps=3)
+
+
 def test_config_hash_ignores_later_fields_at_their_default():
     from hfrl.runs import config_hash
 
@@ -423,7 +451,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
               "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
-              "actor_q", "reward_mu_weight"):
+              "actor_q", "reward_mu_weight", "early_share", "early_steps"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -435,6 +463,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(explore_noise_final=0.01)) != config_hash(cfg)
     assert config_hash(cfg.replace(actor_q="mean")) != config_hash(cfg)
     assert config_hash(cfg.replace(reward_mu_weight="lqr")) != config_hash(cfg)
+    assert config_hash(cfg.replace(early_share=0.25)) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
