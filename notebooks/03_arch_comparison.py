@@ -79,9 +79,10 @@
 # (four seeds each, session 18, README "What we tried"); 0.7, three-layer critics, batch 512, 3-step returns
 # and less target smoothing did not go further (session 19).
 # Since session 22 a run is 288,000 env steps (`total_env_steps`; 384,000 before): the cosine schedule anneals
-# sooner, a hypernetwork run takes ≈ 12 min instead of 18–23 (two side by side, issue 4's ≤ 15 min per run),
-# and the MLP hypernetwork's wide-test mean gap to LQR stayed +0.0012 against +0.0015 (four seeds); 1.5 × the
-# steps was clearly worse (README "What we tried", session 21).
+# sooner, a hypernetwork run takes 12–14 min instead of 18–23 (two side by side; issue 4 asks ≤ 15 min per run),
+# and the wide-test mean gaps to LQR moved +0.0015 → +0.0012 (MLP), +0.0009 → +0.0004 (Fourier), +0.0013 →
+# +0.0011 (KAN), −0.0010 → −0.0004 (`concat`), four seeds each: the hypernetworks lost some of their lead at the
+# outer μ and none at the inner ones. 1.5 × the steps was clearly worse (README "What we tried", session 21).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
