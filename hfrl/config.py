@@ -489,6 +489,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   1e5 or 4e5 were all worse (README "What we tried"). agent_kwargs.critic_hidden_layers 2 (deeper critics,
     #   generated or plain) took the mlp hypernetwork above LQR on the mean of both tests (seeds 0 / 1: wide-test
     #   gap −0.0066 → +0.0009; final test −0.4866 / −0.4859 → −0.4808 / −0.4803) at ≈ 19 min a run.
+    #   Session 22: early_share 0.25 (a quarter of each batch from the episodes' first 25 control steps) moved the
+    #   mlp hypernetwork's gain to the outer μ (+0.001 at |μ| ≥ 0.225) and cost the inner μ 0.0001-0.0005
+    #   (seeds 0 / 1, wide test), so sampling stays uniform.
     # * critic_hidden_layers 2 (session 18; Table 5 has one hidden layer per critic): two hidden layers of 256 in
     #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): mlp
     #   +0.0002, fourier −0.0001, kan +0.0005, concat −0.0039; with one layer −0.0062, −0.0073, −0.0067, −0.0045. It
