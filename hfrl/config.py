@@ -387,6 +387,9 @@ class TrainConfig:
             bad("early_steps", f"an int in [1, episode_steps={self.episode_steps}] (≥ 1 while early_share is 0)")
         elif self.early_share and self.early_batch >= self.batch_size:
             bad("early_share", f"small enough that round(early_share · batch_size) < batch_size={self.batch_size}")
+        if self.early_share and self.capacity_per_env < self.episode_steps + self.n_step:
+            bad("early_share", f"0 unless buffer_size/num_envs ≥ episode_steps + n_step = "
+                               f"{self.episode_steps + self.n_step} (every env's ring then holds an episode start)")
         if self.early_share and self.sampling != "uniform":
             bad("early_share", "0 unless sampling='uniform' (stratified batches fix every sample's env)")
         return self

@@ -104,6 +104,9 @@ class NStepReplay:
             if not torch.is_tensor(v) or tuple(v.shape) != want:
                 got = tuple(v.shape) if torch.is_tensor(v) else type(v).__name__
                 raise ValueError(f"{name} must be a tensor of shape {want}, got {got}")
+        if age is not None and (not torch.is_tensor(age) or tuple(age.shape) != (E,) or age.dtype.is_floating_point):
+            got = f"{age.dtype} {tuple(age.shape)}" if torch.is_tensor(age) else type(age).__name__
+            raise ValueError(f"age must be an integer tensor of shape ({E},), got {got}")
         p = self.ptr
         bad = self._bad
         for name in ("obs", "action", "reward", "next_obs", "mu"):
@@ -112,9 +115,6 @@ class NStepReplay:
             bad = bad | ~fin.all()
             getattr(self, name)[p] = torch.where(fin, v, torch.zeros_like(v))
         if age is not None:
-            if not torch.is_tensor(age) or tuple(age.shape) != (E,) or age.dtype.is_floating_point:
-                got = f"{age.dtype} {tuple(age.shape)}" if torch.is_tensor(age) else type(age).__name__
-                raise ValueError(f"age must be an integer tensor of shape ({E},), got {got}")
             self.age[p] = age.to(self.device, torch.int32)
         self.terminated[p] = vals["terminated"].to(self.device, torch.bool)
         self.truncated[p] = vals["truncated"].to(self.device, torch.bool)
@@ -179,7 +179,9 @@ class NStepReplay:
         env = torch.randint(0, E, (off.shape[0],), generator=generator, device=dev)
         rows = (oldest + torch.arange(n_start, device=dev)) % self.capacity
         young = (self.age[rows] < self.early_steps).reshape(-1).to(self.obs.dtype)  # (n_start·E,), offset-major
-        if self.device.type == "cpu" and not bool(young.any()):  # (on CUDA multinomial raises by itself)
+        # TrainConfig.validate keeps an episode start in every env's sampleable ring (capacity_per_env ≥
+        # episode_steps + n_step), so the trainer never meets an empty set; checked here on CPU only (no host read)
+        if self.device.type == "cpu" and not bool(young.any()):
             raise ValueError(f"cannot sample early windows: none of the {n_start * E} sampleable windows starts "
                              f"within the first early_steps={self.early_steps} steps of its episode")
         flat = torch.multinomial(young, early, replacement=True, generator=generator)

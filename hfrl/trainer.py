@@ -14,8 +14,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
    keeps the actor's effective feedback gain from drifting as the controlled states shrink);
 4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows (with ``early_share`` that share of
-   them among transitions in the first ``early_steps`` control steps of their episode, not in the paper); generate the *target* actor and critic
-   weights on the run's unique μ̃ (once per Polyak step: the targets do not change in between);
+   them among transitions in the first ``early_steps`` control steps of their episode, not in the paper);
+   generate the *target* actor and critic weights on the run's unique μ̃ (once per Polyak step: the targets do
+   not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
    sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
    quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every

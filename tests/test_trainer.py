@@ -442,6 +442,9 @@ def test_early_share_ages_follow_each_envs_episodes_and_reach_the_batch():
         _cfg(early_share=0.25, early_steps=17)
     with pytest.raises(ValueError, match=r"round\(early_share · batch_size\) < batch_size=32"):
         _cfg(early_share=0.99, early_steps=3)
+    with pytest.raises(ValueError, match=r"early_share=0.25 is invalid; allowed: 0 unless buffer_size/num_envs ≥ "
+                                         r"episode_steps \+ n_step = 19"):
+        _cfg(early_share=0.25, early_steps=3, buffer_size=8 * 16)
 
 
 def test_config_hash_ignores_later_fields_at_their_default():
@@ -463,7 +466,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(explore_noise_final=0.01)) != config_hash(cfg)
     assert config_hash(cfg.replace(actor_q="mean")) != config_hash(cfg)
     assert config_hash(cfg.replace(reward_mu_weight="lqr")) != config_hash(cfg)
-    assert config_hash(cfg.replace(early_share=0.25)) != config_hash(cfg)
+    assert config_hash(cfg.replace(early_share=0.25, early_steps=4)) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
