@@ -439,7 +439,7 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
     "paper": dict(device="auto"),
     # Two CPU cores, one torch thread per run (2 threads on a shared 2-core machine were measured 50× slower:
-    # oversubscription); a hypernetwork run takes ≈ 12 min two side by side (AMD EPYC, session 22), `concat` 2–3.
+    # oversubscription); a hypernetwork run takes 12–14 min two side by side (AMD EPYC, session 22), `concat` ≈ 2.
     # Small hypernetworks (z of 64 entries), the paper's target hidden width 256.
     # Measured departures from Table 4 (issue 4; README "What we tried", test means over the 9 test μ):
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
@@ -505,7 +505,7 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   (session 18, README "What we tried"). Exploration 0.7, 3-layer critics, B 512, n-step 3 and less target
     #   smoothing did not go further (session 19). Notebook 03's 16 runs were retrained with it in session 20.
     # * 288k env steps instead of 384k (session 22; 4500 updates): the cosine schedule anneals sooner, and a
-    #   hypernetwork run takes ≈ 12 min two side by side instead of 18-23 (issue 4's ≤ 15 min). mlp four seeds on
+    #   hypernetwork run takes 12-14 min two side by side instead of 18-23 (issue 4 asks ≤ 15). mlp four seeds on
     #   the wide test: mean gap to LQR +0.0015 → +0.0012; 576k (1.5 ×) was clearly worse (−0.0012, evals drifting
     #   after 320-352k while the lr was still high). Sharing the critics' hidden layer (critic_shared_hidden) was
     #   as fast but cost 0.0008 (session 21, README "What we tried").
