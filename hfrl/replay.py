@@ -153,16 +153,17 @@ class NStepReplay:
         if early and (self.age is None or envs is not None):
             raise ValueError("early > 0 needs a buffer built with early_steps and envs=None (uniform envs)")
         off = torch.randint(0, n_start, (batch_size - early,), generator=generator, device=dev)
-        if early:
-            off, env = self._with_early(off, early, n_start, oldest, generator)
-        elif envs is None:
-            env = torch.randint(0, self.num_envs, (batch_size,), generator=generator, device=dev)
+        if envs is None:
+            env = torch.randint(0, self.num_envs, (batch_size - early,), generator=generator, device=dev)
         else:
             if not torch.is_tensor(envs) or envs.shape != (batch_size,) or envs.dtype != torch.long:
                 got = f"{envs.dtype} {tuple(envs.shape)}" if torch.is_tensor(envs) else type(envs).__name__
                 raise ValueError(f"envs must be a torch.long tensor of shape ({batch_size},) with env indices in "
                                  f"[0, {self.num_envs}), got {got}")
             env = envs.to(dev)
+        if early:
+            young_off, young_env = self._young_windows(early, n_start, oldest, generator)
+            off, env = torch.cat([off, young_off]), torch.cat([env, young_env])
         start = (oldest + off) % self.capacity
         win = (start[:, None] + torch.arange(self.n_step, device=dev)[None, :]) % self.capacity  # (B, n)
         envw = env[:, None].expand_as(win)
@@ -172,11 +173,10 @@ class NStepReplay:
         return {"obs": self.obs[start, env], "action": self.action[start, env], "mu": self.mu[start, env],
                 "reward_n": R, "discount": disc, "n_eff": n_eff, "next_obs": self.next_obs[last, env]}
 
-    def _with_early(self, off, early, n_start, oldest, generator):
-        """``off`` (B − k window offsets, drawn already) with uniform envs, then k (offset, env) pairs drawn
-        uniformly among the sampleable windows whose first transition has age < early_steps."""
+    def _young_windows(self, k, n_start, oldest, generator):
+        """k (window offset, env) pairs drawn uniformly among the sampleable windows whose first transition has
+        age < early_steps."""
         dev, E = self.device, self.num_envs
-        env = torch.randint(0, E, (off.shape[0],), generator=generator, device=dev)
         rows = (oldest + torch.arange(n_start, device=dev)) % self.capacity
         young = (self.age[rows] < self.early_steps).reshape(-1).to(self.obs.dtype)  # (n_start·E,), offset-major
         # TrainConfig.validate keeps an episode start in every env's sampleable ring (capacity_per_env ≥
@@ -184,8 +184,8 @@ class NStepReplay:
         if self.device.type == "cpu" and not bool(young.any()):
             raise ValueError(f"cannot sample early windows: none of the {n_start * E} sampleable windows starts "
                              f"within the first early_steps={self.early_steps} steps of its episode")
-        flat = torch.multinomial(young, early, replacement=True, generator=generator)
-        return torch.cat([off, flat // E]), torch.cat([env, flat % E])
+        flat = torch.multinomial(young, k, replacement=True, generator=generator)
+        return flat // E, flat % E
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> Dict[str, torch.Tensor]:
