@@ -177,6 +177,11 @@ class TrainConfig:
     n_quantiles: int = 25
     top_drop: int = 5
     kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
+    # None: the critics learn returns (the paper). A number c₀ > 0 (not in the paper): they learn log(K + c₀) of
+    # the cost-to-go K = −Z in critic reward units (hfrl.critics), so a near-target state's Q is fitted to the
+    # same relative precision as a chaotic one's, and the actor minimises that log-cost (same maximiser per
+    # state, each state weighted by 1/(K + c₀)); κ is then in log units. c₀ bounds the zoom on small costs
+    critic_log_floor: Optional[float] = None
     # the case-1 symmetry group (hfrl.symmetry): "none" (the paper) | "augment" (each sampled transition moved
     # by a random element) | "equivariant" (augment, and the actor averaged over the group wherever it is used)
     symmetry: str = "none"
@@ -332,6 +337,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not is_num(v) or not 0.0 <= v <= 1.0:
                 bad(name, "a number in [0, 1]")
+        if self.critic_log_floor is not None and (not is_num(self.critic_log_floor) or self.critic_log_floor <= 0):
+            bad("critic_log_floor", "None (critics learn returns) or a finite number > 0")
         for name in ("actor_lr", "critic_lr", "reward_gain", "kappa"):
             v = getattr(self, name)
             if not is_num(v) or v <= 0:
@@ -534,7 +541,7 @@ def _coerce(name: str, value: str):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
                 "explore_noise", "explore_noise_min", "explore_noise_final", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain",
-                "kappa") and isinstance(v, int) \
+                "kappa", "critic_log_floor") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

@@ -11,10 +11,18 @@
 * TD3 baseline: smoothed target action, y = r + γ min_i Q_i⁻(s′, ũ′), MSE per critic (§2.2).
 * Actor objective: maximise the mean of critic 1's quantiles at (s, π(s)) (Algorithm 1), so the loss is its
   negative; for TD3 the mean of Q1.
+* Log-cost critics (``log_floor`` c₀ > 0; not in the paper): every reward here is a cost (r ≤ 0), so the
+  cost-to-go K = −Z ≥ 0 and the critics may learn θ = log(K + c₀) instead of Z. The targets are then
+  Y = log(max(0, −R⁽ⁿ⁾ + discount · (e^θ⁻ − c₀)) + c₀); a monotone map, so quantiles stay quantiles, TQC drops
+  the 2M − d *smallest* pooled θ⁻ (the largest returns) and TD3 takes the larger θ⁻ (the smaller Q). A fitting
+  error in θ is a relative error of K + c₀, so a state near the target (K ≪ 1) is fitted as finely, relative
+  to its own cost, as a chaotic one; c₀ bounds that zoom (K ≪ c₀: θ ≈ log c₀ + K/c₀, the linear critic / c₀).
+  Q = c₀ − e^θ (:func:`q_from_log_cost`).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Tuple
 
 import torch
@@ -54,19 +62,44 @@ def nstep_returns(rewards: torch.Tensor, terminated: torch.Tensor, gamma: float,
     return R, discount, n_eff
 
 
+def _check_floor(log_floor: Optional[float]) -> None:
+    _check("log_floor", log_floor is None or (isinstance(log_floor, (int, float)) and not isinstance(log_floor, bool)
+                                              and math.isfinite(log_floor) and log_floor > 0),
+           "None (linear critics) or a finite number > 0", log_floor)
+
+
+def _log_cost_target(rewards_n: torch.Tensor, discount_n: torch.Tensor, next_theta: torch.Tensor,
+                     log_floor: float) -> torch.Tensor:
+    """log(max(0, −R⁽ⁿ⁾ + discount · (e^θ⁻ − c₀)) + c₀), broadcast over θ⁻'s trailing atom axis if any."""
+    if next_theta.dim() == 2:
+        rewards_n, discount_n = rewards_n[:, None], discount_n[:, None]
+    cost_to_go = -rewards_n + discount_n * (next_theta.exp() - log_floor)
+    return torch.log(cost_to_go.clamp_min(0.0) + log_floor)  # K ≥ 0: rewards are costs; e^θ⁻ − c₀ ≥ −c₀
+
+
+def q_from_log_cost(theta: torch.Tensor, log_floor: float) -> torch.Tensor:
+    """Q = −K = c₀ − e^θ from log-cost critic outputs θ = log(K + c₀)."""
+    _check_floor(log_floor)
+    return log_floor - theta.exp()
+
+
 def tqc_target(next_quantiles: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor,
-               top_drop: int = 5) -> torch.Tensor:
-    """(B, 2M − d) sorted truncated targets Y = R⁽ⁿ⁾ + discount · sort(pool(Z⁻))[:2M−d] (no gradient)."""
+               top_drop: int = 5, log_floor: Optional[float] = None) -> torch.Tensor:
+    """(B, 2M − d) sorted truncated targets Y = R⁽ⁿ⁾ + discount · sort(pool(Z⁻))[:2M−d] (no gradient). With
+    ``log_floor`` the atoms are log-costs (module docstring): the d smallest are dropped, the targets mapped."""
     _check("next_quantiles", next_quantiles.dim() == 3 and next_quantiles.shape[0] == 2,
            "a (2, B, M) tensor", tuple(next_quantiles.shape))
     _, B, M = next_quantiles.shape
     _check("rewards_n", rewards_n.shape == (B,), f"shape ({B},)", tuple(rewards_n.shape))
     _check("discount_n", discount_n.shape == (B,), f"shape ({B},)", tuple(discount_n.shape))
     _check("top_drop", isinstance(top_drop, int) and 0 <= top_drop < 2 * M, f"an int in [0, {2 * M})", top_drop)
+    _check_floor(log_floor)
     with torch.no_grad():
         pooled = next_quantiles.permute(1, 0, 2).reshape(B, 2 * M)
-        kept = torch.sort(pooled, dim=1).values[:, : 2 * M - top_drop]
-        return rewards_n[:, None] + discount_n[:, None] * kept
+        srt = torch.sort(pooled, dim=1).values
+        if log_floor is not None:  # the smallest log-costs are the largest returns
+            return _log_cost_target(rewards_n, discount_n, srt[:, top_drop:], log_floor)
+        return rewards_n[:, None] + discount_n[:, None] * srt[:, : 2 * M - top_drop]
 
 
 def huber(delta: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
@@ -180,13 +213,18 @@ def _scalar_q(q: torch.Tensor, name: str) -> torch.Tensor:
     return q
 
 
-def td3_target(next_q: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor) -> torch.Tensor:
-    """y = R⁽ⁿ⁾ + discount · min(Q1⁻, Q2⁻), shape (B,), no gradient."""
+def td3_target(next_q: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor,
+               log_floor: Optional[float] = None) -> torch.Tensor:
+    """y = R⁽ⁿ⁾ + discount · min(Q1⁻, Q2⁻), shape (B,), no gradient (``log_floor``: the larger log-cost,
+    mapped as in the module docstring)."""
     q = _scalar_q(next_q, "next_q")
     B = q.shape[1]
     _check("rewards_n", rewards_n.shape == (B,), f"shape ({B},)", tuple(rewards_n.shape))
     _check("discount_n", discount_n.shape == (B,), f"shape ({B},)", tuple(discount_n.shape))
+    _check_floor(log_floor)
     with torch.no_grad():
+        if log_floor is not None:
+            return _log_cost_target(rewards_n, discount_n, q.max(0).values, log_floor)
         return rewards_n + discount_n * q.min(0).values
 
 

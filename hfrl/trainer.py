@@ -18,7 +18,8 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    generate the *target* actor and critic weights on the run's unique μ̃ (once per Polyak step: the targets do
    not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
-   sort, drop the top ``top_drop``) or the TD3 min-target; generate the online critic weights once,
+   sort, drop the top ``top_drop``) or the TD3 min-target (with ``critic_log_floor`` both on log-costs,
+   :mod:`hfrl.critics`, not in the paper); generate the online critic weights once,
    quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
    (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC; ``"target"``: both
@@ -411,7 +412,8 @@ class Trainer:
             a2 = self._pi(lambda y, m, gr: target.act(y, m, self._weights(tw_a), groups=gr), o2, mu, g).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
-        y = C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
+        c0 = cfg.critic_log_floor
+        y = C.tqc_target(nq, r, discount, cfg.top_drop, c0) if cfg.critic == "tqc" else C.td3_target(nq, r, discount, c0)
         with self._autocast():
             cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
             q = agent.q_values(o, act, mu, cw, groups=g)
@@ -433,7 +435,14 @@ class Trainer:
                 q = agent.q_values(o, a, mu, weights, groups=g).mean(0)
             else:
                 q = agent.q1(o, a, mu, weights, groups=g)
-        return C.actor_loss(q.to(self.dtype))
+        q = q.to(self.dtype)
+        # log-cost critics: maximise −log(K + c₀), monotone in Q, so the same maximiser at every state
+        return C.actor_loss(q if self.cfg.critic_log_floor is None else -q)
+
+    def q_of(self, out: torch.Tensor) -> torch.Tensor:
+        """Q (critic reward units) from the critics' outputs: the outputs themselves, or from log-costs."""
+        c0 = self.cfg.critic_log_floor
+        return out if c0 is None else C.q_from_log_cost(out, c0)
 
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online
@@ -463,7 +472,7 @@ class Trainer:
         self.grad_steps += 1
         self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
         self.acc["critic_n"] += 1
-        self.acc["q_mean"] += q.detach().mean().to(torch.float64)
+        self.acc["q_mean"] += self.q_of(q.detach()).mean().to(torch.float64)
         if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
             # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
             # weights from before this step's critic update; `concat` has no generated weights and sees its
@@ -522,7 +531,7 @@ class Trainer:
 
         def q_fn(obs, actions, mu_tilde):
             dt = next(agent.parameters()).dtype
-            return agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt)).mean((0, 2))
+            return self.q_of(agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt))).mean((0, 2))
 
         factor = float(self.critic_rewards(torch.ones((), dtype=self.dtype, device=self.device)))
         return evaluate.action_value_check(self.policy_for(), q_fn, case=self.cfg.case, mu=mu, gamma=self.cfg.gamma,

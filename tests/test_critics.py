@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.critics import (actor_loss, huber, nstep_returns, quantile_huber_loss, smoothed_target_action, td3_loss,
-                          td3_target, tqc_target)
+from hfrl.critics import (actor_loss, huber, nstep_returns, q_from_log_cost, quantile_huber_loss,
+                          smoothed_target_action, td3_loss, td3_target, tqc_target)
 
 
 def test_tqc_target_pools_sorts_and_drops_top_d():
@@ -30,6 +30,35 @@ def test_tqc_target_paper_sizes():
     assert y.shape == (7, 45)
     pooled = np.sort(z.permute(1, 0, 2).reshape(7, 50).numpy(), axis=1)[:, :45]
     np.testing.assert_allclose(y.numpy(), pooled)
+
+
+@pytest.mark.parametrize("c0", [1e-3, 0.5])
+def test_log_cost_targets_are_the_linear_targets_mapped(c0):
+    """Log-cost critics: with atoms θ = log(K + c₀) of cost-to-go atoms K, the TQC / TD3 targets are the linear
+    targets of Z = −K mapped the same way — TQC keeps the same atoms (the largest returns dropped are the
+    smallest costs) in the same sorted order, TD3 takes the smaller Q."""
+    g = torch.Generator().manual_seed(4)
+    k_next = torch.rand(2, 6, 5, generator=g) * torch.logspace(-6, 1, 6)[None, :, None]  # costs over 7 decades
+    cost = torch.rand(6, generator=g) * 1e-3
+    disc = torch.tensor([0.99, 0.0, 0.97, 0.99, 0.5, 0.99])
+    theta = torch.log(k_next + c0)
+    y = tqc_target(theta, -cost, disc, top_drop=3, log_floor=c0)
+    lin = tqc_target(-k_next, -cost, disc, top_drop=3)
+    assert y.shape == lin.shape == (6, 7)
+    assert (y.diff(dim=1) >= 0).all()  # still sorted, as the quantile loss's target_sorted expects
+    torch.testing.assert_close(q_from_log_cost(y, c0), lin.flip(1), rtol=1e-5, atol=1e-7 * c0)
+    torch.testing.assert_close(y[1], torch.full((7,), float(torch.log(cost[1] + c0))))  # terminal: cost only
+    k1 = k_next[..., :1]
+    torch.testing.assert_close(q_from_log_cost(td3_target(torch.log(k1 + c0), -cost, disc, log_floor=c0), c0),
+                               td3_target(-k1, -cost, disc), rtol=1e-5, atol=1e-7 * c0)
+    # an atom below log c₀ (K < 0, impossible for costs) with no cost: the target's K is clamped at 0
+    y0 = tqc_target(torch.full((2, 1, 5), float(np.log(c0 / 2))), torch.zeros(1), torch.ones(1), 0, log_floor=c0)
+    torch.testing.assert_close(y0, torch.full((1, 10), float(np.log(c0))))
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="log_floor"):
+            tqc_target(theta, -cost, disc, top_drop=3, log_floor=bad)
+        with pytest.raises(ValueError, match="log_floor"):
+            td3_target(theta[..., :1], -cost, disc, log_floor=bad)
 
 
 def test_huber_pieces():

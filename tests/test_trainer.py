@@ -454,7 +454,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
               "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
-              "actor_q", "reward_mu_weight", "early_share", "early_steps"):
+              "actor_q", "reward_mu_weight", "early_share", "early_steps", "critic_log_floor"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -467,6 +467,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(actor_q="mean")) != config_hash(cfg)
     assert config_hash(cfg.replace(reward_mu_weight="lqr")) != config_hash(cfg)
     assert config_hash(cfg.replace(early_share=0.25, early_steps=4)) != config_hash(cfg)
+    assert config_hash(cfg.replace(critic_log_floor=0.01)) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
@@ -571,6 +572,52 @@ def test_kappa_reaches_the_critic_loss():
         torch.testing.assert_close(loss, C.quantile_huber_loss(q, y, kappa=kappa))
         losses[kappa] = loss.item()
     assert losses[0.01] < 0.1 * losses[1.0]  # errors of order 1: the linear branch κ(|δ| − κ/2) is far smaller
+
+
+@pytest.mark.parametrize("critic", ["tqc", "td3"])
+def test_log_cost_critics_fit_mapped_targets_and_the_actor_minimises_the_log_cost(critic):
+    """``critic_log_floor`` c₀: the trainer's critic loss is the loss against the log-cost target built here
+    from the target networks, the actor loss is +mean of critic 1's log-costs at π(s), and a whole run through
+    ``train`` stays finite with Q (metrics' q_mean) ≤ c₀."""
+    from hfrl import critics as C
+
+    c0 = 0.05
+    res = train(_cfg(encoder="mlp", critic=critic, critic_log_floor=c0, final_test=False), progress=False)
+    assert res.run_dir.name != train(_cfg(encoder="mlp", critic=critic, final_test=False), progress=False).run_dir.name
+    for k in ("critic_loss", "actor_loss", "q_mean", "eval_mean"):
+        assert math.isfinite(res.metrics[-1][k]), k
+    assert res.metrics[-1]["q_mean"] <= c0
+    tr = res.trainer
+    b = tr.rb.sample(32, torch.Generator().manual_seed(0))
+    o, o2, mu = tr.normalize(b["obs"]), tr.normalize(b["next_obs"]), b["mu"]
+    r = tr.critic_rewards(b["reward_n"], mu)
+    assert (r <= 0).all() and (r < 0).any()
+    state = tr.gen.get_state()
+    loss, q, cw = tr.critic_loss(o, o2, b["action"], mu, r, b["discount"])
+    tr.gen.set_state(state)
+    noise = torch.randn((32, tr.env.n_actuators), generator=tr.gen)
+    with torch.no_grad():
+        tw_a, tw_c = tr.target_weights()
+        a2 = C.smoothed_target_action(tr.target.act(o2, mu, tw_a), tr.cfg.policy_noise, tr.cfg.noise_clip, noise=noise)
+        theta2 = tr.target.q_values(o2, a2, mu, tw_c)
+        k_next = torch.exp(theta2) - c0  # the target critics' cost-to-go atoms, mapped back by hand
+        if critic == "tqc":
+            kept = torch.sort(k_next.permute(1, 0, 2).reshape(32, -1), 1).values[:, tr.cfg.top_drop:]
+            y = torch.log((-r[:, None] + b["discount"][:, None] * kept).clamp_min(0) + c0)
+            want = C.quantile_huber_loss(q, y, kappa=tr.cfg.kappa)
+        else:
+            y = torch.log((-r + b["discount"] * k_next[..., 0].max(0).values).clamp_min(0) + c0)
+            want = C.td3_loss(q, y)
+    torch.testing.assert_close(loss, want, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        loss_a = tr._actor_core(o, mu, [w.layers for w in cw])
+        aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
+        a = tr._pi(lambda y_, m, gr: tr.agent.act(y_, m, aw, groups=gr), o, mu, None)
+        theta1 = tr.agent.q1(o, a, mu, cw)
+    torch.testing.assert_close(loss_a, theta1.mean())
+    with pytest.raises(ValueError, match="critic_log_floor"):
+        _cfg(critic_log_floor=0)
+    assert make_config("smoke", critic_log_floor="1").critic_log_floor == 1.0
 
 
 def test_per_env_exploration_noise_is_drawn_per_episode_and_scales_each_env():
