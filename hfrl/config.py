@@ -179,8 +179,9 @@ class TrainConfig:
     kappa: float = 1.0  # quantile-Huber threshold κ of the TQC critic loss, in critic reward units (TQC: 1)
     # None: the critics learn returns (the paper). A number c₀ > 0 (not in the paper): they learn log(K + c₀) of
     # the cost-to-go K = −Z in critic reward units (hfrl.critics), so a near-target state's Q is fitted to the
-    # same relative precision as a chaotic one's, and the actor minimises that log-cost (same maximiser per
-    # state, each state weighted by 1/(K + c₀)); κ is then in log units. c₀ bounds the zoom on small costs
+    # same relative precision as a chaotic one's, and the actor minimises log(E[K] + c₀) (the mean over the
+    # atoms, so the same maximiser per state, each state weighted by 1/(E[K] + c₀)); κ is then in log units.
+    # c₀ bounds the zoom on small costs
     critic_log_floor: Optional[float] = None
     # the case-1 symmetry group (hfrl.symmetry): "none" (the paper) | "augment" (each sampled transition moved
     # by a random element) | "equivariant" (augment, and the actor averaged over the group wherever it is used)

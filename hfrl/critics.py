@@ -17,7 +17,8 @@
   the 2M − d *smallest* pooled θ⁻ (the largest returns) and TD3 takes the larger θ⁻ (the smaller Q). A fitting
   error in θ is a relative error of K + c₀, so a state near the target (K ≪ 1) is fitted as finely, relative
   to its own cost, as a chaotic one; c₀ bounds that zoom (K ≪ c₀: θ ≈ log c₀ + K/c₀, the linear critic / c₀).
-  Q = c₀ − e^θ (:func:`q_from_log_cost`).
+  Q = c₀ − e^θ (:func:`q_from_log_cost`); the actor minimises log(E[K] + c₀) per state
+  (:func:`log_cost_actor_loss`).
 """
 
 from __future__ import annotations
@@ -233,6 +234,17 @@ def td3_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     q = _scalar_q(q, "q")
     _check("target", target.shape == (q.shape[1],), f"shape ({q.shape[1]},)", tuple(target.shape))
     return ((q - target.detach()[None]) ** 2).mean(1).sum()
+
+
+def log_cost_actor_loss(theta: torch.Tensor) -> torch.Tensor:
+    """Actor loss of log-cost critics: the batch mean of log((1/J) Σ_j e^θⱼ) = log(E[K] + c₀) over the J atoms of
+    the critics given ((B,) or (B, M) for one critic, (2, B, M) for both). Per state a monotone map of the mean
+    Q, so each state's maximiser is the linear actor's, and each state's gradient is weighted by 1/(E[K] + c₀).
+    (The mean of the θⱼ themselves would be E[log(K + c₀)], a different, risk-seeking objective.)"""
+    _check("theta", theta.dim() in (1, 2, 3), "a (B,), (B, M) or (2, B, M) tensor", tuple(theta.shape))
+    t = theta.reshape(1, -1, 1) if theta.dim() == 1 else theta[None] if theta.dim() == 2 else theta
+    atoms = t.permute(1, 0, 2).reshape(t.shape[1], -1)  # (B, critics·M)
+    return (torch.logsumexp(atoms, 1) - math.log(atoms.shape[1])).mean()
 
 
 def actor_loss(q: torch.Tensor) -> torch.Tensor:

@@ -430,14 +430,16 @@ class Trainer:
             a = self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g)
             weights = [self._weights(w) for w in cw]
             if self.cfg.actor_q == "target":  # cw are the target critics' layers (see update)
-                q = self.target.q_values(o, a, mu, weights, groups=g).mean(0)
+                q = self.target.q_values(o, a, mu, weights, groups=g)
             elif self.cfg.actor_q == "mean":
-                q = agent.q_values(o, a, mu, weights, groups=g).mean(0)
+                q = agent.q_values(o, a, mu, weights, groups=g)
             else:
                 q = agent.q1(o, a, mu, weights, groups=g)
-        q = q.to(self.dtype)
-        # log-cost critics: maximise −log(K + c₀), monotone in Q, so the same maximiser at every state
-        return C.actor_loss(q if self.cfg.critic_log_floor is None else -q)
+            if self.cfg.critic_log_floor is not None:  # log-costs: log of the mean cost over all atoms given
+                return C.log_cost_actor_loss(q.to(self.dtype))
+            if self.cfg.actor_q != "critic1":
+                q = q.mean(0)
+        return C.actor_loss(q.to(self.dtype))
 
     def q_of(self, out: torch.Tensor) -> torch.Tensor:
         """Q (critic reward units) from the critics' outputs: the outputs themselves, or from log-costs."""

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.critics import (actor_loss, huber, nstep_returns, q_from_log_cost, quantile_huber_loss,
+from hfrl.critics import (actor_loss, huber, log_cost_actor_loss, nstep_returns, q_from_log_cost, quantile_huber_loss,
                           smoothed_target_action, td3_loss, td3_target, tqc_target)
 
 
@@ -59,6 +59,22 @@ def test_log_cost_targets_are_the_linear_targets_mapped(c0):
             tqc_target(theta, -cost, disc, top_drop=3, log_floor=bad)
         with pytest.raises(ValueError, match="log_floor"):
             td3_target(theta[..., :1], -cost, disc, log_floor=bad)
+
+
+def test_log_cost_actor_loss_is_the_log_of_the_mean_cost_per_state():
+    """log(E[K] + c₀) per state over the atoms given, batch-averaged: by hand, and against the costs' own mean
+    (not the mean of the log-costs, which a wide atom spread would pull down)."""
+    torch.testing.assert_close(log_cost_actor_loss(torch.log(torch.tensor([[1.0, 3.0], [4.0, 4.0]]))),
+                               torch.tensor((np.log(2.0) + np.log(4.0)) / 2, dtype=torch.float32))
+    g = torch.Generator().manual_seed(5)
+    c0, k = 0.01, torch.rand(2, 7, 5, generator=g, dtype=torch.float64) * torch.logspace(-5, 0, 7, dtype=torch.float64)[None, :, None]
+    theta = torch.log(k + c0)
+    torch.testing.assert_close(log_cost_actor_loss(theta), torch.log(k.mean((0, 2)) + c0).mean())
+    torch.testing.assert_close(log_cost_actor_loss(theta[0]), torch.log(k[0].mean(1) + c0).mean())
+    torch.testing.assert_close(log_cost_actor_loss(theta[0, :, 0]), theta[0, :, 0].mean())
+    assert log_cost_actor_loss(theta) > theta.mean()  # Jensen: the mean of the logs is the smaller, other objective
+    with pytest.raises(ValueError, match="theta"):
+        log_cost_actor_loss(theta[None])
 
 
 def test_huber_pieces():

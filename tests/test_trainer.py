@@ -577,7 +577,8 @@ def test_kappa_reaches_the_critic_loss():
 @pytest.mark.parametrize("critic", ["tqc", "td3"])
 def test_log_cost_critics_fit_mapped_targets_and_the_actor_minimises_the_log_cost(critic):
     """``critic_log_floor`` c₀: the trainer's critic loss is the loss against the log-cost target built here
-    from the target networks, the actor loss is +mean of critic 1's log-costs at π(s), and a whole run through
+    from the target networks, the actor loss is the mean over states of log(mean of e^θ over critic 1's atoms)
+    at π(s), and a whole run through
     ``train`` stays finite with Q (metrics' q_mean) ≤ c₀."""
     from hfrl import critics as C
 
@@ -614,7 +615,7 @@ def test_log_cost_critics_fit_mapped_targets_and_the_actor_minimises_the_log_cos
         aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
         a = tr._pi(lambda y_, m, gr: tr.agent.act(y_, m, aw, groups=gr), o, mu, None)
         theta1 = tr.agent.q1(o, a, mu, cw)
-    torch.testing.assert_close(loss_a, theta1.mean())
+    torch.testing.assert_close(loss_a, (torch.log(torch.exp(theta1).mean(-1))).mean())  # log of each state's mean
     with pytest.raises(ValueError, match="critic_log_floor"):
         _cfg(critic_log_floor=0)
     assert make_config("smoke", critic_log_floor="1").critic_log_floor == 1.0
