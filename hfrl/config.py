@@ -449,7 +449,7 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Two CPU cores, one torch thread per run (2 threads on a shared 2-core machine were measured 50× slower:
     # oversubscription); a hypernetwork run takes 12–14 min two side by side (AMD EPYC, session 22), `concat` ≈ 2.
     # Small hypernetworks (z of 64 entries), the paper's target hidden width 256.
-    # Measured departures from Table 4 (issue 4; README "What we tried", test means over the 9 test μ):
+    # Measured departures from Table 4 (issue 4; docs/what-we-tried.md, test means over the 9 test μ):
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
     #   (≈ 0.5 × raw): Adam moves the critic by amounts that do not scale with the rewards, so tiny rewards
     #   left the controlled-state values in its noise (concat −3.29 → −0.90, plain TD3 −0.68 → −0.54);
@@ -490,19 +490,21 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Also kept (session 14): γ 0.99 (0.995: every per-μ gap within 0.0005) and actor_q "critic1" ("mean", TQC's
     #   objective, gains 0.0003-0.0010 for every policy; adopting it means retraining all 24 cpu runs).
     #   Session 15: actor_q "target" (the Polyak-averaged critics): 4 seeds concat −0.4846 → −0.4842, mlp −0.4860 →
-    #   −0.4869, and concat 0.05-0.06 worse in cases 2-3 (README "What we tried").
+    #   −0.4869, and concat 0.05-0.06 worse in cases 2-3 (docs/what-we-tried.md).
     #   Session 16: exploration 0.5 with plain critics — concat, or a generated actor with plain_part "critics" —
     #   is level with LQR at 8 (concat, mlp; worse at μ = 0) or all 9 (fourier, kan) test μ over four seeds, but
     #   the generated critics do not gain from it (session 9), so the profile, whose encoders generate their
     #   critics as the paper's do, keeps 0.3.
     #   Session 17: on the wide test (sweep.wide_test, 64 states per μ) those are worse than LQR at 5-6 of 9 μ, and
     #   this profile's policies at 7-9; for concat at exploration 0.5, lr 1.5e-4, 2 × the env steps and a buffer of
-    #   1e5 or 4e5 were all worse (README "What we tried"). agent_kwargs.critic_hidden_layers 2 (deeper critics,
+    #   1e5 or 4e5 were all worse (docs/what-we-tried.md). agent_kwargs.critic_hidden_layers 2 (deeper critics,
     #   generated or plain) took the mlp hypernetwork above LQR on the mean of both tests (seeds 0 / 1: wide-test
     #   gap −0.0066 → +0.0009; final test −0.4866 / −0.4859 → −0.4808 / −0.4803) at ≈ 19 min a run.
     #   Session 22: early_share 0.25 (a quarter of each batch from the episodes' first 25 control steps) moved the
     #   mlp hypernetwork's gain to the outer μ (+0.001 at |μ| ≥ 0.225) and cost the inner μ 0.0001-0.0005
     #   (seeds 0 / 1, wide test), so sampling stays uniform.
+    #   Session 23: log-cost critics (critic_log_floor 0.01 / 1) were worse at every μ (mlp seeds 0 / 1, wide-test
+    #   mean gap +0.0016 → −0.0017 / −0.0021, the steady state 5-51·10⁻⁴ below LQR), so the critics learn returns.
     # * critic_hidden_layers 2 (session 18; Table 5 has one hidden layer per critic): two hidden layers of 256 in
     #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): mlp
     #   +0.0002, fourier −0.0001, kan +0.0005, concat −0.0039; with one layer −0.0062, −0.0073, −0.0067, −0.0045. It
@@ -510,13 +512,13 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   generated critic, so the parameter counts are no longer Table 5's (the paper profile keeps 1).
     # * explore_noise 0.5 (session 20; 0.3 before): with the deeper critics it took the wide-test gap of mlp from
     #   +0.0002 to +0.0015 (4 seeds, nowhere worse than LQR beyond 2 SE), fourier / kan to +0.0009 / +0.0013
-    #   (session 18, README "What we tried"). Exploration 0.7, 3-layer critics, B 512, n-step 3 and less target
+    #   (session 18, docs/what-we-tried.md). Exploration 0.7, 3-layer critics, B 512, n-step 3 and less target
     #   smoothing did not go further (session 19). Notebook 03's 16 runs were retrained with it in session 20.
     # * 288k env steps instead of 384k (session 22; 4500 updates): the cosine schedule anneals sooner, and a
     #   hypernetwork run takes 12-14 min two side by side instead of 18-23 (issue 4 asks ≤ 15). mlp four seeds on
     #   the wide test: mean gap to LQR +0.0015 → +0.0012; 576k (1.5 ×) was clearly worse (−0.0012, evals drifting
     #   after 320-352k while the lr was still high). Sharing the critics' hidden layer (critic_shared_hidden) was
-    #   as fast but cost 0.0008 (session 21, README "What we tried").
+    #   as fast but cost 0.0008 (session 21, docs/what-we-tried.md).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

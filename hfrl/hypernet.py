@@ -105,7 +105,7 @@ class HyperConfig:
     actor_out: str = "softsign"  # actor output squashing: "softsign" (paper, Algorithm 1) or "tanh"
     # hidden-layer activation of the generated actor and critics (and of concat's MLPs): "relu" (paper eq. for
     # h_ℓ) or "silu", smooth — a piecewise-linear critic resolves the nearly quadratic Q of this regulator
-    # problem coarsely (plain TD3 test means, 3 seeds: ReLU −0.68, SiLU −0.53; README "What we tried")
+    # problem coarsely (plain TD3 test means, 3 seeds: ReLU −0.68, SiLU −0.53; docs/what-we-tried.md)
     hidden_act: str = "relu"
     concat_mu_scale: float = 1.0 / MU_TILDE_STD  # concat only: μ̃ enters its MLPs as μ̃ · this (unit std)
     # share ρ of the generated W_ℓ's init std that depends on μ̃. 1 (paper): the W heads' biases start at 0, so

@@ -15,7 +15,7 @@ truncation or a complete window and ``0`` after a termination (instability); the
 With ``early_steps`` set, each slot also stores the transition's age (control steps since its episode
 began, 0 for the first) and :meth:`NStepReplay.sample` can draw a share of the batch among the windows whose
 first transition is younger than ``early_steps`` (``early=k``): the episode's transient, where the policies
-lose to LQR at the inner μ (README "What we tried", sessions 19 and 22). Not in the paper.
+lose to LQR at the inner μ (docs/what-we-tried.md, sessions 19 and 22). Not in the paper.
 
 Nothing non-finite is ever stored: :meth:`NStepReplay.add` raises ValueError on the host check (every
 ``check_every`` adds: 1 on CPU; on CUDA, default 64, non-finite entries are written as 0 meanwhile and

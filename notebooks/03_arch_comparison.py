@@ -31,7 +31,7 @@
 # change of the profile moved one seed by 0.006 (session 15), so two seeds cannot separate differences of
 # 0.001–0.002, the size of everything left between the policies and LQR; `smoke` = CI.
 #
-# The `cpu` profile departs from Table 4 in measured places (README "What we tried"; `hfrl/config.py` lists
+# The `cpu` profile departs from Table 4 in measured places (docs/what-we-tried.md; `hfrl/config.py` lists
 # each with its figure). The critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`)
 # instead of the reward divided by the running return std (≈ 0.5 × raw here), which left the values of
 # controlled states inside the critic's optimiser noise. GS 1 with B 256 over twice the env steps replaces
@@ -76,13 +76,13 @@
 # hypernetwork run takes ≈ 17–25 min instead of ≈ 10 (two side by side, depending on the machine).
 # Since session 20 the exploration noise is 0.5 (`explore_noise`; 0.3 before). With the deeper critics it took
 # the wide-test mean gap of the MLP hypernetwork from +0.0002 to +0.0015 and of Fourier / KAN by about as much
-# (four seeds each, session 18, README "What we tried"); 0.7, three-layer critics, batch 512, 3-step returns
+# (four seeds each, session 18, docs/what-we-tried.md); 0.7, three-layer critics, batch 512, 3-step returns
 # and less target smoothing did not go further (session 19).
 # Since session 22 a run is 288,000 env steps (`total_env_steps`; 384,000 before): the cosine schedule anneals
 # sooner, a hypernetwork run takes 12–14 min instead of 18–23 (two side by side; issue 4 asks ≤ 15 min per run),
 # and the wide-test mean gaps to LQR moved +0.0015 → +0.0012 (MLP), +0.0009 → +0.0004 (Fourier), +0.0013 →
 # +0.0011 (KAN), −0.0010 → −0.0004 (`concat`), four seeds each: the hypernetworks lost some of their lead at the
-# outer μ and none at the inner ones. 1.5 × the steps was clearly worse (README "What we tried", session 21).
+# outer μ and none at the inner ones. 1.5 × the steps was clearly worse (docs/what-we-tried.md, session 21).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 
 # %% tags=["parameters"]
