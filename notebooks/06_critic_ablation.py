@@ -45,6 +45,7 @@ slurm_partition = None
 slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
+wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 
 # %%
 import matplotlib.pyplot as plt
@@ -53,6 +54,7 @@ import pandas as pd
 
 from hfrl import plots, sweep
 from hfrl.config import figures_dir, make_config, resolve_profile
+from hfrl.evaluate import WIDE_EPISODES
 from hfrl.runs import atomic_write
 
 profile = resolve_profile(profile)
@@ -81,14 +83,22 @@ table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 
 # %% [markdown]
 # ## Test returns per variant
-# The test mean per seed, its mean over seeds, and the paired comparison with LQR, counted over the 9 test μ.
-# The uncontrolled flow and LQR are the reference rows.
+# The test mean per seed (the final test), its mean over seeds, and the paired comparison with LQR, counted over
+# the 9 test μ. As in notebook 03 the counts and the mean gap come from the *wide test* (`sweep.wide_test`:
+# 64 fresh initial states per μ, the same for every policy and LQR, cached in each run folder): the final
+# test's 4 states per μ cannot resolve the gaps that are left. The uncontrolled flow and LQR are the
+# reference rows.
 
 # %%
 done = table[table["status"] == "complete"]
 loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each test.json read once
 tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
-paired = sweep.paired_lqr_gaps(tests, baselines["lqr"])
+paired_final = sweep.paired_lqr_gaps(tests, baselines["lqr"])
+wide_E = int(wide_episodes or (2 if profile == "smoke" else WIDE_EPISODES))
+wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
+wide = {name: [sweep.wide_test(c, episodes_per_mu=wide_E) for c, (n, t) in zip(configs, loaded) if n == name and t is not None]
+        for name in labels}
+paired = sweep.paired_lqr_gaps(wide, wide_lqr)
 summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 summary["test_mean_per_seed"] = [" / ".join(f"{v:.4f}" for v in done.loc[done["policy"] == p, "test_mean"])
                                  for p in summary["policy"]]
@@ -107,27 +117,30 @@ print(plots.save_table(summary[[c for c in cols if c in summary]], f"06_critic_a
 
 # %% [markdown]
 # ## Per-μ gap to LQR, one panel per encoder
-# Test return minus LQR's at each μ (above 0 = better than LQR), mean over seeds; the band is the range over
-# seeds. `concat` is drawn in every panel.
+# Wide-test return minus LQR's at each μ (above 0 = better than LQR, the same 64 states per μ for both), mean
+# over seeds; the band is the range over seeds. `concat` is drawn in every panel.
 
 # %%
 fig, axes = plt.subplots(1, len(encoders), figsize=(6.5 * len(encoders), 4.2), squeeze=False)
 for ax, e in zip(axes[0], encoders):
     names = [n for n in labels if n == e or n.startswith(f"{e} ") or n.endswith(f" {e} critics")] + \
             (["concat"] if include_concat else [])
-    plots.test_profile(ax, {n: tests[n] for n in names}, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"],
-                       title=f"{e}: test return − LQR's")
+    plots.test_profile(ax, {n: wide[n] for n in names}, {"lqr": wide_lqr}, relative_to=wide_lqr,
+                       title=f"{e}: wide-test return − LQR's")
     ax.legend(fontsize=7)
 fig.suptitle(f"Hypernetwork actor vs critics, case {case}, {critic.upper()}, GS {gs}, profile {profile}", y=1.03)
 plots.save(fig, f"06_critic_ablation_case{case}_{profile}")
 
 # %% [markdown]
-# ## Paired per-μ table and verdict
-# Computed from the runs above, not written by hand.
+# ## Paired per-μ tables and verdict
+# Computed from the runs above, not written by hand: the wide test's pairing (what the verdict counts), then
+# the final test's 4 states per μ.
 
 # %%
 if not paired.empty:
-    print(plots.save_table(sweep.paired_wide(paired, labels), f"06_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired, labels), f"06_lqr_paired_wide_case{case}_{profile}"))
+if not paired_final.empty:
+    print(plots.save_table(sweep.paired_wide(paired_final, labels), f"06_lqr_paired_case{case}_{profile}"))
 text = sweep.verdict(table, baselines, policy_col="policy", paired=paired)
 means = done.groupby("policy")["test_mean"].mean()
 for e in encoders:
