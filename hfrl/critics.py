@@ -74,7 +74,8 @@ def _log_cost_target(rewards_n: torch.Tensor, discount_n: torch.Tensor, next_the
     """log(max(0, −R⁽ⁿ⁾ + discount · (e^θ⁻ − c₀)) + c₀), broadcast over θ⁻'s trailing atom axis if any."""
     if next_theta.dim() == 2:
         rewards_n, discount_n = rewards_n[:, None], discount_n[:, None]
-    cost_to_go = -rewards_n + discount_n * (next_theta.exp() - log_floor)
+    # θ⁻ ≤ 80 keeps e^θ⁻ finite in float32 (overflow at 88.7; a cost-to-go of e^80 is already absurd)
+    cost_to_go = -rewards_n + discount_n * (next_theta.clamp(max=80.0).exp() - log_floor)
     return torch.log(cost_to_go.clamp_min(0.0) + log_floor)  # K ≥ 0: rewards are costs; e^θ⁻ − c₀ ≥ −c₀
 
 

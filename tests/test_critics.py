@@ -54,6 +54,8 @@ def test_log_cost_targets_are_the_linear_targets_mapped(c0):
     # an atom below log c₀ (K < 0, impossible for costs) with no cost: the target's K is clamped at 0
     y0 = tqc_target(torch.full((2, 1, 5), float(np.log(c0 / 2))), torch.zeros(1), torch.ones(1), 0, log_floor=c0)
     torch.testing.assert_close(y0, torch.full((1, 10), float(np.log(c0))))
+    # a diverged atom stays finite in float32 (e^θ would overflow above 88.7)
+    assert torch.isfinite(tqc_target(torch.full((2, 1, 5), 200.0), -torch.ones(1), torch.ones(1), 0, log_floor=c0)).all()
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="log_floor"):
             tqc_target(theta, -cost, disc, top_drop=3, log_floor=bad)
