@@ -447,7 +447,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     # Table 4 exactly: 1024 envs, B = 32768, buffer 4e6, 7.5e6 env steps, GS 2 (the Table 3 setting).
     "paper": dict(device="auto"),
     # Two CPU cores, one torch thread per run (2 threads on a shared 2-core machine were measured 50× slower:
-    # oversubscription); a hypernetwork run takes 12–14 min two side by side (AMD EPYC, session 22), `concat` ≈ 2.
+    # oversubscription); a hypernetwork run takes 12–14 min two side by side (AMD EPYC, session 22; 8–9 min on a
+    # quieter day in session 23), `concat` ≈ 2.
     # Small hypernetworks (z of 64 entries), the paper's target hidden width 256.
     # Measured departures from Table 4 (issue 4; docs/what-we-tried.md, test means over the 9 test μ):
     # * critics see 10 × the raw reward (reward_scale "none", reward_gain 10) instead of ÷ the return std
