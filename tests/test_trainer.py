@@ -584,7 +584,7 @@ def test_log_cost_critics_fit_mapped_targets_and_the_actor_minimises_the_log_cos
 
     c0 = 0.05
     res = train(_cfg(encoder="mlp", critic=critic, critic_log_floor=c0, final_test=False), progress=False)
-    assert res.run_dir.name != train(_cfg(encoder="mlp", critic=critic, final_test=False), progress=False).run_dir.name
+    assert res.run_dir.name != runs.run_name(_cfg(encoder="mlp", critic=critic, final_test=False))
     for k in ("critic_loss", "actor_loss", "q_mean", "eval_mean"):
         assert math.isfinite(res.metrics[-1][k]), k
     assert res.metrics[-1]["q_mean"] <= c0
