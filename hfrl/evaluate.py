@@ -30,6 +30,9 @@ their actor without exploration noise).
 * :func:`handover_returns` — episodes in which one controller acts for the first k control steps and another
   for the rest (e.g. the policy, then LQR): which controller's actions are better in which phase, counting
   what an action costs or gains later in the episode, which :func:`phase_returns` cannot.
+* :func:`planned_returns` — an open-loop optimum with the exact model (a planner, not a policy): the first
+  control steps' actions optimised through the differentiable solver, LQR after them — how much better than
+  LQR any controller could do from the same initial states.
 * :func:`action_value_check` — near the target, the true change of Q^π (by simulation) when one action moves,
   against a critic's estimate of it: whether the critics can see what separates a policy from LQR.
 * :func:`fixed_point` — where a policy holds the flow at μ (its closed-loop steady state): the cost per step
@@ -68,7 +71,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 N_EVAL_EPISODES: int = 10
 
 __all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
-           "handover_returns", "action_value_check", "fixed_point", "ring_modes",
+           "handover_returns", "planned_returns", "action_value_check", "fixed_point", "ring_modes",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "WIDE_SEED", "WIDE_EPISODES", "DENSE_MU",
            "N_EVAL_EPISODES"]
 
@@ -225,6 +228,125 @@ def handover_returns(first_for: PolicyFor, then_for: PolicyFor, switch_steps: Se
         out["returns"].append(res["returns"].tolist())
         out["mean"].append(res["mean"])
     return out
+
+
+def planned_returns(init_for: PolicyFor, *, case: int = 1, mu_values: Sequence[float] = MU_TEST,
+                    episodes_per_mu: int = 4, seed: int = TEST_SEED, plan_steps: int = 40, iters: int = 100,
+                    lr: float = 0.02, grad_steps: int | None = None, device: torch.device | str = "cpu",
+                    episode_steps: int = 250, env_kwargs: dict | None = None, progress: bool = False) -> dict:
+    """How much better than the feedback controllers could *any* controller do from these initial states?
+
+    A planner with the exact model and the initial state in hand — not a policy (it sees the whole future), a
+    reference for the headroom above LQR. From each initial state of :func:`evaluate_policy` with these
+    arguments (the same env, seed and μ-major layout, so the states :func:`final_test` uses by default), the
+    first ``plan_steps`` actions are optimised by projected Adam (``lr``, ``iters`` steps, each action clipped
+    back to [−1, 1] after a step) to maximise the episode's return, with :class:`~hfrl.baselines.LQR` acting from
+    step ``plan_steps`` on. The gradient is back-propagated through the solver's own ETDRK4 steps in float64
+    (:class:`~hfrl.ks.KuramotoSivashinsky`, FFT backend) over the first ``grad_steps`` control steps (default
+    ``plan_steps`` + 60: by then LQR holds the flow near its fixed point and the later rewards hardly depend on
+    the plan); every iteration scores the whole episode. The plan starts from the actions ``init_for``'s
+    controller takes, so the optimum found is local and its gain a lower bound. Each episode keeps its best plan
+    over the iterations (the return is a sum over episodes and Adam is element-wise, so episodes are optimised
+    independently). The best plans are then replayed open-loop in the evaluation env itself, LQR after them:
+    ``returns`` are the env's own returns, on the float path every other controller's are.
+
+    Returns plain lists: ``{"mu", "plan_steps", "iters", "lr", "grad_steps", "returns": [μ][episode] (optimised
+    plan), "start_returns": [μ][episode] (the initial plan replayed the same way), "model_returns":
+    [μ][episode] (the planner's float64 value of its best plan; ≈ ``returns``), "history": [iteration] (the
+    mean over episodes of the best model return found so far), "mean", "start_mean"}``. About a second per iteration per few dozen episodes on one CPU core.
+    """
+    _check_policy_for(init_for)
+    mus = _check_mu_list("mu_values", mu_values)
+    E = _check_int("episodes_per_mu", episodes_per_mu)
+    T = _check_int("episode_steps", episode_steps)
+    P = _check_int("plan_steps", plan_steps)
+    if P > T:
+        raise ValueError(f"plan_steps must be at most episode_steps={T}, got {P}")
+    G = _check_int("grad_steps", min(T, P + 60) if grad_steps is None else grad_steps)
+    if not P <= G <= T:
+        raise ValueError(f"grad_steps must lie in [plan_steps={P}, episode_steps={T}], got {grad_steps!r}")
+    n_iter = _check_int("iters", iters, lo=0)
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr must be a positive finite number, got {lr!r}")
+    seed = _check_int("seed", seed, lo=0)
+    kw = _check_env_kwargs(env_kwargs)
+    mu_env = torch.tensor(mus, dtype=torch.float64).repeat_interleave(E)
+    common = dict(num_envs=len(mu_env), case=case, mu=mu_env, device=device, seed=seed, staggered=False,
+                  episode_steps=T)
+    env = KSControlEnv(**common, **kw)
+    env.reset(seed=seed)  # evaluate_policy's initial states
+    # the planner's model: the same env in float64 on the FFT backend (no in-place GEMM tricks to differentiate)
+    model = KSControlEnv(**common, **{**kw, "dtype": torch.float64, "backend": "fft", "compile": False})
+    model.reset(seed=seed)
+    v0 = env.v.to(torch.float64)
+    ks, tail = model.ks, LQR().policy_for(model)
+
+    def step(v, u):
+        v = ks.step_spectral(v, model.forcing_spectral(model.mu, u), model.substeps, mean=model.mean)
+        return v, model.reward(ks.to_physical(v), u)
+
+    def episode_return(plan):
+        v, R = v0, torch.zeros(len(mu_env), dtype=torch.float64, device=v0.device)
+        for k in range(G):
+            v, r = step(v, plan[k] if k < P else tail(ks.to_physical(v)))
+            R = R + r
+        with torch.no_grad():  # the rest of the episode: scored, not differentiated
+            Rt = torch.zeros_like(R)
+            for _ in range(G, T):
+                v, r = step(v, tail(ks.to_physical(v)))
+                Rt = Rt + r
+        return R, Rt
+
+    with torch.no_grad():  # the initial plan: the actions init_for's controller takes in the model
+        pol, v, us = init_for(model), v0, []
+        for _ in range(P):
+            us.append(pol(ks.to_physical(v)).to(torch.float64).clamp(-1.0, 1.0))
+            v, _ = step(v, us[-1])
+    plan = torch.stack(us).requires_grad_(True)  # (P, episodes, actuators)
+    start = plan.detach().clone()
+    best, best_R = start.clone(), torch.full((len(mu_env),), -math.inf, dtype=torch.float64, device=start.device)
+    opt = torch.optim.Adam([plan], lr=float(lr))
+    history, bar = [], None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n_iter + 1, desc="plan", unit="iter")
+    for it in range(n_iter + 1):  # the last pass only scores the final plan
+        R, Rt = episode_return(plan)
+        total = R.detach() + Rt
+        better = total > best_R  # False for a non-finite return: such a plan is never kept
+        best_R = torch.where(better, total, best_R)
+        best = torch.where(better[None, :, None], plan.detach(), best)
+        history.append(float(best_R.mean()))
+        if it < n_iter:
+            opt.zero_grad()
+            (-R.sum()).backward()
+            opt.step()
+            with torch.no_grad():  # the projection onto the admissible set; a blown-up step restarts from the best
+                plan.clamp_(-1.0, 1.0)
+                bad = ~torch.isfinite(plan)
+                plan[bad] = best[bad]
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(best=f"{history[-1]:.5f}")
+    if bar is not None:
+        bar.close()
+
+    def replay(actions):
+        def policy_for(e):
+            lqr, k = LQR().policy_for(e), [0]
+
+            def policy(obs):
+                u = actions[k[0]].to(dtype=obs.dtype, device=obs.device) if k[0] < P else lqr(obs)
+                k[0] += 1
+                return u
+            return policy
+        return evaluate_policy(policy_for, case=case, mu_values=mus, episodes_per_mu=E, seed=seed, device=device,
+                               episode_steps=T, env_kwargs=kw)["returns"]
+
+    R_plan, R_start = replay(best), replay(start)
+    return {"mu": mus, "plan_steps": P, "iters": n_iter, "lr": float(lr), "grad_steps": G, "returns": R_plan.tolist(),
+            "start_returns": R_start.tolist(), "model_returns": best_R.cpu().reshape(len(mus), E).tolist(),
+            "history": history, "mean": float(R_plan.mean()), "start_mean": float(R_start.mean())}
 
 
 def periodic_eval_mu(n_episodes: int = N_EVAL_EPISODES, mu_grid: Sequence[float] = MU_TRAIN) -> list[float]:

@@ -302,6 +302,59 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
                                                  env_kwargs=cfg.env_settings, device="cpu"), force)
 
 
+def planned_test(cfg: TrainConfig, init: str = "lqr", plan_steps: int = 40, iters: int = 300, lr: float = 0.02,
+                 force: bool = False, progress: bool = False, run_dir: Optional[Any] = None) -> Dict[str, Any]:
+    """:func:`hfrl.evaluate.planned_returns` on the run's final-test states (``test_episodes`` per μ from
+    ``TEST_SEED``, so it pairs with ``test.json`` and :func:`baseline_results`): the first ``plan_steps``
+    actions optimised through the differentiable solver, LQR after them, starting from LQR's actions
+    (``init="lqr"``, cached under ``runs/baselines/``) or the run's final policy's (``"trained"``, cached in
+    the run folder). A planner, not a policy: the headroom above LQR that any controller could reach. Minutes
+    on a CPU for the ``cpu`` profile's 36 episodes, so cached."""
+    from .evaluate import planned_returns
+
+    tag = f"P{int(plan_steps)}_I{int(iters)}_lr{float(lr):g}"
+    if init == "trained":
+        store = runs.RunStore(runs.run_dir_for(cfg) if run_dir is None else run_dir)
+        if not store.is_complete_for(cfg):
+            raise FileNotFoundError(f"run {store.path} is not complete; train it first (run_sweep)")
+        path = store.path / f"planned_{tag}.json"
+    elif init == "lqr":
+        path = runs.runs_root() / "baselines" / f"planned_lqr_case{cfg.case}_{_protocol_key(cfg)}_{tag}.json"
+    else:
+        raise ValueError(f"init must be 'lqr' or 'trained', got {init!r}")
+    return _cached_json(path, lambda: planned_returns(_policy_for(cfg, init, run_dir), case=cfg.case,
+                                                      episodes_per_mu=cfg.test_episodes, plan_steps=plan_steps,
+                                                      iters=iters, lr=lr, episode_steps=cfg.episode_steps,
+                                                      env_kwargs=cfg.env_settings, progress=progress), force)
+
+
+def headroom_table(planned: Mapping[str, Any], tests: Mapping[str, Sequence[Mapping[str, Any]]],
+                   lqr: Mapping[str, Any]):
+    """Per test μ: LQR's final-test return, the planner's (:func:`planned_test`) and each policy's (mean over its
+    seeds' ``test.json``), as gains above LQR on the same initial states, and the share of the planner's gain each
+    policy reaches (``share_<policy>`` = policy gain / planner gain; 1 = as good as the plan, < 0 = below LQR).
+    A tidy DataFrame sorted by μ, plus a ``mean`` row over the 9 μ."""
+    import pandas as pd
+
+    mus = [float(m) for m in lqr["test_mu"]]
+    if [float(m) for m in planned["mu"]] != mus:
+        raise ValueError(f"planned and lqr must be on the same test μ, got {planned['mu']} and {mus}")
+    base = np.asarray(lqr["returns"], dtype=np.float64).mean(1)
+    plan = np.asarray(planned["returns"], dtype=np.float64).mean(1)
+    df = pd.DataFrame({"mu": mus, "lqr": base, "planned_gain": plan - base})
+    for name, ts in tests.items():
+        if not ts:
+            continue
+        gain = np.mean([np.asarray(t["returns"], dtype=np.float64).mean(1) for t in ts], 0) - base
+        df[f"gain_{name}"] = gain
+        df[f"share_{name}"] = gain / df.planned_gain
+    df = df.sort_values("mu").reset_index(drop=True)
+    mean = df.drop(columns="mu").mean().to_dict()
+    for c in [c for c in df.columns if c.startswith("share_")]:  # the share of the mean gain, not a mean of shares
+        mean[c] = mean["gain_" + c[len("share_"):]] / mean["planned_gain"]
+    return pd.concat([df, pd.DataFrame([{"mu": "mean", **mean}])], ignore_index=True)
+
+
 def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_from: Optional[int] = None,
             policy: str = "trained") -> Dict[str, Any]:
     """Heatmap rollout (paper §2.4: T_heat control steps, control switched on at ``control_from``) of the run's

@@ -223,6 +223,38 @@ def test_handover_returns_switch_controllers_at_step_k():
             ev.handover_returns(const, Uncontrolled().policy_for, bad, **kw)
 
 
+def test_planned_returns_replays_its_start_and_improves_on_it():
+    """The planner (evaluate.planned_returns) starts from LQR's own actions, so with no iterations its replayed
+    plan returns what LQR returns; a few projected-Adam steps through the differentiable solver raise every
+    episode's return (a wrong gradient sign or a model that differs from the env would not), the float64 model
+    agrees with the env's replay, the plan stays admissible, and bad arguments are refused by name."""
+    kw = dict(case=1, mu_values=[0.0, -0.25], episodes_per_mu=2, seed=5, episode_steps=40, plan_steps=8)
+    lqr = evaluate_policy(LQR().policy_for, case=1, mu_values=kw["mu_values"], episodes_per_mu=2, seed=5,
+                          episode_steps=40)["returns"].numpy()
+    zero = ev.planned_returns(LQR().policy_for, iters=0, **kw)
+    assert zero["returns"] == zero["start_returns"] and zero["grad_steps"] == 40 and len(zero["history"]) == 1
+    np.testing.assert_allclose(zero["start_returns"], lqr, rtol=1e-5, atol=0)
+    np.testing.assert_allclose(zero["model_returns"], lqr, rtol=1e-5, atol=0)
+    res = ev.planned_returns(LQR().policy_for, iters=6, lr=0.02, **kw)
+    start, plan = np.asarray(res["start_returns"]), np.asarray(res["returns"])
+    np.testing.assert_allclose(start, zero["start_returns"], rtol=0, atol=0)
+    np.testing.assert_allclose(res["model_returns"], plan, rtol=1e-5, atol=0)
+    assert (plan > start).all() and res["mean"] > res["start_mean"]
+    assert np.all(np.diff(res["history"]) >= 0) and res["history"][-1] == pytest.approx(plan.mean(), rel=1e-5)
+    # a short gradient horizon still scores the whole episode (the rest of it runs without autograd)
+    short = ev.planned_returns(LQR().policy_for, iters=2, grad_steps=12, **kw)
+    np.testing.assert_allclose(short["model_returns"], short["returns"], rtol=1e-5, atol=0)
+    assert (np.asarray(short["returns"]) >= start - 1e-7).all()
+    # case 2 (tracking a reference): the planner gains there too
+    c2 = ev.planned_returns(LQR().policy_for, iters=3, **{**kw, "case": 2, "mu_values": [0.1]})
+    assert c2["mean"] > c2["start_mean"]
+    for bad, match in ((dict(plan_steps=0), "plan_steps"), (dict(plan_steps=41), "plan_steps"),
+                       (dict(grad_steps=5), "grad_steps"), (dict(grad_steps=41), "grad_steps"),
+                       (dict(lr=0.0), "lr"), (dict(lr=float("nan")), "lr"), (dict(iters=-1), "iters")):
+        with pytest.raises(ValueError, match=match):
+            ev.planned_returns(LQR().policy_for, **{**kw, "iters": 0, **bad})
+
+
 def test_action_value_check_against_lqr_optimality():
     """Ground-truth bookkeeping of evaluate.action_value_check, from control theory: with LQR as the policy the
     closed loop settles at the cost-optimal steady state (μ = 0: y = 0, u = 0), so moving the first action

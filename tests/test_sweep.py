@@ -226,6 +226,44 @@ def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_
     assert not store.wide_test_path(E, evaluate.WIDE_SEED).exists()
 
 
+def test_planned_test_is_cached_on_the_final_test_states_and_headroom_table_by_hand(runs_dir, monkeypatch):
+    """``planned_test`` runs the planner on the run's final-test protocol (its start replays LQR's cached
+    test exactly, up to the float64 model), caches under runs/baselines/ (a second call plans nothing), and
+    ``headroom_table`` gives gains above LQR and shares of the planner's gain, checked by hand."""
+    from hfrl import evaluate
+
+    cfg = make_config("smoke", encoder="concat", **TINY)
+    res = sweep.planned_test(cfg, plan_steps=3, iters=2)
+    lqr = sweep.baseline_results(cfg, names=("lqr",))["lqr"]
+    assert res["mu"] == lqr["test_mu"] and np.shape(res["returns"]) == np.shape(lqr["returns"])
+    np.testing.assert_allclose(res["start_returns"], lqr["returns"], rtol=1e-5, atol=0)
+    assert res["mean"] > res["start_mean"]
+    assert len(list((runs_dir / "baselines").glob("planned_lqr_case1_*_P3_I2_lr0.02.json"))) == 1
+
+    def replanned(*args, **kwargs):
+        raise AssertionError("replanned")
+
+    monkeypatch.setattr(evaluate, "planned_returns", replanned)
+    assert sweep.planned_test(cfg, plan_steps=3, iters=2) == res
+    with pytest.raises(AssertionError, match="replanned"):
+        sweep.planned_test(cfg, plan_steps=3, iters=3)  # other planner settings: another file
+    with pytest.raises(FileNotFoundError, match="not complete"):
+        sweep.planned_test(cfg, init="trained")
+    with pytest.raises(ValueError, match="init must be"):
+        sweep.planned_test(cfg, init="optimal")
+    # by hand: LQR −1 / −2 at μ = 0 / 0.1, the planner −0.5 / −1.5, a policy (two seeds) −0.75 / −2.25
+    base = {"test_mu": [0.0, 0.1], "returns": [[-1.0, -1.0], [-2.0, -2.0]]}
+    plan = {"mu": [0.0, 0.1], "returns": [[-0.5, -0.5], [-1.5, -1.5]]}
+    pol = [{"returns": [[-0.7, -0.7], [-2.2, -2.2]]}, {"returns": [[-0.8, -0.8], [-2.3, -2.3]]}]
+    tab = sweep.headroom_table(plan, {"mlp": pol}, base)
+    assert list(tab.mu) == [0.0, 0.1, "mean"]
+    np.testing.assert_allclose(tab.planned_gain, [0.5, 0.5, 0.5])
+    np.testing.assert_allclose(tab.gain_mlp, [0.25, -0.25, 0.0])
+    np.testing.assert_allclose(tab.share_mlp, [0.5, -0.5, 0.0])
+    with pytest.raises(ValueError, match="same test"):
+        sweep.headroom_table({**plan, "mu": [0.0, 0.2]}, {"mlp": pol}, base)
+
+
 def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
     return {"test_mu": list(mu), "episodes_per_mu": len(returns[0]), "seed": seed, "returns": returns,
             "per_mu_mean": [float(np.mean(r)) for r in returns]}
