@@ -233,6 +233,23 @@ def handover_gap(ax, table, reference: str = "lqr", title: str = ""):
     return ax
 
 
+def headroom(ax, table, title: str = ""):
+    """Per test μ: the gain above LQR of the planner (:func:`hfrl.sweep.planned_test`, black) and of each
+    policy (``gain_<policy>`` columns), on the same initial states. ``table``: :func:`hfrl.sweep.headroom_table`
+    (its ``mean`` row is left out here)."""
+    rows = table[table["mu"] != "mean"]
+    mu = rows["mu"].astype(float)
+    ax.plot(mu, rows["planned_gain"], "k-o", ms=4, label="planner (open-loop optimum, LQR after it)")
+    for c in [c for c in rows.columns if c.startswith("gain_")]:
+        ax.plot(mu, rows[c], marker="o", ms=3, label=c[len("gain_"):])
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xlabel("μ")
+    ax.set_ylabel("return − LQR's (same initial states)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
 def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
     """A DataFrame as a GitHub markdown table (no tabulate dependency)."""
     cols = list(df.columns)
