@@ -250,6 +250,34 @@ def headroom(ax, table, title: str = ""):
     return ax
 
 
+def planned_actions(axes, planned, mus=(0.0, -0.25), title: str = ""):
+    """What the planner does differently from the controller it started from. ``axes[0]``: the cumulative
+    return of the plan minus its start's over the control steps, one line per μ (mean over episodes).
+    ``axes[1:]``: for each μ of ``mus``, the start's (upper 8 rows) and the plan's (lower 8 rows) actions of the
+    first episode over the planned steps. ``planned``: :func:`hfrl.sweep.planned_test`."""
+    mu_all = [float(m) for m in planned["mu"]]
+    d = np.cumsum(np.asarray(planned["step_rewards"]) - np.asarray(planned["start_step_rewards"]), axis=1)
+    for i in np.argsort(mu_all):
+        axes[0].plot(np.arange(1, d.shape[1] + 1), d[i], lw=1.2, label=f"μ = {mu_all[i]:+.4f}")
+    axes[0].axvline(planned["plan_steps"], color="k", ls="--", lw=0.8)
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("control step (dashed: end of the plan)")
+    axes[0].set_ylabel("cumulative return − the start's")
+    axes[0].set_title(title)
+    axes[0].grid(alpha=0.3)
+    for ax, m in zip(axes[1:], mus):
+        i = mu_all.index(float(m))
+        a0, a1 = np.asarray(planned["start_actions"][i]).T, np.asarray(planned["actions"][i]).T
+        img = np.vstack([a0, np.full((1, a0.shape[1]), np.nan), a1])
+        im = ax.imshow(img, aspect="auto", cmap="RdBu_r", vmin=-1, vmax=1, interpolation="nearest")
+        ax.set_yticks([3.5, 12.5], ["start", "plan"])
+        ax.set_xlabel("control step")
+        ax.set_title(f"actions of the first episode, μ = {float(m):+.4f}")
+    if len(axes) > 1:
+        plt.colorbar(im, ax=list(axes[1:]), fraction=0.03, label="u_i")
+    return axes
+
+
 def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
     """A DataFrame as a GitHub markdown table (no tabulate dependency)."""
     cols = list(df.columns)

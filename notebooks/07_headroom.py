@@ -95,6 +95,19 @@ print(f"planner: {planned['mean']:.4f} against LQR {planned['start_mean']:.4f} (
       + ", ".join(f"{e} {m['gain_' + e]:+.4f} ({m['share_' + e]:.0%} of it)" for e in tests if tests[e]))
 
 # %% [markdown]
+# ## What the plan does differently from LQR
+# Left: the plan's cumulative return minus LQR's over the control steps (mean over each μ's episodes): where
+# the curve falls the plan pays, where it rises it collects. Right: LQR's and the plan's actions in the first
+# episode at μ = 0 and μ = −0.25 (red +1, blue −1).
+
+# %%
+show = [m for m in (0.0, -0.25) if m in planned["mu"]] or planned["mu"][:1]
+fig, axes = plt.subplots(1, 1 + len(show), figsize=(6 + 5 * len(show), 4.2))
+plots.planned_actions(axes, planned, mus=show, title=f"plan − LQR, cumulative, case {case}")
+axes[0].legend(fontsize=6, ncol=2)
+plots.save(fig, f"07_planned_actions_case{case}_{profile}")
+
+# %% [markdown]
 # ## Does the start matter? The planner from a trained policy's actions
 # The same planner, started from the actions of the first encoder's seed-0 policy (cached in that run's folder).
 

@@ -241,6 +241,17 @@ def test_planned_returns_replays_its_start_and_improves_on_it():
     np.testing.assert_allclose(res["model_returns"], plan, rtol=1e-5, atol=0)
     assert (plan > start).all() and res["mean"] > res["start_mean"]
     assert np.all(np.diff(res["history"]) >= 0) and res["history"][-1] == pytest.approx(plan.mean(), rel=1e-5)
+    # the per-step rewards add up to the returns; the plan is admissible and starts from LQR's first action
+    np.testing.assert_allclose(np.sum(res["step_rewards"], 1), plan.mean(1), rtol=1e-9, atol=0)
+    np.testing.assert_allclose(np.sum(res["start_step_rewards"], 1), start.mean(1), rtol=1e-9, atol=0)
+    acts, start_acts = np.asarray(res["actions"]), np.asarray(res["start_actions"])
+    assert acts.shape == start_acts.shape == (2, 8, 8) and np.abs(acts).max() <= 1.0
+    env = KSControlEnv(num_envs=4, case=1, mu=torch.tensor([0.0, 0.0, -0.25, -0.25]), seed=5, staggered=False,
+                       episode_steps=40)
+    obs, _ = env.reset(seed=5)
+    u0 = LQR().policy_for(env)(obs).double().numpy()
+    np.testing.assert_allclose(start_acts[:, 0], u0[[0, 2]], rtol=0, atol=1e-5)
+    assert not np.allclose(acts, start_acts)
     # a short gradient horizon still scores the whole episode (the rest of it runs without autograd)
     short = ev.planned_returns(LQR().policy_for, iters=2, grad_steps=12, **kw)
     np.testing.assert_allclose(short["model_returns"], short["returns"], rtol=1e-5, atol=0)
