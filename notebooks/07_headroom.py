@@ -115,8 +115,8 @@ plots.save(fig, f"07_planned_actions_case{case}_{profile}")
 if from_policy:
     first = next(c for c in configs if c.encoder == encoders[0] and c.seed == seeds[0])
     planned_pi = sweep.planned_test(first, "trained", progress=True, **plan)
-    both = sweep.headroom_table(planned_pi, {"planner from LQR": [planned]}, lqr).rename(
-        columns={"planned_gain": f"planned_gain_from_{encoders[0]}"})
+    # the policy-started planner as a "policy" of the table: its share is of the LQR-started planner's gain
+    both = sweep.headroom_table(planned, {f"planner from {encoders[0]} s{seeds[0]}": [planned_pi]}, lqr)
     print(plots.save_table(both, f"07_headroom_start_case{case}_{profile}", floatfmt="{:.4f}"))
     print(f"from {encoders[0]} s{seeds[0]}'s actions: {planned_pi['mean']:.4f} (the policy's own actions replayed: "
           f"{planned_pi['start_mean']:.4f}); from LQR's: {planned['mean']:.4f}")
