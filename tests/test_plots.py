@@ -102,3 +102,32 @@ def test_table_markdown_formats_mu_as_a_parameter_and_counts_as_integers():
     assert lines[0] == "| policy | mu | seeds | du |"
     assert lines[2] == "| mlp | +0.2250 | 4 | 3.19e-02 |"
     assert lines[3] == "| lqr | +0.0000 |  | 1.20e-28 |"
+
+
+def test_headroom_and_planned_actions_draw_the_planner_and_the_policies():
+    """headroom: one line per gain column, sorted by μ, the mean row left out; planned_actions: the cumulative
+    plan-minus-start curve by hand and the start / plan action images stacked around a blank row."""
+    base = {"test_mu": [0.1, 0.0], "returns": [[-2.0], [-1.0]]}
+    plan = {"mu": [0.1, 0.0], "returns": [[-1.5], [-0.5]]}
+    tab = sweep.headroom_table(plan, {"mlp": [{"returns": [[-2.25], [-0.75]]}]}, base)
+    fig, ax = plt.subplots()
+    plots.headroom(ax, tab)
+    lines = [ln for ln in ax.get_lines() if ln.get_label() in ("mlp",) or ln.get_label().startswith("planner")]
+    assert [ln.get_label() for ln in lines][1] == "mlp"
+    np.testing.assert_allclose(lines[0].get_xdata(), [0.0, 0.1])
+    np.testing.assert_allclose(lines[0].get_ydata(), [0.5, 0.5])
+    np.testing.assert_allclose(lines[1].get_ydata(), [0.25, -0.25])
+    planned = {"mu": [0.0, -0.25], "plan_steps": 2, "step_rewards": [[-1.0, -0.5, -0.1], [-2.0, -1.0, -0.2]],
+               "start_step_rewards": [[-0.9, -0.7, -0.2], [-2.0, -1.0, -0.2]],
+               "actions": [[[1.0] * 8, [0.5] * 8], [[-1.0] * 8, [0.0] * 8]],
+               "start_actions": [[[0.2] * 8, [0.1] * 8], [[0.3] * 8, [0.4] * 8]]}
+    fig, axes = plt.subplots(1, 2)
+    plots.planned_actions(axes, planned, mus=(0.0,))
+    curves = {ln.get_label(): ln.get_ydata() for ln in axes[0].get_lines() if ln.get_label().startswith("μ")}
+    np.testing.assert_allclose(curves["μ = +0.0000"], [-0.1, 0.1, 0.2], atol=1e-12)
+    np.testing.assert_allclose(curves["μ = -0.2500"], [0.0, 0.0, 0.0], atol=1e-12)
+    img = axes[1].get_images()[0].get_array()
+    assert img.shape == (17, 2) and np.ma.getmaskarray(img)[8].all()  # the blank (NaN) separator row
+    np.testing.assert_allclose(np.ma.getdata(img)[:8, 0], 0.2)  # rows = actuators, columns = plan steps
+    np.testing.assert_allclose(np.ma.getdata(img)[9:, 1], 0.5)
+    plt.close("all")
