@@ -332,6 +332,9 @@ def planned_returns(init_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
             bar.set_postfix(best=f"{history[-1]:.5f}")
     if bar is not None:
         bar.close()
+    if not torch.isfinite(best_R).all():  # only if even the start blew up in the model: nothing to report
+        raise RuntimeError("planned_returns: no finite plan for some episode (init_for's controller blows up the "
+                           "flow); a non-finite value never goes into a results file")
 
     def replay(actions):
         def policy_for(e):

@@ -259,6 +259,12 @@ def test_planned_returns_replays_its_start_and_improves_on_it():
     # case 2 (tracking a reference): the planner gains there too
     c2 = ev.planned_returns(LQR().policy_for, iters=3, **{**kw, "case": 2, "mu_values": [0.1]})
     assert c2["mean"] > c2["start_mean"]
+    # a broken start (a controller that returns NaN) leaves no finite plan: an error, never a NaN in the result
+    def blow_up_for(env):
+        return lambda obs: torch.full((obs.shape[0], 8), float("nan"), dtype=obs.dtype, device=obs.device)
+
+    with pytest.raises(RuntimeError, match="no finite plan"):
+        ev.planned_returns(blow_up_for, iters=1, **{**kw, "mu_values": [0.0], "episodes_per_mu": 1})
     for bad, match in ((dict(plan_steps=0), "plan_steps"), (dict(plan_steps=41), "plan_steps"),
                        (dict(grad_steps=5), "grad_steps"), (dict(grad_steps=41), "grad_steps"),
                        (dict(lr=0.0), "lr"), (dict(lr=float("nan")), "lr"), (dict(iters=-1), "iters")):
