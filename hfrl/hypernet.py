@@ -33,7 +33,7 @@ biases as a shared random W and scales the μ-dependent part by ρ, so every μ�
 ``init_gain`` scales the generated W's init std (1 = fan-in-correct). Ablations, not in the paper, all off by
 default: ``plain_part`` ("actor" / "critics" become concat's plain MLPs), ``critic_mu_input``, ``mu_dependent_lr``
 and the critics' own ``critic_mu_dependent_init`` / ``_lr`` / ``_eps`` / ``_on``, ``critic_scale_heads``,
-``critic_shared_hidden`` / ``critic_hidden_rank``, and ``actor_skip`` (see :class:`HyperConfig`; README "What we
+``critic_shared_hidden`` / ``critic_hidden_rank``, ``actor_skip`` and ``critic_action_gain`` (see :class:`HyperConfig`; README "What we
 tried", sessions 9–11 and 21, notebook 06).
 
 How the trainer should call it (generate once per update):
@@ -123,6 +123,9 @@ class HyperConfig:
     # std of the generated W_ℓ at init in units of 1/√fan_in: 1 (fan-in-correct, reference-facts); 1/√3 is
     # torch's nn.Linear default, which concat's plain MLPs use
     init_gain: float = 1.0
+    # factor on the action columns of every critic's input ([obs, c·a]; 1 = the paper): the action's share of the
+    # first layer's input and of its Adam steps grows by c, so Q can follow the action more finely (not in the paper)
+    critic_action_gain: float = 1.0
     # the generated critics also take μ̃ (× concat_mu_scale) as an input, as concat's critics do: Q can then
     # vary with μ̃ through one input column, not only through the generated weights (not in the paper)
     critic_mu_input: bool = False
@@ -209,6 +212,8 @@ class HyperConfig:
             bad("critic_mu_dependent_init", "None (as mu_dependent_init) or a float in (0, 1]")
         if not positive(self.init_gain):
             bad("init_gain", "a finite float > 0 (1: fan-in-correct)")
+        if not positive(self.critic_action_gain):
+            bad("critic_action_gain", "a finite float > 0 (1: the paper's critic input)")
         if not unit(self.mu_dependent_lr):
             bad("mu_dependent_lr", "a float in (0, 1] (1: the paper's single learning rate)")
         if self.critic_mu_dependent_lr is not None and not unit(self.critic_mu_dependent_lr):
@@ -968,6 +973,7 @@ class HyperAgent(nn.Module):
         cfg = self.config
         _check_batch("obs", obs, cfg.obs_dim)
         _check_batch("actions", actions, cfg.act_dim, obs.shape[0])
+        actions = _scaled_actions(cfg, actions)
         x = [obs, actions, _mu_column(cfg, mu_tilde, obs)] if cfg.critic_mu_input else [obs, actions]
         return torch.cat(x, 1), _mu_vector(mu_tilde, obs.shape[0])
 
@@ -1040,8 +1046,13 @@ def _plain_act(net: nn.Module, cfg: HyperConfig, obs, mu_tilde) -> torch.Tensor:
 def _plain_q(nets, cfg: HyperConfig, obs, actions, mu_tilde) -> List[torch.Tensor]:
     _check_batch("obs", obs, cfg.obs_dim)
     _check_batch("actions", actions, cfg.act_dim, obs.shape[0])
-    x = torch.cat([obs, actions, _mu_column(cfg, mu_tilde, obs)], 1)
+    x = torch.cat([obs, _scaled_actions(cfg, actions), _mu_column(cfg, mu_tilde, obs)], 1)
     return [net(x) for net in nets]
+
+
+def _scaled_actions(cfg: HyperConfig, actions):
+    """The critics' action input: ``critic_action_gain`` × a (untouched at the paper's 1, so runs stay bitwise)."""
+    return actions if cfg.critic_action_gain == 1 else actions * cfg.critic_action_gain
 
 
 class ConcatAgent(nn.Module):

@@ -797,3 +797,26 @@ def test_silu_hidden_activation(encoder):
     torch.testing.assert_close(silu.q1(obs, act, mu), ref_q1, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="hidden_act"):
         build_agent(encoder, hidden_act="gelu")
+
+
+@pytest.mark.parametrize("enc", ["mlp", "concat"])
+def test_critic_action_gain_feeds_the_critics_c_times_the_action(enc):
+    """critic_action_gain c: the critics see [obs, c·a] — with the same parameters, Q(o, a) of the gained agent is
+    Q(o, c·a) of the plain one, for both critics and for critic 1 alone; the actor is untouched; bad gains are
+    refused by name."""
+    kw = dict(hidden=16, widths=(8,), hidden_act="silu", actor_out="tanh")
+    torch.manual_seed(3)
+    plain = build_agent(enc, **kw).eval()
+    torch.manual_seed(3)
+    gained = build_agent(enc, critic_action_gain=2.5, **kw).eval()
+    for p, q in zip(plain.parameters(), gained.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    obs, act = torch.randn(5, 64), torch.rand(5, 8) * 2 - 1
+    mu = torch.tensor([3.0, -1.0, 3.0, 0.0, -1.0])
+    torch.testing.assert_close(gained.q_values(obs, act, mu), plain.q_values(obs, 2.5 * act, mu))
+    torch.testing.assert_close(gained.q1(obs, act, mu), plain.q1(obs, 2.5 * act, mu))
+    assert not torch.allclose(gained.q_values(obs, act, mu), plain.q_values(obs, act, mu))
+    torch.testing.assert_close(gained.act(obs, mu), plain.act(obs, mu))
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="critic_action_gain"):
+            build_agent(enc, critic_action_gain=bad, **kw)
