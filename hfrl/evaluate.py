@@ -250,12 +250,13 @@ def planned_returns(init_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
     independently). The best plans are then replayed open-loop in the evaluation env itself, LQR after them:
     ``returns`` are the env's own returns, on the float path every other controller's are.
 
-    Returns plain lists: ``{"mu", "plan_steps", "iters", "lr", "grad_steps", "returns": [μ][episode] (optimised
-    plan), "start_returns": [μ][episode] (the initial plan replayed the same way), "model_returns":
-    [μ][episode] (the planner's float64 value of its best plan; ≈ ``returns``), "history": [iteration] (the
-    mean over episodes of the best model return found so far), "mean", "start_mean", "step_rewards" /
-    "start_step_rewards": [μ][control step] (the replayed rewards, mean over episodes), "actions" /
-    "start_actions": [μ][plan step][actuator] (the first episode of each μ)}``. About a second per iteration per few dozen episodes on one CPU core.
+    Returns plain lists: ``{"mu", "seed", "episodes_per_mu", "plan_steps", "iters", "lr", "grad_steps",
+    "returns": [μ][episode] (optimised plan), "start_returns": [μ][episode] (the initial plan replayed the same
+    way), "model_returns": [μ][episode] (the planner's float64 value of its best plan; ≈ ``returns``),
+    "history": [iteration] (the mean over episodes of the best model return found so far), "mean",
+    "start_mean", "step_rewards" / "start_step_rewards": [μ][control step] (the replayed rewards, mean over
+    episodes), "actions" / "start_actions": [μ][plan step][actuator] (the first episode of each μ)}``. About a
+    second per iteration per few dozen episodes on one CPU core.
     """
     _check_policy_for(init_for)
     mus = _check_mu_list("mu_values", mu_values)
@@ -351,7 +352,8 @@ def planned_returns(init_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
 
     (R_plan, r_plan), (R_start, r_start) = replay(best), replay(start)
     first = lambda a: a.reshape(P, len(mus), E, -1)[:, :, 0].transpose(0, 1).cpu().tolist()  # noqa: E731
-    return {"mu": mus, "plan_steps": P, "iters": n_iter, "lr": float(lr), "grad_steps": G, "returns": R_plan.tolist(),
+    return {"mu": mus, "seed": seed, "episodes_per_mu": E, "plan_steps": P, "iters": n_iter, "lr": float(lr),
+            "grad_steps": G, "returns": R_plan.tolist(),
             "start_returns": R_start.tolist(), "model_returns": best_R.cpu().reshape(len(mus), E).tolist(),
             "history": history, "mean": float(R_plan.mean()), "start_mean": float(R_start.mean()),
             "step_rewards": r_plan.tolist(), "start_step_rewards": r_start.tolist(),

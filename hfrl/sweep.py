@@ -337,8 +337,15 @@ def headroom_table(planned: Mapping[str, Any], tests: Mapping[str, Sequence[Mapp
     import pandas as pd
 
     mus = [float(m) for m in lqr["test_mu"]]
-    if [float(m) for m in planned["mu"]] != mus:
-        raise ValueError(f"planned and lqr must be on the same test μ, got {planned['mu']} and {mus}")
+    shape = np.shape(lqr["returns"])
+    if [float(m) for m in planned["mu"]] != mus or np.shape(planned["returns"]) != shape \
+            or planned.get("seed", lqr.get("seed")) != lqr.get("seed"):
+        raise ValueError(f"planned and lqr must be on the same test μ and episodes, got μ {planned['mu']} / {mus}, "
+                         f"returns {np.shape(planned['returns'])} / {shape}")
+    for name, ts in tests.items():
+        for t in ts:
+            if np.shape(t["returns"]) != shape or [float(m) for m in t.get("test_mu", mus)] != mus:
+                raise ValueError(f"every test of {name!r} must be on lqr's test μ and episodes (returns {shape})")
     base = np.asarray(lqr["returns"], dtype=np.float64).mean(1)
     plan = np.asarray(planned["returns"], dtype=np.float64).mean(1)
     df = pd.DataFrame({"mu": mus, "lqr": base, "planned_gain": plan - base})

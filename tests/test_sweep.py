@@ -262,6 +262,10 @@ def test_planned_test_is_cached_on_the_final_test_states_and_headroom_table_by_h
     np.testing.assert_allclose(tab.share_mlp, [0.5, -0.5, 0.0])
     with pytest.raises(ValueError, match="same test"):
         sweep.headroom_table({**plan, "mu": [0.0, 0.2]}, {"mlp": pol}, base)
+    with pytest.raises(ValueError, match="same test"):  # other states: another seed or episode count
+        sweep.headroom_table({**plan, "seed": 1}, {"mlp": pol}, {**base, "seed": 2})
+    with pytest.raises(ValueError, match="every test of 'mlp'"):
+        sweep.headroom_table(plan, {"mlp": [{"returns": [[-0.7], [-2.2]]}]}, base)
 
 
 def _lqr_test(returns, mu=(0.0, 0.1), seed=5):
