@@ -193,6 +193,21 @@ def phase_returns(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
             "returns": [R[a:b].sum(0).mean(1).tolist() for a, b in wins], "total": res["returns"].mean(1).tolist()}
 
 
+def _handover(first_for: PolicyFor, then_for: PolicyFor, k: int) -> PolicyFor:
+    """``first_for``'s policy for control steps 0 … k−1, ``then_for``'s from step k on (evaluate_policy calls the
+    policy exactly once per control step, so a counter is the clock)."""
+    def policy_for(env):
+        first, then = first_for(env), then_for(env)
+        step = [0]
+
+        def policy(obs):
+            u = first(obs) if step[0] < k else then(obs)
+            step[0] += 1
+            return u
+        return policy
+    return policy_for
+
+
 def handover_returns(first_for: PolicyFor, then_for: PolicyFor, switch_steps: Sequence[int], *, case: int = 1,
                      mu_values: Sequence[float] = MU_TEST, episodes_per_mu: int = 4, seed: int = TEST_SEED,
                      device: torch.device | str = "cpu", episode_steps: int = 250, env_kwargs: dict | None = None) -> dict:
@@ -208,21 +223,9 @@ def handover_returns(first_for: PolicyFor, then_for: PolicyFor, switch_steps: Se
     if not ks or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= T for k in ks):
         raise ValueError(f"switch_steps must be a non-empty sequence of ints in [0, episode_steps={T}], got {switch_steps!r}")
 
-    def handover(k: int) -> PolicyFor:
-        def policy_for(env):
-            first, then = first_for(env), then_for(env)
-            step = [0]  # evaluate_policy calls the policy exactly once per control step
-
-            def policy(obs):
-                u = first(obs) if step[0] < k else then(obs)
-                step[0] += 1
-                return u
-            return policy
-        return policy_for
-
     out = {"mu": None, "switch_steps": [int(k) for k in ks], "returns": [], "mean": []}
     for k in out["switch_steps"]:
-        res = evaluate_policy(handover(k), case=case, mu_values=mu_values, episodes_per_mu=episodes_per_mu, seed=seed,
+        res = evaluate_policy(_handover(first_for, then_for, k), case=case, mu_values=mu_values, episodes_per_mu=episodes_per_mu, seed=seed,
                               device=device, episode_steps=T, env_kwargs=env_kwargs)
         out["mu"] = res["mu"]
         out["returns"].append(res["returns"].tolist())
@@ -338,15 +341,10 @@ def planned_returns(init_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
                            "flow); a non-finite value never goes into a results file")
 
     def replay(actions):
-        def policy_for(e):
-            lqr, k = LQR().policy_for(e), [0]
-
-            def policy(obs):
-                u = actions[k[0]].to(dtype=obs.dtype, device=obs.device) if k[0] < P else lqr(obs)
-                k[0] += 1
-                return u
-            return policy
-        res = evaluate_policy(policy_for, case=case, mu_values=mus, episodes_per_mu=E, seed=seed, device=device,
+        def open_loop_for(e):  # the plan's actions in order, one per call
+            it = iter(actions)
+            return lambda obs: next(it).to(dtype=obs.dtype, device=obs.device)
+        res = evaluate_policy(_handover(open_loop_for, LQR().policy_for, P), case=case, mu_values=mus, episodes_per_mu=E, seed=seed, device=device,
                               episode_steps=T, env_kwargs=kw, keep_rewards=True)
         return res["returns"], res["rewards"].mean(2).T  # (μ, episode), (μ, step)
 

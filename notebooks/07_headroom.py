@@ -83,7 +83,8 @@ table[["policy", "seed", "status", "wall_s", "test_mean"]]
 
 # %%
 planned = sweep.planned_test(configs[0], "lqr", progress=True, **plan)
-tests = {e: [sweep.load_test(c) for c in configs if c.encoder == e and sweep.load_test(c) is not None] for e in encoders}
+loaded = [(c, sweep.load_test(c)) for c in configs]
+tests = {e: [t for c, t in loaded if c.encoder == e and t is not None] for e in encoders}
 head = sweep.headroom_table(planned, tests, lqr)
 print(plots.save_table(head, f"07_headroom_case{case}_{profile}", floatfmt="{:.4f}"))
 fig, ax = plt.subplots(figsize=(8, 4.2))
