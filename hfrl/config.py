@@ -203,6 +203,12 @@ class TrainConfig:
     # episode (the transient; not in the paper). 0 → plain uniform sampling; needs sampling "uniform"
     early_share: float = 0.0
     early_steps: int = 25
+    # not in the paper: a short-horizon model-based actor objective (as MVE / SHAC). 0 → Algorithm 1, the actor
+    # maximises Q(s, π(s)). K ≥ 1 → from each sampled state (the observation is the whole field) it rolls the
+    # env's own solver K control steps forward under π and maximises Σ_{t<K} γ^t r̃_t + γ^K Q(s_K, π(s_K)),
+    # r̃ the critics' rewards, differentiating through the solver: the first K steps' action gradient is the
+    # model's, not the critics' (whose action gradient is poor in the transient, docs/what-we-tried.md)
+    model_actor_steps: int = 0
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
@@ -400,6 +406,10 @@ class TrainConfig:
                                f"{self.episode_steps + self.n_step} (every env's ring then holds an episode start)")
         if self.early_share and self.sampling != "uniform":
             bad("early_share", "0 unless sampling='uniform' (stratified batches fix every sample's env)")
+        if not is_int(self.model_actor_steps) or not 0 <= self.model_actor_steps <= self.episode_steps:
+            bad("model_actor_steps", f"an int in [0, episode_steps={self.episode_steps}]")
+        elif self.model_actor_steps and self.critic_log_floor is not None:
+            bad("model_actor_steps", "0 with critic_log_floor set (log-cost critics have no return to add rewards to)")
         return self
 
     @property

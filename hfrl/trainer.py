@@ -24,7 +24,10 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
    (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC; ``"target"``: both
    target critics'), AdamW step, and
-   Polyak-average (τ) all target hypernetworks.
+   Polyak-average (τ) all target hypernetworks. With ``model_actor_steps`` K ≥ 1 (not in the paper; a
+   short-horizon model-based actor gradient as in MVE / SHAC) the actor instead maximises the K-step return of
+   the env's own solver rolled out under π from each sampled field plus γ^K Q there, differentiated through the
+   solver (:meth:`Trainer._model_rollout`);
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
    with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
@@ -421,13 +424,20 @@ class Trainer:
         loss = C.quantile_huber_loss(q, y, cfg.kappa, target_sorted=True) if cfg.critic == "tqc" else C.td3_loss(q, y)
         return loss, q, [None if w is None else w.layers for w in cw]
 
-    def _actor_core(self, o, mu, cw):
+    def _actor_core(self, o, mu, cw, y=None):
         """Actor loss (compilable): actor weights generated once, critic 1 (``actor_q="mean"``: both critics;
-        ``"target"``: both target critics) with the given (detached) layers."""
-        agent, g = self.agent, self._groups
+        ``"target"``: both target critics) with the given (detached) layers. ``y`` the raw observations of ``o``:
+        with ``model_actor_steps`` K ≥ 1 the objective is the K-step model return plus the discounted Q there
+        (:meth:`_model_rollout`)."""
+        agent, g, K = self.agent, self._groups, self.cfg.model_actor_steps
         with self._autocast():
             aw = agent.actor_weights(self.mu_all, presorted=True)
-            a = self._pi(lambda y, m, gr: agent.act(y, m, aw, groups=gr), o, mu, g)
+            pi = lambda x: self._pi(lambda yy, m, gr: agent.act(yy, m, aw, groups=gr), x, mu, g)  # noqa: E731
+            ret = disc = ok = None
+            if K:
+                ret, disc, ok, y = self._model_rollout(pi, y, mu)
+                o = self.normalize(y).to(o.dtype)
+            a = pi(o)
             weights = [self._weights(w) for w in cw]
             if self.cfg.actor_q == "target":  # cw are the target critics' layers (see update)
                 q = self.target.q_values(o, a, mu, weights, groups=g)
@@ -439,7 +449,30 @@ class Trainer:
                 return C.log_cost_actor_loss(q.to(self.dtype))
             if self.cfg.actor_q != "critic1":
                 q = q.mean(0)
-        return C.actor_loss(q.to(self.dtype))
+        if not K:
+            return C.actor_loss(q.to(self.dtype))
+        q = q.to(self.dtype)
+        value = ret + disc * (q[0] if q.dim() == 3 else q).mean(-1)  # per sample, in critic reward units
+        # a rollout that left the env's bounds (the env would terminate there) does not steer the actor
+        return -(value * ok).sum() / ok.sum().clamp(min=1)
+
+    def _model_rollout(self, pi, y, mu):
+        """``model_actor_steps`` K control steps of the env's own solver from the raw fields ``y`` (B, N) at μ̃
+        ``mu``, each action π(normalised field), differentiable. Returns (Σ_{t<K} γ^t r̃_t (B,), γ^K, the rows
+        that stayed within ``max_abs_y`` (B,) as 0/1, the fields after K steps), r̃ the critics' rewards."""
+        env, ks, gamma = self.env, self.env.ks, self.cfg.gamma
+        mu_phys = mu.to(ks.dtype) / env.mu_scale
+        ret = torch.zeros(y.shape[0], dtype=self.dtype, device=y.device)
+        ok = torch.ones_like(ret)
+        for t in range(self.cfg.model_actor_steps):
+            u = pi(self.normalize(y).to(self.dtype)).to(ks.dtype)
+            v = ks.step_spectral(ks.to_spectral(y.to(ks.dtype)), env.forcing_spectral(mu_phys, u), env.substeps,
+                                 mean=env.mean)
+            y = ks.to_physical(v)
+            ok = ok * (y.abs().amax(-1) <= env.max_abs_y).to(ok.dtype)  # NaN compares False
+            y = env._sanitize(y)
+            ret = ret + gamma ** t * self.critic_rewards(env.reward(y, u).to(self.dtype), mu)
+        return ret, gamma ** self.cfg.model_actor_steps, ok, y
 
     def q_of(self, out: torch.Tensor) -> torch.Tensor:
         """Q (critic reward units) from the critics' outputs: the outputs themselves, or from log-costs."""
@@ -485,7 +518,7 @@ class Trainer:
                 with torch.no_grad(), self._autocast():
                     cw = agent.critic_weights(self.mu_all, presorted=True)
             with _frozen(agent.critic_parameters()):  # plain critics: dQ/du only, no gradients for their weights
-                loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw])
+                loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw], b["obs"])
             self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
             polyak_update(target, agent, cfg.tau)
             self._target_cache = None

@@ -304,7 +304,7 @@ def test_actor_q_target_climbs_the_target_critics(encoder):
         tr.update()  # a critic-only update, so that the next one has the actor step
     seen = []
     orig = tr._actor_fn
-    tr._actor_fn = lambda o, mu, cw: seen.append(cw) or orig(o, mu, cw)
+    tr._actor_fn = lambda o, mu, cw, y: seen.append(cw) or orig(o, mu, cw, y)
     cached = tr.target_weights()[1]
     tr.update()  # critic step, then the actor step
     assert len(seen) == 1
@@ -333,7 +333,7 @@ def test_actor_step_reads_critic_weights_from_before_or_after_the_critic_step(fr
         before = [t.clone() for t in tr.agent.critic_weights(tr.mu_all)[0].layers[0]]
     seen = []
     orig = tr._actor_fn
-    tr._actor_fn = lambda o, mu, cw: seen.append([t.clone() for t in cw[0][0]]) or orig(o, mu, cw)
+    tr._actor_fn = lambda o, mu, cw, y: seen.append([t.clone() for t in cw[0][0]]) or orig(o, mu, cw, y)
     tr.update()  # critic step, then the actor step
     assert len(seen) == 1
     with torch.no_grad():
@@ -454,7 +454,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     d = cfg.to_dict()
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
               "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
-              "actor_q", "reward_mu_weight", "early_share", "early_steps", "critic_log_floor"):
+              "actor_q", "reward_mu_weight", "early_share", "early_steps", "critic_log_floor", "model_actor_steps"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -468,6 +468,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(reward_mu_weight="lqr")) != config_hash(cfg)
     assert config_hash(cfg.replace(early_share=0.25, early_steps=4)) != config_hash(cfg)
     assert config_hash(cfg.replace(critic_log_floor=0.01)) != config_hash(cfg)
+    assert config_hash(cfg.replace(model_actor_steps=3)) != config_hash(cfg)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
@@ -690,3 +691,103 @@ def test_actor_step_adds_no_gradient_to_plain_critic_weights(kw):
     assert len(seen) == 1 and tr.actor_steps > 0
     assert any(p.grad is not None and p.grad.abs().max() > 0 for p in tr.agent.actor_parameters())
     assert all(torch.equal(p.grad, g) for p, g in zip(crit, seen[0]))
+
+
+def _model_return_by_env(tr, y0, mu, K, cw):
+    """The K-step model objective rebuilt through the public env: a fresh KSControlEnv holding the sampled
+    fields, stepped with the evaluation policy (``Trainer.policy_for``); raw rewards × the critics' factor,
+    then critic 1's mean quantile at π(y_K). Returns (per-sample values, the fields after K steps)."""
+    from hfrl.env import KSControlEnv
+
+    cfg = tr.cfg
+    env = KSControlEnv(y0.shape[0], cfg.case, mu=(mu / tr.env.mu_scale).double(), seed=5, episode_steps=cfg.episode_steps,
+                       staggered=False, dtype=tr.dtype, **tr.env_kwargs)
+    env.reset()
+    env.v = env.ks.to_spectral(y0)  # the sampled fields, at t = 0 (no time limit within K steps)
+    policy = tr.policy_for()(env)
+    y, ret, factor = y0, torch.zeros(y0.shape[0], dtype=tr.dtype), float(tr.rew_scaler.scale) * cfg.reward_gain
+    for t in range(K):
+        y, r, term, trunc, _ = env.step(policy(y))
+        assert not bool((term | trunc).any())
+        ret = ret + cfg.gamma ** t * factor * r
+    q = tr.agent.q1(tr.normalize(y), policy(y), mu, cw)
+    return ret + cfg.gamma ** K * q.mean(-1), y
+
+
+@pytest.mark.parametrize("encoder,case", [("concat", 1), ("mlp", 1), ("mlp", 3)])
+def test_model_actor_steps_adds_the_envs_own_rewards_before_the_critics_value(encoder, case):
+    """``model_actor_steps`` K: the actor loss is −mean[Σ_{t<K} γ^t r̃_t + γ^K Q₁(s_K, π(s_K))] with the states,
+    rewards and actions of the real env stepped by the evaluation policy (rebuilt here through the public env);
+    K = 0 is Algorithm 1's −mean Q₁(s, π(s)); a row that leaves the env's bounds is left out."""
+    K = 3
+    tr = train(_cfg(encoder=encoder, case=case, final_test=False, rollout_mu=(), model_actor_steps=K),
+               run_dir=None, progress=False).trainer
+    b = tr.rb.sample(16, torch.Generator().manual_seed(3))
+    y0, mu = b["obs"], b["mu"]
+    with torch.no_grad():
+        cw = tr.agent.critic_weights(tr.mu_all, presorted=True) if encoder != "concat" else [None, None]
+        layers = [None if w is None else w.layers for w in cw]
+        cwg = None if cw[0] is None else cw
+        loss = tr._actor_core(tr.normalize(y0), mu, layers, y0)
+        want, yK = _model_return_by_env(tr, y0, mu, K, cwg)
+        torch.testing.assert_close(loss, -want.mean(), rtol=1e-5, atol=1e-6)
+        assert float((yK - y0).abs().max()) > 0.1  # the fields did move
+        # a field that leaves the env's bounds (it would terminate) is left out of the mean
+        bad = y0.clone()
+        bad[0] = 40 * torch.sin(2 * math.pi * tr.env.ks.x / tr.env.L).to(bad.dtype) + (0.5 if case == 3 else 0.0)
+        loss_bad = tr._actor_core(tr.normalize(bad), mu, layers, bad)
+        torch.testing.assert_close(loss_bad, -want[1:].mean(), rtol=1e-5, atol=1e-6)
+        tr.cfg = tr.cfg.replace(model_actor_steps=0)
+        q0 = tr.agent.q1(tr.normalize(y0), tr.policy_for()(_Holder(mu / tr.env.mu_scale, tr.env.mu_scale))(y0), mu, cwg)
+        torch.testing.assert_close(tr._actor_core(tr.normalize(y0), mu, layers, y0), -q0.mean(), rtol=1e-5, atol=1e-6)
+
+
+class _Holder:
+    """The two env attributes ``make_policy_for`` reads (μ per row and μ̃)."""
+
+    def __init__(self, mu, scale):
+        self.mu, self.mu_tilde = mu, mu * scale
+
+
+def test_model_actor_gradient_goes_through_the_solver():
+    """The K-step objective's gradient in the actor's parameters is the full derivative through the solver
+    steps (float64, central differences along a random direction), and it differs from the gradient with the
+    rolled-out fields detached from the actions (so the model path is really in it)."""
+    tr = train(_cfg(encoder="mlp", dtype="float64", final_test=False, rollout_mu=(), model_actor_steps=2,
+                    agent_kwargs={**SMALLEST, "hidden_act": "silu"}), run_dir=None, progress=False).trainer
+    tr.agent.eval()  # no spectral-norm power iteration between the evaluations; SiLU: no kinks for the differences
+    b = tr.rb.sample(8, torch.Generator().manual_seed(4))
+    y0, mu = b["obs"], b["mu"]
+    with torch.no_grad():
+        layers = [w.layers for w in tr.agent.critic_weights(tr.mu_all, presorted=True)]
+    params = [p for p in tr.agent.actor_parameters() if p.requires_grad]
+    loss = tr._actor_core(tr.normalize(y0), mu, layers, y0)
+    grads = torch.autograd.grad(loss, params)
+    gen = torch.Generator().manual_seed(0)
+    dirs = [torch.randn(p.shape, generator=gen, dtype=p.dtype) for p in params]
+    slope = sum((g * d).sum() for g, d in zip(grads, dirs))
+    eps, vals = 1e-5, []
+    with torch.no_grad():
+        for sign in (1, -1):
+            for p, d in zip(params, dirs):
+                p.add_(sign * eps * d)
+            vals.append(tr._actor_core(tr.normalize(y0), mu, layers, y0))
+            for p, d in zip(params, dirs):
+                p.sub_(sign * eps * d)
+    fd = (vals[0] - vals[1]) / (2 * eps)
+    torch.testing.assert_close(slope, fd, rtol=1e-5, atol=1e-9)
+    step = tr.env.ks.step_spectral
+    tr.env.ks.step_spectral = lambda v, f, n, mean=None: step(v.detach(), f.detach(), n, mean=mean)
+    cut = torch.autograd.grad(tr._actor_core(tr.normalize(y0), mu, layers, y0), params)
+    tr.env.ks.step_spectral = step
+    assert float(sum(((g - c) * d).sum() for g, c, d in zip(grads, cut, dirs)).abs()) > 1e-3 * float(slope.abs())
+
+
+def test_model_actor_steps_is_validated():
+    with pytest.raises(ValueError, match=r"model_actor_steps=-1 is invalid; allowed: an int in \[0, episode_steps=16\]"):
+        _cfg(model_actor_steps=-1)
+    with pytest.raises(ValueError, match="model_actor_steps"):
+        _cfg(model_actor_steps=17)
+    with pytest.raises(ValueError, match="model_actor_steps=2 is invalid; allowed: 0 with critic_log_floor"):
+        _cfg(model_actor_steps=2, critic_log_floor=0.01)
+    assert make_config("smoke", model_actor_steps="4").model_actor_steps == 4
