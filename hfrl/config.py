@@ -209,6 +209,14 @@ class TrainConfig:
     # r̃ the critics' rewards, differentiating through the solver: the first K steps' action gradient is the
     # model's, not the critics' (whose action gradient is poor in the transient, docs/what-we-tried.md)
     model_actor_steps: int = 0
+    # not in the paper: after the RL budget, fine-tune the actor by backpropagation through the solver
+    # (hfrl.finetune): finetune_iters Adam steps (lr finetune_lr) on the undiscounted return of the first
+    # finetune_horizon control steps from finetune_batch fresh initial states on the training μ grid. 0 → off.
+    # A fine-tuned run starts from the completed run of the same config with finetune_iters 0 (reused if stored)
+    finetune_iters: int = 0
+    finetune_horizon: int = 60
+    finetune_lr: float = 1e-4
+    finetune_batch: int = 64
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
@@ -408,7 +416,16 @@ class TrainConfig:
             bad("early_share", "0 unless sampling='uniform' (stratified batches fix every sample's env)")
         if not is_int(self.model_actor_steps) or not 0 <= self.model_actor_steps <= self.episode_steps:
             bad("model_actor_steps", f"an int in [0, episode_steps={self.episode_steps}]")
-        elif self.model_actor_steps and self.critic_log_floor is not None:
+        if not is_int(self.finetune_iters) or self.finetune_iters < 0:
+            bad("finetune_iters", "an int >= 0 (0: no fine-tuning)")
+        if not is_int(self.finetune_horizon) or self.finetune_horizon < 1 or (
+                self.finetune_iters and self.finetune_horizon > self.episode_steps):
+            bad("finetune_horizon", f"an int in [1, episode_steps={self.episode_steps}]")
+        if not is_num(self.finetune_lr) or self.finetune_lr <= 0:
+            bad("finetune_lr", "a finite number > 0")
+        if not is_int(self.finetune_batch) or self.finetune_batch < 1:
+            bad("finetune_batch", "an int >= 1")
+        if self.model_actor_steps and self.critic_log_floor is not None:
             bad("model_actor_steps", "0 with critic_log_floor set (log-cost critics have no return to add rewards to)")
         return self
 
@@ -555,7 +572,7 @@ def _coerce(name: str, value: str):
         v = tuple(float(m) for m in v)
     if name in ("actor_lr", "critic_lr", "gamma", "tau", "weight_decay", "policy_noise", "noise_clip",
                 "explore_noise", "explore_noise_min", "explore_noise_final", "random_fraction", "lr_final_fraction", "max_grad_norm", "reward_gain",
-                "kappa", "critic_log_floor") and isinstance(v, int) \
+                "kappa", "critic_log_floor", "finetune_lr") and isinstance(v, int) \
             and not isinstance(v, bool):
         v = float(v)
     if name in ("total_env_steps", "buffer_size", "batch_size", "eval_every") and isinstance(v, float) and v.is_integer():

@@ -313,6 +313,27 @@ class KSControlEnv:
         self.episode_return = torch.where(done, zero, ep_ret)
         return obs, reward, terminated, truncated, info
 
+    def model_rollout(self, y: torch.Tensor, policy, steps: int, mu: torch.Tensor | None = None, gamma: float = 1.0):
+        """This env's dynamics as a differentiable model: ``steps`` control steps from the fields ``y`` (B, N) at
+        the physical μ ``mu`` (B,) (default: the env's own, B = num_envs), each with the actions ``policy(y)``
+        (clipped to [−1, 1] as :meth:`step` does), without touching the env's state (no shadows, resets or
+        time limit). Used by the trainer's model-based actor objective and :mod:`hfrl.finetune`.
+        Returns (Σ_t γ^t r_t (B,), 1 for the rows that stayed within ``max_abs_y`` and 0 for the others (B,),
+        the final fields (B, N), sanitised as :meth:`step` sanitises them)."""
+        mu = self.mu if mu is None else mu.to(self.ks.dtype)
+        ret = torch.zeros(y.shape[0], dtype=self.ks.dtype, device=y.device)
+        ok = torch.ones_like(ret)
+        y = y.to(self.ks.dtype)
+        for t in range(steps):
+            u = policy(y).to(self.ks.dtype).clamp(-1.0, 1.0)
+            v = self.ks.step_spectral(self.ks.to_spectral(y), self.forcing_spectral(mu, u), self.substeps,
+                                      mean=self.mean)
+            y = self.ks.to_physical(v)
+            ok = ok * (y.abs().amax(-1) <= self.max_abs_y).to(ok.dtype)  # NaN compares False
+            y = self._sanitize(y)
+            ret = ret + gamma ** t * self.reward(y, u)
+        return ret, ok, y
+
     # ------------------------------------------------------------------ introspection
     def state_dict(self) -> dict:
         """Everything needed to continue bit-for-bit (for checkpoints)."""

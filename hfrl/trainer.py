@@ -457,22 +457,14 @@ class Trainer:
         return -(value * ok).sum() / ok.sum().clamp(min=1)
 
     def _model_rollout(self, pi, y, mu):
-        """``model_actor_steps`` K control steps of the env's own solver from the raw fields ``y`` (B, N) at μ̃
-        ``mu``, each action π(normalised field), differentiable. Returns (Σ_{t<K} γ^t r̃_t (B,), γ^K, the rows
-        that stayed within ``max_abs_y`` (B,) as 0/1, the fields after K steps), r̃ the critics' rewards."""
-        env, ks, gamma = self.env, self.env.ks, self.cfg.gamma
-        mu_phys = mu.to(ks.dtype) / env.mu_scale
-        ret = torch.zeros(y.shape[0], dtype=self.dtype, device=y.device)
-        ok = torch.ones_like(ret)
-        for t in range(self.cfg.model_actor_steps):
-            u = pi(self.normalize(y).to(self.dtype)).to(ks.dtype)
-            v = ks.step_spectral(ks.to_spectral(y.to(ks.dtype)), env.forcing_spectral(mu_phys, u), env.substeps,
-                                 mean=env.mean)
-            y = ks.to_physical(v)
-            ok = ok * (y.abs().amax(-1) <= env.max_abs_y).to(ok.dtype)  # NaN compares False
-            y = env._sanitize(y)
-            ret = ret + gamma ** t * self.critic_rewards(env.reward(y, u).to(self.dtype), mu)
-        return ret, gamma ** self.cfg.model_actor_steps, ok, y
+        """``model_actor_steps`` K control steps of the env's own solver (:meth:`KSControlEnv.model_rollout`) from
+        the raw fields ``y`` at μ̃ ``mu``, each action π(normalised field), differentiable. Returns (Σ_{t<K} γ^t r̃_t
+        (B,) in critic reward units, γ^K, the rows that stayed within the env's bounds (B,) as 0/1, the fields)."""
+        env, K = self.env, self.cfg.model_actor_steps
+        ret, ok, y = env.model_rollout(y, lambda f: pi(self.normalize(f).to(self.dtype)), K,
+                                       mu.to(env.ks.dtype) / env.mu_scale, self.cfg.gamma)
+        # critic_rewards is a per-sample factor, so it may scale the discounted sum
+        return self.critic_rewards(ret.to(self.dtype), mu), self.cfg.gamma ** K, ok.to(self.dtype), y
 
     def q_of(self, out: torch.Tensor) -> torch.Tensor:
         """Q (critic reward units) from the critics' outputs: the outputs themselves, or from log-costs."""
@@ -655,10 +647,18 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
       ``force=True``, which deletes the folder's results and retrains.
     * A folder with a checkpoint resumes from it (the metrics rows after the checkpoint are dropped).
     * ``stop_after_evals=k`` returns after k periodic evaluations in this call (``completed=False``) — the
-      checkpoint lets a later call resume. ``callback(trainer, row)`` runs after every evaluation's checkpoint
+      checkpoint lets a later call resume.
+    * ``cfg.finetune_iters`` > 0: the run of the same config without fine-tuning (trained here if not stored),
+      then :func:`hfrl.finetune.finetune_run` (``stop_after_evals`` then counts its ``finetune.csv`` rows). ``callback(trainer, row)`` runs after every evaluation's checkpoint
       (tests raise from it to simulate a kill). ``env_hook(env)`` may modify the training env (tests).
     """
     cfg = cfg.validate()
+    if cfg.finetune_iters:  # the run of the same config without fine-tuning, then hfrl.finetune
+        from .finetune import finetune_run
+
+        if callback is not None or env_hook is not None:
+            raise ValueError("callback and env_hook apply to RL training; pass them for finetune_iters=0")
+        return finetune_run(cfg, run_dir=run_dir, progress=progress, force=force, stop_after_rows=stop_after_evals)
     store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
     if force:
         store.clear()

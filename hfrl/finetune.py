@@ -1,0 +1,203 @@
+"""Fine-tuning a trained actor by backpropagation through the solver (not in the paper; issue 4's inner-μ bar).
+
+The paper's actor learns from its critics alone (§2.4, Algorithm 1). On this task the critics' action gradient
+is unrelated to the true one in the transient from the chaotic initial state (cosine median −0.25 … 0.00 over
+control steps 0–10, docs/what-we-tried.md, session 24), where a planner with the exact model finds 1–3 % of
+LQR's return at the inner μ that no policy took. This stage hands the actor the model's gradient instead:
+
+    maximise  J(φ) = E_{μ ∈ grid, y₀} [ Σ_{t < H} r(y_{t+1}, u_t) ],   u_t = π(y_t; θ_π(μ̃; φ)),
+
+the undiscounted return of the first H = ``finetune_horizon`` control steps (the evaluation's own reward,
+unscaled), differentiated through the env's ETDRK4 steps (:meth:`hfrl.env.KSControlEnv.model_rollout`) — the
+analytic policy gradient of differentiable-physics control. Each iteration draws ``finetune_batch`` fresh
+initial states (the env's reset: random field, burn-in) on the training μ grid, every one of them new, so the
+stage sees the test protocol's kind of states and never its states; one Adam step (lr ``finetune_lr``,
+gradient norm clipped to :data:`CLIP_NORM`) on the actor's parameters — the actor hypernetwork, or
+`concat`'s plain actor. The critics are neither used nor changed, nor are the target networks.
+
+Bookkeeping: a fine-tuned run is an ordinary run folder (its config has ``finetune_iters`` > 0) that starts from
+the completed run with the same config and ``finetune_iters`` 0 (trained first if not stored). Its
+``metrics.csv`` is that run's learning curve; ``finetune.csv`` holds one row per :data:`EVAL_EVERY` iterations
+(the mean training objective since the last row, the gradient norm before clipping, and the H-step return on a
+fixed validation batch of :data:`VAL_EPISODES` states from :data:`VAL_SEED`); the final test and the rollouts are
+those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
+written with every row, so a killed fine-tune resumes and ends as an uninterrupted one would (on CPU, exactly).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from typing import Any, Dict, List, Optional
+
+import torch
+
+from . import runs
+from .config import TrainConfig
+from .env import KSControlEnv
+from .hypernet import batch_groups
+
+#: Iterations between ``finetune.csv`` rows and checkpoints.
+EVAL_EVERY = 25
+#: Gradient-norm clip of every fine-tuning step.
+CLIP_NORM = 1.0
+#: Seeds of the training states (TRAIN_SEED + iteration) and of the fixed validation batch.
+TRAIN_SEED, VAL_SEED = 1_000_000, 999_999
+VAL_EPISODES = 64
+FIELDS = ("iteration", "wall_s", "objective", "grad_norm", "val_return")
+
+__all__ = ["finetune_run", "base_config", "FIELDS", "EVAL_EVERY"]
+
+
+def base_config(cfg: TrainConfig) -> TrainConfig:
+    """The run a fine-tuned ``cfg`` starts from: the same config without the fine-tuning fields."""
+    d = {f: TrainConfig.__dataclass_fields__[f].default
+         for f in ("finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch")}
+    return cfg.replace(**d)
+
+
+class _Stage:
+    """The fine-tuning state around a loaded :class:`hfrl.trainer.Trainer` (its agent is changed in place)."""
+
+    def __init__(self, tr, cfg: TrainConfig):
+        self.tr, self.cfg = tr, cfg
+        self.params = [p for p in tr.agent.actor_parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(self.params, lr=cfg.finetune_lr)
+        self.iteration, self.wall_s = 0, 0.0
+        self._envs: Dict[int, KSControlEnv] = {}
+
+    def _env(self, batch: int) -> KSControlEnv:
+        if batch not in self._envs:
+            c, tr = self.cfg, self.tr
+            self._envs[batch] = KSControlEnv(batch, c.case, mu=None, device=tr.device, seed=0, mu_grid=c.mu_grid,
+                                             episode_steps=c.episode_steps, staggered=False, dtype=tr.dtype,
+                                             **tr.env_kwargs)
+        return self._envs[batch]
+
+    def objective(self, seed: int, batch: int) -> torch.Tensor:
+        """Per-episode H-step returns (B,) from ``batch`` fresh states of ``seed`` under the current actor,
+        differentiable in its parameters (rows that left the env's bounds count 0)."""
+        tr, env = self.tr, self._env(batch)
+        y, _ = env.reset(seed=seed)
+        mu = env.mu_tilde.to(tr.dtype)
+        # weights for the batch's μ̃ (and −μ̃ for the μ-flipping symmetry images), which the run's envs need not cover
+        mu_u = torch.unique(torch.cat([mu, -mu]) if self.cfg.mu_flip else mu)
+        groups = None if self.cfg.encoder == "concat" else batch_groups(mu, mu_u)
+        aw = tr.agent.actor_weights(mu_u, presorted=True)
+
+        def policy(f):
+            return tr._pi(lambda yy, m, g: tr.agent.act(yy, m, aw, groups=g), tr.normalize(f).to(tr.dtype), mu, groups)
+
+        ret, ok, _ = env.model_rollout(y, policy, self.cfg.finetune_horizon)
+        return ret * ok
+
+    def step(self) -> Dict[str, float]:
+        """One Adam step on a fresh batch; returns its objective and gradient norm (host floats)."""
+        loss = -self.objective(TRAIN_SEED + self.iteration, self.cfg.finetune_batch).mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(self.params, CLIP_NORM)
+        if not (torch.isfinite(loss) and torch.isfinite(gn)):
+            raise FloatingPointError(f"fine-tuning iteration {self.iteration}: non-finite objective or gradient "
+                                     f"({float(loss)}, {float(gn)}); lower finetune_lr or finetune_horizon")
+        self.opt.step()
+        self.iteration += 1
+        return {"objective": -float(loss), "grad_norm": float(gn)}
+
+    @torch.no_grad()
+    def validate(self) -> float:
+        return float(self.objective(VAL_SEED, VAL_EPISODES).mean())
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"iteration": self.iteration, "wall_s": self.wall_s, "opt": self.opt.state_dict()}
+
+    def load_state_dict(self, sd: Dict[str, Any]) -> None:
+        self.iteration, self.wall_s = int(sd["iteration"]), float(sd["wall_s"])
+        self.opt.load_state_dict(sd["opt"])
+
+
+def _write_rows(store: runs.RunStore, rows: List[Dict[str, float]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=FIELDS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{r[k]:.8g}" if isinstance(r[k], float) else r[k]) for k in FIELDS})
+    runs.atomic_write(store.path / "finetune.csv", buf.getvalue())
+
+
+def read_rows(run_dir) -> List[Dict[str, float]]:
+    """``finetune.csv`` of a fine-tuned run folder as dicts of numbers ([] if there is none)."""
+    path = runs.RunStore(run_dir).path / "finetune.csv"
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: (int(v) if k == "iteration" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: bool = False,
+                 stop_after_rows: Optional[int] = None):
+    """Train (or load) ``base_config(cfg)``, fine-tune its actor ``cfg.finetune_iters`` iterations, run the final
+    test and write the run folder of ``cfg`` (see module docstring). Called by :func:`hfrl.trainer.train` for a
+    config with ``finetune_iters`` > 0, with the same arguments; ``stop_after_rows=k`` returns after k
+    ``finetune.csv`` rows in this call (``completed=False``; tests use it as a kill)."""
+    from .trainer import RunResult, load_trained, train
+
+    cfg = cfg.validate()
+    store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
+    if force:
+        store.clear()
+    if store.is_complete_for(cfg):
+        return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+    base = train(base_config(cfg), progress=progress)
+    store.init(cfg)
+    tr = load_trained(base.run_dir)
+    tr.cfg = cfg  # the fine-tuned run's config: checkpoints and the final test carry it
+    stage = _Stage(tr, cfg)
+    ck = store.load_checkpoint(map_location=tr.device)
+    rows: List[Dict[str, float]] = []
+    if ck is not None:
+        tr.load_state_dict(ck, weights_only=True)
+        stage.load_state_dict(ck["finetune"])
+        rows = [r for r in read_rows(store.path) if r["iteration"] <= stage.iteration]  # rows after it: redone
+    tr.agent.train()  # as in training: one spectral-norm power iteration per generating forward
+    if not rows:
+        rows = [{"iteration": 0, "wall_s": 0.0, "objective": math.nan, "grad_norm": math.nan,
+                 "val_return": stage.validate()}]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.finetune_iters, initial=stage.iteration, unit="it", dynamic_ncols=True,
+                   desc=f"fine-tune {cfg.encoder} s{cfg.seed} c{cfg.case}")
+    acc, written, t0, wall0 = [], 0, time.perf_counter(), stage.wall_s
+    try:
+        while stage.iteration < cfg.finetune_iters:
+            acc.append(stage.step())
+            stage.wall_s = wall0 + time.perf_counter() - t0
+            if bar is not None:
+                bar.update(1)
+            if stage.iteration % EVAL_EVERY == 0 or stage.iteration == cfg.finetune_iters:
+                rows.append({"iteration": stage.iteration, "wall_s": stage.wall_s,
+                             "objective": sum(a["objective"] for a in acc) / len(acc),
+                             "grad_norm": sum(a["grad_norm"] for a in acc) / len(acc), "val_return": stage.validate()})
+                acc = []
+                if bar is not None:
+                    bar.set_postfix_str(f"val={rows[-1]['val_return']:.4f}", refresh=False)
+                _write_rows(store, rows)
+                store.save_checkpoint({**tr.state_dict(with_buffer=False), "finetune": stage.state_dict()})
+                written += 1
+                if stop_after_rows is not None and written >= stop_after_rows and stage.iteration < cfg.finetune_iters:
+                    return RunResult(store.path, cfg, list(base.metrics), None, completed=False, trainer=tr)
+    finally:
+        if bar is not None:
+            bar.close()
+    store.write_metrics(base.metrics)
+    test = tr.final_test() if cfg.final_test else {"final_test": False}
+    test["train_wall_s"] = (base.test or {}).get("train_wall_s", 0.0) + stage.wall_s
+    test["finetune_wall_s"] = stage.wall_s
+    for name, arrays in (tr.rollouts().items() if cfg.final_test else ()):
+        store.write_rollout(name, arrays)
+    store.write_test(test)
+    return RunResult(store.path, cfg, list(base.metrics), test, completed=True, trainer=tr)
