@@ -104,7 +104,7 @@ class _Stage:
                                      f"({float(loss)}, {float(gn)}); lower finetune_lr or finetune_horizon")
         self.opt.step()
         self.iteration += 1
-        return {"objective": -float(loss), "grad_norm": float(gn)}
+        return {"objective": -float(loss.detach()), "grad_norm": float(gn)}
 
     @torch.no_grad()
     def validate(self) -> float:

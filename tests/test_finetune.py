@@ -1,0 +1,93 @@
+"""Fine-tuning through the solver (hfrl.finetune): the objective is the env's own H-step return, a step climbs it,
+the stage starts from (and reuses) the run without fine-tuning, and a killed fine-tune resumes exactly."""
+
+import pytest
+import torch
+
+from hfrl import finetune, runs
+from hfrl.config import make_config
+from hfrl.env import KSControlEnv
+from hfrl.trainer import load_trained, train
+
+SMALLEST = dict(widths=(4, 8), hidden=8, fourier_features=4, kan_basis=2)
+
+
+def _cfg(**kw):
+    kw.setdefault("agent_kwargs", SMALLEST)
+    kw.setdefault("rollout_mu", ())
+    return make_config("smoke", **{**dict(finetune_iters=6, finetune_horizon=6, finetune_batch=6, finetune_lr=1e-3), **kw})
+
+
+@pytest.fixture(autouse=True)
+def _runs_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv(runs.RUNS_ENV_VAR, str(tmp_path / "runs"))
+    monkeypatch.setattr(finetune, "EVAL_EVERY", 2)
+    monkeypatch.setattr(finetune, "VAL_EPISODES", 6)
+    torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("encoder,case", [("mlp", 1), ("concat", 3)])
+def test_objective_is_the_envs_own_return_and_a_step_climbs_it(encoder, case):
+    """The stage's objective equals the return of the same H steps in a plain KSControlEnv stepped by the
+    evaluation policy from the same reset; one small Adam step on a batch raises that batch's objective."""
+    cfg = _cfg(encoder=encoder, case=case, final_test=False)
+    tr = load_trained(train(finetune.base_config(cfg), progress=False).run_dir)
+    tr.cfg = cfg
+    stage = finetune._Stage(tr, cfg)
+    with torch.no_grad():
+        got = stage.objective(123, 6)
+    env = KSControlEnv(6, case, seed=0, mu_grid=cfg.mu_grid, episode_steps=cfg.episode_steps, staggered=False,
+                       **tr.env_kwargs)
+    y, _ = env.reset(seed=123)
+    policy, want = tr.policy_for()(env), torch.zeros(6)
+    for _ in range(cfg.finetune_horizon):
+        y, r, term, trunc, _ = env.step(policy(y))
+        assert not bool(term.any())
+        want += r
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+    for g in stage.opt.param_groups:
+        g["lr"] = 1e-5  # a small step: first order, so it must go uphill on its own batch
+    with torch.no_grad():  # (no spectral-norm power iteration either: only with grad, as in training)
+        before = float(stage.objective(finetune.TRAIN_SEED, 6).mean())
+    stage.step()
+    with torch.no_grad():
+        after = float(stage.objective(finetune.TRAIN_SEED, 6).mean())
+    assert after > before
+    assert stage.iteration == 1
+
+
+def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
+    cfg = _cfg(encoder="mlp")
+    base = train(finetune.base_config(cfg), progress=False)
+    res = train(cfg, progress=False)
+    assert res.completed and not res.cached and res.run_dir != base.run_dir
+    assert train(finetune.base_config(cfg), progress=False).cached  # the base was not retrained
+    assert res.metrics == base.metrics  # the learning curve is the base run's
+    rows = finetune.read_rows(res.run_dir)
+    assert [r["iteration"] for r in rows] == [0, 2, 4, 6] and all(r["val_return"] < 0 for r in rows)
+    assert rows[-1]["val_return"] > rows[0]["val_return"]  # 6 steps of lr 1e-3 on the smoke policy
+    # the fine-tuned policy is what the run folder holds and tests
+    a0 = load_trained(base.run_dir).agent.policy_for(torch.zeros(1))(torch.ones(1, 64) * 0.3)
+    a1 = load_trained(res.run_dir).agent.policy_for(torch.zeros(1))(torch.ones(1, 64) * 0.3)
+    assert float((a0 - a1).abs().max()) > 1e-6
+    assert res.test["returns"] != base.test["returns"] and res.test["finetune_wall_s"] > 0
+    assert train(cfg, progress=False).cached
+    # killed after its first row past the start (iteration 2), resumed: the same rows and test as uninterrupted
+    other = tmp_path / "killed"
+    part = train(cfg, run_dir=other, progress=False, stop_after_evals=1)
+    assert not part.completed and [r["iteration"] for r in finetune.read_rows(other)] == [0, 2]
+    done = train(cfg, run_dir=other, progress=False)
+    assert done.completed
+    strip = lambda rs: [{k: repr(v) for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731 (nan == nan)
+    assert strip(finetune.read_rows(other)) == strip(rows)
+    assert done.test["returns"] == res.test["returns"]
+
+
+def test_finetune_fields_are_validated():
+    for field, value, allowed in (("finetune_iters", -1, "an int >= 0"), ("finetune_horizon", 17, "an int in \\[1, episode_steps=16\\]"),
+                                  ("finetune_lr", 0, "a finite number > 0"), ("finetune_batch", 0, "an int >= 1")):
+        with pytest.raises(ValueError, match=f"{field}={value!r} is invalid; allowed: {allowed}"):
+            _cfg(**{field: value})
+    make_config("smoke", finetune_horizon=60)  # the default horizon is only checked when fine-tuning is on
+    with pytest.raises(ValueError, match="callback and env_hook"):
+        train(_cfg(encoder="concat"), progress=False, callback=lambda tr, row: None)
