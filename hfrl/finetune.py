@@ -18,8 +18,8 @@ gradient norm clipped to :data:`CLIP_NORM`) on the actor's parameters — the ac
 Bookkeeping: a fine-tuned run is an ordinary run folder (its config has ``finetune_iters`` > 0) that starts from
 the completed run with the same config and ``finetune_iters`` 0 (trained first if not stored). Its
 ``metrics.csv`` is that run's learning curve; ``finetune.csv`` holds one row per :data:`EVAL_EVERY` iterations
-(the mean training objective since the last row, the gradient norm before clipping, and the H-step return on a
-fixed validation batch of :data:`VAL_EPISODES` states from :data:`VAL_SEED`); the final test and the rollouts are
+(the mean training objective since the last row, the mean gradient norm before clipping — 0 in the start row,
+which has no step — and the H-step return on a fixed validation batch of :data:`VAL_EPISODES` states from :data:`VAL_SEED`); the final test and the rollouts are
 those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
 written with every row, so a killed fine-tune resumes and ends as an uninterrupted one would (on CPU, exactly).
 """
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 import time
 from typing import Any, Dict, List, Optional
 
@@ -163,8 +162,9 @@ def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: b
         rows = [r for r in read_rows(store.path) if r["iteration"] <= stage.iteration]  # rows after it: redone
     tr.agent.train()  # as in training: one spectral-norm power iteration per generating forward
     if not rows:
-        rows = [{"iteration": 0, "wall_s": 0.0, "objective": math.nan, "grad_norm": math.nan,
-                 "val_return": stage.validate()}]
+        with torch.no_grad():  # the start row: iteration 0's batch before any step (no steps: grad_norm 0)
+            start = float(stage.objective(TRAIN_SEED, cfg.finetune_batch).mean())
+        rows = [{"iteration": 0, "wall_s": 0.0, "objective": start, "grad_norm": 0.0, "val_return": stage.validate()}]
     bar = None
     if progress:
         from tqdm.auto import tqdm

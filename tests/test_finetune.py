@@ -1,6 +1,8 @@
 """Fine-tuning through the solver (hfrl.finetune): the objective is the env's own H-step return, a step climbs it,
 the stage starts from (and reuses) the run without fine-tuning, and a killed fine-tune resumes exactly."""
 
+import math
+
 import pytest
 import torch
 
@@ -65,6 +67,7 @@ def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
     assert res.metrics == base.metrics  # the learning curve is the base run's
     rows = finetune.read_rows(res.run_dir)
     assert [r["iteration"] for r in rows] == [0, 2, 4, 6] and all(r["val_return"] < 0 for r in rows)
+    assert all(math.isfinite(v) for r in rows for v in r.values()) and rows[0]["grad_norm"] == 0
     assert rows[-1]["val_return"] > rows[0]["val_return"]  # 6 steps of lr 1e-3 on the smoke policy
     # the fine-tuned policy is what the run folder holds and tests
     a0 = load_trained(base.run_dir).agent.policy_for(torch.zeros(1))(torch.ones(1, 64) * 0.3)
@@ -78,7 +81,7 @@ def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
     assert not part.completed and [r["iteration"] for r in finetune.read_rows(other)] == [0, 2]
     done = train(cfg, run_dir=other, progress=False)
     assert done.completed
-    strip = lambda rs: [{k: repr(v) for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731 (nan == nan)
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
     assert strip(finetune.read_rows(other)) == strip(rows)
     assert done.test["returns"] == res.test["returns"]
 
