@@ -250,6 +250,21 @@ def headroom(ax, table, title: str = ""):
     return ax
 
 
+def finetune_curves(ax, rows_by_label: dict, title: str = ""):
+    """The fine-tuning stage's validation return (:mod:`hfrl.finetune`, ``finetune.csv``) over its iterations:
+    one line per run, one colour per label. ``rows_by_label``: label → list of runs' row lists
+    (:func:`hfrl.finetune.read_rows`)."""
+    for i, (label, runs_rows) in enumerate(rows_by_label.items()):
+        for j, rows in enumerate(r for r in runs_rows if r):
+            ax.plot([r["iteration"] for r in rows], [r["val_return"] for r in rows], color=f"C{i}", marker="o", ms=3,
+                    lw=1, label=label if j == 0 else None)
+    ax.set_xlabel("fine-tuning iteration")
+    ax.set_ylabel("validation return (first H control steps)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
 def planned_actions(axes, planned, mus=(0.0, -0.25), title: str = ""):
     """What the planner does differently from the controller it started from. ``axes[0]``: the cumulative
     return of the plan minus its start's over the control steps, one line per μ (mean over episodes).

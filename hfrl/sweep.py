@@ -178,13 +178,12 @@ def _tick(bar, record):
 # ---------------------------------------------------------------------------------------------- tables
 def policy_label(cfg: TrainConfig) -> str:
     """Table/legend name of a run's policy: the encoder ("mlp", …, "concat"), or for the ``plain_part``
-    ablation which part is concat's plain MLP ("mlp actor + plain critics", "plain actor + mlp critics")."""
+    ablation which part is concat's plain MLP ("mlp actor + plain critics", "plain actor + mlp critics"); a run
+    fine-tuned through the solver (``finetune_iters`` > 0, :mod:`hfrl.finetune`) gets " + fine-tune"."""
     part = cfg.agent_kwargs.get("plain_part", "none")
-    if part == "critics":
-        return f"{cfg.encoder} actor + plain critics"
-    if part == "actor":
-        return f"plain actor + {cfg.encoder} critics"
-    return cfg.encoder
+    name = {"critics": f"{cfg.encoder} actor + plain critics", "actor": f"plain actor + {cfg.encoder} critics"}.get(
+        part, cfg.encoder)
+    return f"{name} + fine-tune" if cfg.finetune_iters else name
 
 
 def run_summary(cfg: TrainConfig) -> Dict[str, Any]:

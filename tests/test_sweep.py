@@ -38,6 +38,8 @@ def test_policy_label_names_the_plain_part():
     # the table carries it, so results can be grouped by policy
     assert sweep.run_summary(make_config("smoke", encoder="mlp", agent_kwargs={"plain_part": "actor"}))["policy"] \
         == "plain actor + mlp critics"
+    assert sweep.policy_label(make_config("smoke", encoder="concat", finetune_iters=3, finetune_horizon=4)) \
+        == "concat + fine-tune"
 
 
 def test_local_sweep_trains_then_reuses_cache_and_isolates_failures(runs_dir):

@@ -1,0 +1,162 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3 (hfrl)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 08 — Closing the gap: fine-tuning the actor through the solver
+#
+# Notebooks 03 and 07 leave the RL policies level with LQR at the inner μ and far below a planner's optimum
+# everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, session 24) put the loss in the transient
+# from the chaotic initial state, where the critics' action gradient does not point uphill. This notebook
+# asks what the same actor can do when it is handed the *model's* gradient instead — a step the paper does not
+# take, so its results are reported beside, never instead of, the RL results.
+#
+# **The stage** (`hfrl.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed RL run
+# (notebook 03's, from the same cache) and take `finetune_iters` Adam steps (lr `finetune_lr`, gradient norm
+# clipped to 1) on the actor's parameters — the actor hypernetwork, or `concat`'s plain actor — to maximise
+# the undiscounted return of the first `finetune_horizon` control steps, differentiated through the env's own
+# ETDRK4 solver steps. Every step draws `finetune_batch` fresh initial states (the env's reset) on the
+# training μ grid; none is a test state. The critics are neither used nor changed. The result is still a
+# state-feedback policy of the same size that sees only the current field; it has simply been trained with
+# the exact model, as LQR was built from it.
+#
+# Choices (parameters below, README's reproduction notes): horizon 60 control steps (the planner of notebook 07
+# gets 95 % of its gain within 21–32 steps, and by 60 every controller is near its fixed point), 200 iterations,
+# lr 10⁻⁴, 64 states per step.
+
+# %% tags=["parameters"]
+profile = "auto"
+case = 1
+critic = "tqc"
+encoders = None  # None → ["mlp", "fourier", "kan", "concat"] (smoke: ["mlp", "concat"])
+seeds = None  # None → profile default (cpu: [0, 1], notebook 03's first two seeds)
+finetune_iters = None  # None → 200 (smoke: 4)
+finetune_horizon = None  # None → 60 (smoke: 6)
+finetune_lr = 1e-4
+finetune_batch = None  # None → 64 (smoke: 6)
+wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64; smoke: 2)
+planner = True  # compare with notebook 07's planner (case 1; computed here if notebook 07 has not cached it)
+executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
+workers = 2
+force = False
+
+# %%
+import matplotlib.pyplot as plt
+import pandas as pd
+
+from hfrl import finetune, plots, runs, sweep
+from hfrl.config import figures_dir, make_config, resolve_profile
+from hfrl.evaluate import WIDE_EPISODES
+
+profile = resolve_profile(profile)
+gs = make_config(profile).gs
+smoke = profile == "smoke"
+encoders = list(encoders or (["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"]))
+seeds = list(seeds or {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
+          finetune_horizon=int(finetune_horizon or (6 if smoke else 60)), finetune_lr=float(finetune_lr),
+          finetune_batch=int(finetune_batch or (6 if smoke else 64)))
+base_cfgs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs)
+ft_cfgs = [c.replace(**ft) for c in base_cfgs]
+wide_E = int(wide_episodes or (2 if smoke else WIDE_EPISODES))
+print(f"profile {profile}: {len(base_cfgs)} RL runs ({encoders} × seeds {seeds}), each fine-tuned with {ft}")
+
+# %% [markdown]
+# ## Train (or load) the RL runs, then fine-tune each
+# The RL runs first (a fine-tuned run would otherwise train its base itself, and two workers could start the
+# same one); each fine-tuned run is its own run folder, cached like any other.
+
+# %%
+sweep.run_sweep(base_cfgs, executor=executor, workers=workers, force=force, profile=profile)
+sweep.run_sweep(ft_cfgs, executor=executor, workers=workers, force=force, profile=profile)
+table = pd.concat([sweep.results_table(base_cfgs), sweep.results_table(ft_cfgs)], ignore_index=True)
+table[["policy", "seed", "status", "test_mean", "train_wall_s"]]
+
+# %% [markdown]
+# ## The fine-tuning curves
+# The return of the first H control steps on a fixed validation batch of 64 initial states (not test states),
+# every 25 iterations, one line per seed.
+
+# %%
+fig, ax = plt.subplots(figsize=(7, 4))
+plots.finetune_curves(ax, {e: [finetune.read_rows(runs.run_dir_for(c)) for c in ft_cfgs if c.encoder == e]
+                           for e in encoders}, title=f"fine-tuning through the solver, case {case}")
+ax.legend(fontsize=7)
+plots.save(fig, f"08_finetune_curves_case{case}_{profile}")
+
+# %% [markdown]
+# ## Results: before and after, beside uncontrolled and LQR
+# Final test (the runs' `test.json`, the states every policy and baseline sees): the RL policies (`mlp`, …) and
+# the same policies fine-tuned (`… + fine-tune`); `time_s` is summed over seeds and includes the RL run.
+
+# %%
+baselines = sweep.baseline_results(base_cfgs[0])
+summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
+print(plots.save_table(summary[["policy", "seeds", "time_s", "test_min", "test_max", "test_mean", "test_sd"]],
+                       f"08_table_case{case}_{profile}", floatfmt="{:.4f}"))
+
+# %% [markdown]
+# ## Per μ against LQR on the wide test
+# As in notebook 03: 64 fresh initial states per μ (`sweep.wide_test`), each policy paired with LQR episode by
+# episode, the gap averaged over the seeds ± its standard error over the episodes; "worse" / "better" beyond
+# 2 SE. The verdict below is the fine-tuned policies' (named by their encoder there).
+
+# %%
+wide_lqr = sweep.wide_test(base_cfgs[0], "lqr", episodes_per_mu=wide_E)
+
+
+def wide(cfgs):
+    return {e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in cfgs if c.encoder == e] for e in encoders}
+
+
+paired_ft = sweep.paired_lqr_gaps(wide(ft_cfgs), wide_lqr)
+paired_rl = sweep.paired_lqr_gaps(wide(base_cfgs), wide_lqr)
+both = pd.concat([paired_rl.assign(policy=paired_rl["policy"] + " (RL)"),
+                  paired_ft.assign(policy=paired_ft["policy"] + " + fine-tune")], ignore_index=True)
+both.attrs = paired_ft.attrs
+order = [f"{e} (RL)" for e in encoders] + [f"{e} + fine-tune" for e in encoders]
+print(plots.save_table(sweep.paired_wide(both, order), f"08_lqr_paired_wide_case{case}_{profile}"))
+counts = sweep.paired_counts(both)
+print(plots.save_table(counts, f"08_lqr_paired_counts_case{case}_{profile}", floatfmt="{:.4f}"))
+fig, axes = plt.subplots(1, 2, figsize=(15, 4.2), sharey=True)
+plots.paired_gaps(axes[0], paired_rl, title=f"RL policies: return − LQR's, {wide_E} states per μ")
+plots.paired_gaps(axes[1], paired_ft, title=f"fine-tuned through the solver: return − LQR's, {wide_E} states per μ")
+for a in axes:
+    a.legend(fontsize=7)
+plots.save(fig, f"08_lqr_paired_wide_case{case}_{profile}")
+
+# %%
+ft_table = sweep.results_table(ft_cfgs)
+text = sweep.verdict(ft_table, baselines, paired=paired_ft)
+runs.atomic_write(figures_dir() / f"08_verdict_case{case}_{profile}.md", text + "\n")
+print(text)
+
+# %% [markdown]
+# ## How much of the planner's headroom the fine-tuned policies take
+# Notebook 07's planner (an open-loop optimum with the exact model, LQR after its 40 planned steps) on the final
+# test's states; `share_<policy>` is a policy's gain over LQR as a fraction of the planner's. The planner is not
+# a policy and can be beaten by one only by luck of its local optimum; the share says how close the
+# state-feedback policy gets.
+
+# %%
+if planner and case == 1:
+    plan = dict(plan_steps=3, iters=2) if smoke else dict(plan_steps=40, iters=300)
+    planned = sweep.planned_test(base_cfgs[0], "lqr", progress=True, lr=0.02, **plan)
+    tests = {f"{e}{tag}": [sweep.load_test(c) for c in cfgs if c.encoder == e]
+             for tag, cfgs in (("", base_cfgs), (" + fine-tune", ft_cfgs)) for e in encoders}
+    head = sweep.headroom_table(planned, tests, baselines["lqr"])
+    print(plots.save_table(head, f"08_headroom_case{case}_{profile}", floatfmt="{:.4f}"))
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    plots.headroom(ax, head[["mu", "planned_gain"] + [f"gain_{e} + fine-tune" for e in encoders]],
+                   title=f"gain over LQR on the final test's states, case {case}: planner and fine-tuned policies")
+    ax.legend(fontsize=7)
+    plots.save(fig, f"08_headroom_case{case}_{profile}")
