@@ -72,6 +72,13 @@ def cmd_train(args) -> int:
         m = res.metrics[-1]
         print(f"final periodic eval: mean {m['eval_mean']:.3f} [min {m['eval_min']:.3f}, max {m['eval_max']:.3f}]"
               f" after {m['env_steps']} env steps, {m['wall_s']:.0f} s", file=sys.stderr)
+    if cfg.finetune_iters and res.completed:
+        from .finetune import read_rows
+
+        rows = read_rows(res.run_dir)
+        print(f"then fine-tuned through the solver: validation return {rows[0]['val_return']:.4f} → "
+              f"{rows[-1]['val_return']:.4f} over {rows[-1]['iteration']} iterations, {rows[-1]['wall_s']:.0f} s "
+              f"(the test below is the fine-tuned policy's)", file=sys.stderr)
     if res.test and "per_mu_mean" in res.test:
         print(_table([("test", res.test["per_mu_mean"], res.test["mean"])], res.test["test_mu"]), file=sys.stderr)
     print(res.run_dir)

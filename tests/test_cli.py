@@ -66,3 +66,16 @@ def test_baselines_table(tmp_path):
     unc = [float(x) for x in next(l for l in lines if l.startswith("uncontrolled")).split()[1:]]
     lqr = [float(x) for x in next(l for l in lines if l.startswith("lqr")).split()[1:]]
     assert all(b > a for a, b in zip(unc, lqr))  # LQR beats doing nothing at every test mu
+
+
+def test_train_with_finetune_trains_its_base_then_reports_the_stage(tmp_path):
+    args = ["train", "--profile", "smoke", "--encoder", "concat", "--set", "rollout_mu=[]", "--set", "finetune_iters=3",
+            "--set", "finetune_horizon=4", "--set", "finetune_batch=4", "--no-progress"]
+    r = _run(args, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "then fine-tuned through the solver: validation return" in r.stderr and "over 3 iterations" in r.stderr
+    run_dir = Path(r.stdout.strip().splitlines()[-1])
+    assert (run_dir / "finetune.csv").is_file() and (run_dir / "test.json").is_file()
+    assert len(list((tmp_path / "runs").iterdir())) == 2  # the fine-tuned run and its base
+    ev = _run(["evaluate", str(run_dir)], tmp_path)
+    assert ev.returncode == 0, ev.stderr
