@@ -44,7 +44,7 @@ finetune_horizon = None  # None → 60 (smoke: 6)
 finetune_lr = 1e-4
 finetune_batch = None  # None → 64 (smoke: 6)
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64; smoke: 2)
-planner = True  # compare with notebook 07's planner (case 1; computed here if notebook 07 has not cached it)
+planner = True  # compare with notebook 07's planner (computed here if notebook 07 has not cached it)
 executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
 workers = 2
 force = False
@@ -148,7 +148,7 @@ print(text)
 # state-feedback policy gets.
 
 # %%
-if planner and case == 1:
+if planner:
     plan = dict(plan_steps=3, iters=2) if smoke else dict(plan_steps=40, iters=300)
     planned = sweep.planned_test(base_cfgs[0], "lqr", progress=True, lr=0.02, **plan)
     tests = {f"{e}{tag}": [sweep.load_test(c) for c in cfgs if c.encoder == e]
