@@ -326,9 +326,10 @@ class KSControlEnv:
         y = y.to(self.ks.dtype)
         for t in range(steps):
             u = policy(y).to(self.ks.dtype).clamp(-1.0, 1.0)
-            v = self.ks.step_spectral(self.ks.to_spectral(y), self.forcing_spectral(mu, u), self.substeps,
-                                      mean=self.mean)
-            y = self.ks.to_physical(v)
+            with torch.autocast(self.device.type, enabled=False):  # the solver in its own dtype under a bf16 caller
+                v = self.ks.step_spectral(self.ks.to_spectral(y), self.forcing_spectral(mu, u), self.substeps,
+                                          mean=self.mean)
+                y = self.ks.to_physical(v)
             ok = ok * (y.abs().amax(-1) <= self.max_abs_y).to(ok.dtype)  # NaN compares False
             y = self._sanitize(y)
             ret = ret + gamma ** t * self.reward(y, u)

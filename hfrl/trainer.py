@@ -647,10 +647,10 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
       ``force=True``, which deletes the folder's results and retrains.
     * A folder with a checkpoint resumes from it (the metrics rows after the checkpoint are dropped).
     * ``stop_after_evals=k`` returns after k periodic evaluations in this call (``completed=False``) — the
-      checkpoint lets a later call resume.
-    * ``cfg.finetune_iters`` > 0: the run of the same config without fine-tuning (trained here if not stored),
-      then :func:`hfrl.finetune.finetune_run` (``stop_after_evals`` then counts its ``finetune.csv`` rows). ``callback(trainer, row)`` runs after every evaluation's checkpoint
+      checkpoint lets a later call resume. ``callback(trainer, row)`` runs after every evaluation's checkpoint
       (tests raise from it to simulate a kill). ``env_hook(env)`` may modify the training env (tests).
+    * ``cfg.finetune_iters`` > 0: the run of the same config without fine-tuning (trained here if not stored),
+      then :func:`hfrl.finetune.finetune_run` (``stop_after_evals`` then counts its ``finetune.csv`` rows).
     """
     cfg = cfg.validate()
     if cfg.finetune_iters:  # the run of the same config without fine-tuning, then hfrl.finetune

@@ -186,3 +186,30 @@ def test_reset_with_explosive_forcing_never_returns_non_finite_values():
     obs, r, term, trunc, info = env.step(torch.zeros(3, 8))
     assert term.tolist() == [False, True, True]  # the huge forcing blows the field up at once
     assert torch.isfinite(obs).all() and torch.isfinite(r).all() and torch.isfinite(info["final_obs"]).all()
+
+
+def test_model_rollout_is_the_envs_own_dynamics_and_leaves_the_env_alone():
+    """``model_rollout`` with a fixed action sequence reproduces ``step``'s fields and rewards from the same
+    state (γ = 1 sums them; γ < 1 discounts them), keeps gradients to the actions, and does not move the env."""
+    env = KSControlEnv(3, 3, seed=2, staggered=False, episode_steps=20, dtype=torch.float64)
+    y0, _ = env.reset(seed=2)
+    state = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in env.state_dict().items()}
+    acts = [torch.linspace(-1.5, 1.5, 24, dtype=torch.float64).reshape(3, 8) * (k + 1) / 3 for k in range(3)]  # some clipped
+    it = iter(acts)
+    w = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
+    ret, ok, y3 = env.model_rollout(y0, lambda y: next(it) * w / 0.7, 3)
+    ret.sum().backward()
+    assert w.grad is not None and float(w.grad.abs()) > 0
+    for k, v in env.state_dict().items():
+        if isinstance(v, torch.Tensor):
+            assert torch.equal(v, state[k]), k
+    it = iter(acts)
+    ret_d, _, _ = env.model_rollout(y0, lambda y: next(it), 3, gamma=0.5)
+    rs, y = [], y0
+    for a in acts:
+        y, r, term, trunc, _ = env.step(a)
+        rs.append(r)
+    torch.testing.assert_close(y3.detach(), y, rtol=1e-9, atol=1e-11)
+    torch.testing.assert_close(ret.detach(), sum(rs), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(ret_d, rs[0] + 0.5 * rs[1] + 0.25 * rs[2], rtol=1e-9, atol=1e-12)
+    assert torch.equal(ok, torch.ones(3, dtype=torch.float64))
