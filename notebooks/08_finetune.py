@@ -31,7 +31,8 @@
 #
 # Choices (parameters below, README's reproduction notes): horizon 60 control steps (the planner of notebook 07
 # gets 95 % of its gain within 21–32 steps, and by 60 every controller is near its fixed point), 200 iterations,
-# lr 10⁻⁴, 64 states per step.
+# lr 10⁻⁴, 64 states per step. The validation return is still rising at 200 iterations: 600, or lr 3·10⁻⁴, add
+# about 0.001 to the wide-test mean gap of the MLP policy (`docs/what-we-tried.md`, session 25).
 
 # %% tags=["parameters"]
 profile = "auto"
