@@ -19,8 +19,8 @@ Bookkeeping: a fine-tuned run is an ordinary run folder (its config has ``finetu
 the completed run with the same config and ``finetune_iters`` 0 (trained first if not stored). Its
 ``metrics.csv`` is that run's learning curve; ``finetune.csv`` holds one row per :data:`EVAL_EVERY` iterations
 (the mean training objective since the last row, the mean gradient norm before clipping — 0 in the start row,
-which has no step — and the H-step return on a fixed validation batch of :data:`VAL_EPISODES` states from :data:`VAL_SEED`); the final test and the rollouts are
-those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
+which has no step — and the H-step return on a fixed validation batch of :data:`VAL_EPISODES` states from
+:data:`VAL_SEED`); the final test and the rollouts are those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
 written with every row, so a killed fine-tune resumes and ends as an uninterrupted one would (on CPU, exactly).
 """
 
@@ -81,7 +81,7 @@ class _Stage:
         tr, env = self.tr, self._env(batch)
         y, _ = env.reset(seed=seed)
         mu = env.mu_tilde.to(tr.dtype)
-        # weights for the batch's μ̃ (and −μ̃ for the μ-flipping symmetry images), which the run's envs need not cover
+        # weights for the batch's μ̃ (and −μ̃ for the μ-flipping images), which the run's envs need not cover
         mu_u = torch.unique(torch.cat([mu, -mu]) if self.cfg.mu_flip else mu)
         groups = None if self.cfg.encoder == "concat" else batch_groups(mu, mu_u)
         aw = tr.agent.actor_weights(mu_u, presorted=True)
