@@ -47,7 +47,7 @@ TRAIN_SEED, VAL_SEED = 1_000_000, 999_999
 VAL_EPISODES = 64
 FIELDS = ("iteration", "wall_s", "objective", "grad_norm", "val_return")
 
-__all__ = ["finetune_run", "base_config", "FIELDS", "EVAL_EVERY"]
+__all__ = ["finetune_run", "base_config", "read_rows", "FIELDS", "EVAL_EVERY"]
 
 
 def base_config(cfg: TrainConfig) -> TrainConfig:
