@@ -141,14 +141,12 @@ def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: b
     test and write the run folder of ``cfg`` (see module docstring). Called by :func:`hfrl.trainer.train` for a
     config with ``finetune_iters`` > 0, with the same arguments; ``stop_after_rows=k`` returns after k
     ``finetune.csv`` rows in this call (``completed=False``; tests use it as a kill)."""
-    from .trainer import RunResult, load_trained, train
+    from .trainer import RunResult, load_trained, open_store, train, write_results
 
     cfg = cfg.validate()
-    store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
-    if force:
-        store.clear()
-    if store.is_complete_for(cfg):
-        return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+    store, cached = open_store(cfg, run_dir, force)
+    if cached is not None:
+        return cached
     base = train(base_config(cfg), progress=progress)
     store.init(cfg)
     tr = load_trained(base.run_dir)
@@ -194,10 +192,6 @@ def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: b
         if bar is not None:
             bar.close()
     store.write_metrics(base.metrics)
-    test = tr.final_test() if cfg.final_test else {"final_test": False}
-    test["train_wall_s"] = (base.test or {}).get("train_wall_s", 0.0) + stage.wall_s
-    test["finetune_wall_s"] = stage.wall_s
-    for name, arrays in (tr.rollouts().items() if cfg.final_test else ()):
-        store.write_rollout(name, arrays)
-    store.write_test(test)
+    test = write_results(tr, store, train_wall_s=(base.test or {}).get("train_wall_s", 0.0) + stage.wall_s,
+                         finetune_wall_s=stage.wall_s)
     return RunResult(store.path, cfg, list(base.metrics), test, completed=True, trainer=tr)

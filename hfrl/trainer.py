@@ -659,11 +659,9 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
         if callback is not None or env_hook is not None:
             raise ValueError("callback and env_hook apply to RL training; pass them for finetune_iters=0")
         return finetune_run(cfg, run_dir=run_dir, progress=progress, force=force, stop_after_rows=stop_after_evals)
-    store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
-    if force:
-        store.clear()
-    if store.is_complete_for(cfg):
-        return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+    store, cached = open_store(cfg, run_dir, force)
+    if cached is not None:
+        return cached
     store.init(cfg)
     tr = Trainer(cfg, env_hook=env_hook)
     ck = store.load_checkpoint(map_location=tr.device)
@@ -700,13 +698,31 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
     finally:
         if bar is not None:
             bar.close()
-    test = tr.final_test() if cfg.final_test else {"final_test": False}
-    test["train_wall_s"] = tr.wall_s
-    for name, arrays in (tr.rollouts().items() if cfg.final_test else ()):
-        store.write_rollout(name, arrays)
-    store.write_test(test)  # marks the run complete; then drop the buffer from the checkpoint (disk space)
-    store.save_checkpoint(tr.state_dict(with_buffer=False))
+    test = write_results(tr, store, train_wall_s=tr.wall_s)
+    store.save_checkpoint(tr.state_dict(with_buffer=False))  # the run is complete: drop the buffer (disk space)
     return RunResult(store.path, cfg, list(tr.metrics), test, completed=True, trainer=tr)
+
+
+def open_store(cfg: TrainConfig, run_dir, force: bool):
+    """The run's store (``run_dir``, default :func:`hfrl.runs.run_dir_for`), cleared with ``force``, and the
+    stored :class:`RunResult` (``cached=True``) if the run is already complete for ``cfg``, else None."""
+    store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
+    if force:
+        store.clear()
+    if store.is_complete_for(cfg):
+        return store, RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+    return store, None
+
+
+def write_results(tr: Trainer, store: runs.RunStore, **extra) -> Dict[str, Any]:
+    """The final test of ``tr``'s policy (if ``tr.cfg.final_test``) with the ``extra`` entries, and its heatmap
+    rollouts, written to ``store``; ``test.json`` last, as it marks the run complete. Returns the test dict."""
+    test = tr.final_test() if tr.cfg.final_test else {"final_test": False}
+    test.update(extra)
+    for name, arrays in (tr.rollouts().items() if tr.cfg.final_test else ()):
+        store.write_rollout(name, arrays)
+    store.write_test(test)
+    return test
 
 
 def load_trained(run_dir, device: Optional[str] = None) -> Trainer:
