@@ -217,6 +217,10 @@ class TrainConfig:
     finetune_horizon: int = 60
     finetune_lr: float = 1e-4
     finetune_batch: int = 64
+    # and, with finetune_late_batch > 0, a second batch per iteration whose return over a random window of the
+    # steps after the horizon is added (unbiased for the rest of the episode, hfrl.finetune), so the fixed point
+    # the actor settles to is optimised too
+    finetune_late_batch: int = 0
     norm_freeze_steps: Optional[int] = None  # env steps after which obs/reward statistics stop updating (None: never)
     # ---- budget and evaluation (§2.5)
     total_env_steps: int = 7_500_000
@@ -425,6 +429,9 @@ class TrainConfig:
             bad("finetune_lr", "a finite number > 0")
         if not is_int(self.finetune_batch) or self.finetune_batch < 1:
             bad("finetune_batch", "an int >= 1")
+        if not is_int(self.finetune_late_batch) or self.finetune_late_batch < 0 or (
+                self.finetune_iters and self.finetune_late_batch and self.finetune_horizon >= self.episode_steps):
+            bad("finetune_late_batch", "an int >= 0 (0: off; > 0 needs finetune_horizon < episode_steps)")
         if self.model_actor_steps and self.critic_log_floor is not None:
             bad("model_actor_steps", "0 with critic_log_floor set (log-cost critics have no return to add rewards to)")
         return self

@@ -15,12 +15,19 @@ stage sees the test protocol's kind of states and never its states; one Adam ste
 gradient norm clipped to :data:`CLIP_NORM`) on the actor's parameters — the actor hypernetwork, or
 `concat`'s plain actor. The critics are neither used nor changed, nor are the target networks.
 
+The first H steps hold most of the return, but not the fixed point the actor settles to after them. With
+``finetune_late_batch`` = B' > 0 each iteration adds a second batch of B' fresh states that the current actor
+runs without gradient up to step a, then with it to step b, where [a, b) = [t₀, t₀ + H) ∩ [H, E) for t₀ uniform
+in [1, E − 1] (E = ``episode_steps``); that batch's mean return enters the objective weighted (E − 1)/H. Every
+step after the horizon lies in the window for exactly H values of t₀, so in expectation the objective is the
+whole episode's return, its gradient truncated at a (truncated backpropagation through time).
+
 Bookkeeping: a fine-tuned run is an ordinary run folder (its config has ``finetune_iters`` > 0) that starts from
 the completed run with the same config and ``finetune_iters`` 0 (trained first if not stored). Its
 ``metrics.csv`` is that run's learning curve; ``finetune.csv`` holds one row per :data:`EVAL_EVERY` iterations
 (the mean training objective since the last row, the mean gradient norm before clipping — 0 in the start row,
-which has no step — and the H-step return on a fixed validation batch of :data:`VAL_EPISODES` states from
-:data:`VAL_SEED`); the final test and the rollouts are those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
+which has no step — and the H-step return — with a late batch, the whole episode's return — on a fixed validation batch of
+:data:`VAL_EPISODES` states from :data:`VAL_SEED`); the final test and the rollouts are those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
 written with every row, so a killed fine-tune resumes and ends as an uninterrupted one would (on CPU, exactly).
 """
 
@@ -28,8 +35,9 @@ from __future__ import annotations
 
 import csv
 import io
+import random
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 
@@ -42,8 +50,9 @@ from .hypernet import batch_groups
 EVAL_EVERY = 25
 #: Gradient-norm clip of every fine-tuning step.
 CLIP_NORM = 1.0
-#: Seeds of the training states (TRAIN_SEED + iteration) and of the fixed validation batch.
-TRAIN_SEED, VAL_SEED = 1_000_000, 999_999
+#: Seeds of the training states (TRAIN_SEED + iteration), the late batch's (LATE_SEED + iteration) and of the
+#: fixed validation batch.
+TRAIN_SEED, LATE_SEED, VAL_SEED = 1_000_000, 2_000_000, 999_999
 VAL_EPISODES = 64
 FIELDS = ("iteration", "wall_s", "objective", "grad_norm", "val_return")
 
@@ -53,8 +62,13 @@ __all__ = ["finetune_run", "base_config", "read_rows", "FIELDS", "EVAL_EVERY"]
 def base_config(cfg: TrainConfig) -> TrainConfig:
     """The run a fine-tuned ``cfg`` starts from: the same config without the fine-tuning fields."""
     d = {f: TrainConfig.__dataclass_fields__[f].default
-         for f in ("finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch")}
+         for f in ("finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch", "finetune_late_batch")}
     return cfg.replace(**d)
+
+
+def _window(t0: int, H: int, E: int) -> Tuple[int, int]:
+    """[t₀, t₀ + H) ∩ [H, E): over t₀ = 1 … E − 1 every step s ∈ [H, E) lies in exactly H of these windows."""
+    return max(t0, H), min(t0 + H, E)
 
 
 class _Stage:
@@ -75,26 +89,52 @@ class _Stage:
                                              **tr.env_kwargs)
         return self._envs[batch]
 
-    def objective(self, seed: int, batch: int) -> torch.Tensor:
-        """Per-episode H-step returns (B,) from ``batch`` fresh states of ``seed`` under the current actor,
-        differentiable in its parameters (rows that left the env's bounds count 0)."""
-        tr, env = self.tr, self._env(batch)
-        y, _ = env.reset(seed=seed)
+    def _policy(self, env: KSControlEnv):
+        """The evaluation policy on ``env``'s current μ (weights generated once, differentiable) and that μ."""
+        tr = self.tr
         mu = env.mu_tilde.to(tr.dtype)
         # weights for the batch's μ̃ (and −μ̃ for the μ-flipping images), which the run's envs need not cover
         mu_u = torch.unique(torch.cat([mu, -mu]) if self.cfg.mu_flip else mu)
         groups = None if self.cfg.encoder == "concat" else batch_groups(mu, mu_u)
         aw = tr.agent.actor_weights(mu_u, presorted=True)
+        return lambda f: tr._pi(lambda yy, m, g: tr.agent.act(yy, m, aw, groups=g), tr.normalize(f).to(tr.dtype),
+                                mu, groups)
 
-        def policy(f):
-            return tr._pi(lambda yy, m, g: tr.agent.act(yy, m, aw, groups=g), tr.normalize(f).to(tr.dtype), mu, groups)
+    def objective(self, seed: int, batch: int, start: int = 0, steps: Optional[int] = None) -> torch.Tensor:
+        """Per-episode returns (B,) of control steps [start, start + steps) (default steps: the horizon) from
+        ``batch`` fresh states of ``seed`` under the current actor, differentiable in its parameters for the
+        counted steps only (the first ``start`` are run without gradient); rows that left the env's bounds count 0."""
+        env = self._env(batch)
+        y, _ = env.reset(seed=seed)
+        policy = self._policy(env)
+        ok0 = 1.0
+        if start:
+            with torch.no_grad():
+                _, ok0, y = env.model_rollout(y, policy, start)
+        ret, ok, _ = env.model_rollout(y, policy, self.cfg.finetune_horizon if steps is None else steps)
+        return ret * ok * ok0
 
-        ret, ok, _ = env.model_rollout(y, policy, self.cfg.finetune_horizon)
-        return ret * ok
+    def late_window(self, iteration: int) -> Tuple[int, int]:
+        """The control steps [a, b) iteration ``iteration``'s late batch counts: :func:`_window` of a t₀ drawn
+        uniformly from [1, E − 1] (reproducibly, from LATE_SEED + iteration)."""
+        H, E = self.cfg.finetune_horizon, self.cfg.episode_steps
+        return _window(random.Random(LATE_SEED + iteration).randint(1, E - 1), H, E)
+
+    def loss(self) -> torch.Tensor:
+        """Minus the iteration's objective: the first H steps' mean return, plus with ``finetune_late_batch`` the
+        late batch's mean return over :meth:`late_window` weighted (E − 1)/H — an unbiased estimate of the
+        remaining steps' return Σ_{H ≤ s < E} r_s, its gradient truncated at the window's start."""
+        c, i = self.cfg, self.iteration
+        j = self.objective(TRAIN_SEED + i, c.finetune_batch).mean()
+        if c.finetune_late_batch:
+            a, b = self.late_window(i)
+            late = self.objective(LATE_SEED + i, c.finetune_late_batch, start=a, steps=b - a).mean()
+            j = j + (c.episode_steps - 1) / c.finetune_horizon * late
+        return -j
 
     def step(self) -> Dict[str, float]:
         """One Adam step on a fresh batch; returns its objective and gradient norm (host floats)."""
-        loss = -self.objective(TRAIN_SEED + self.iteration, self.cfg.finetune_batch).mean()
+        loss = self.loss()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(self.params, CLIP_NORM)
@@ -107,7 +147,9 @@ class _Stage:
 
     @torch.no_grad()
     def validate(self) -> float:
-        return float(self.objective(VAL_SEED, VAL_EPISODES).mean())
+        """The fixed validation batch's H-step return, or with ``finetune_late_batch`` its whole-episode return."""
+        steps = self.cfg.episode_steps if self.cfg.finetune_late_batch else None
+        return float(self.objective(VAL_SEED, VAL_EPISODES, steps=steps).mean())
 
     def state_dict(self) -> Dict[str, Any]:
         return {"iteration": self.iteration, "wall_s": self.wall_s, "opt": self.opt.state_dict()}
@@ -161,7 +203,7 @@ def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: b
     tr.agent.train()  # as in training: one spectral-norm power iteration per generating forward
     if not rows:
         with torch.no_grad():  # the start row: iteration 0's batch before any step (no steps: grad_norm 0)
-            start = float(stage.objective(TRAIN_SEED, cfg.finetune_batch).mean())
+            start = -float(stage.loss())
         rows = [{"iteration": 0, "wall_s": 0.0, "objective": start, "grad_norm": 0.0, "val_return": stage.validate()}]
     bar = None
     if progress:

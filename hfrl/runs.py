@@ -56,7 +56,8 @@ HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env", "reward_gain", "sampli
                        "kappa", "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights",
                        "time_limit", "explore_noise_final", "actor_q", "reward_mu_weight",
                        "early_share", "early_steps", "critic_log_floor", "model_actor_steps",
-                       "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch")
+                       "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch",
+                       "finetune_late_batch")
 
 
 #: Bumped when the same config would train differently (so cached runs are not silently reused): 2 = concat's

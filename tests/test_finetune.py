@@ -58,6 +58,51 @@ def test_objective_is_the_envs_own_return_and_a_step_climbs_it(encoder, case):
     assert stage.iteration == 1
 
 
+def test_late_batch_counts_each_step_after_the_horizon_once_in_expectation():
+    """Over t₀ = 1 … E − 1 the late windows cover every step in [H, E) exactly H times and nothing before H; the
+    late batch's objective is the plain env's return over its window from the same reset; the loss adds it
+    weighted (E − 1)/H to the head batch's, and a killed late-batch fine-tune resumes exactly."""
+    cfg = _cfg(encoder="mlp", finetune_horizon=5, finetune_late_batch=4, final_test=False)
+    H, E = cfg.finetune_horizon, cfg.episode_steps
+    tr = load_trained(train(finetune.base_config(cfg), progress=False).run_dir)
+    tr.cfg = cfg
+    stage = finetune._Stage(tr, cfg)
+    count = [0] * E
+    for t0 in range(1, E):
+        a, b = finetune._window(t0, H, E)
+        for s in range(a, b):
+            count[s] += 1
+    assert count == [0] * H + [H] * (E - H)
+    starts = {stage.late_window(i)[0] for i in range(200)}
+    assert min(starts) == H and max(starts) == E - 1  # t₀ ≥ H windows start at t₀; t₀ < H ones at H
+    a, b = stage.late_window(7)
+    with torch.no_grad():
+        got = stage.objective(55, 4, start=a, steps=b - a)
+        head = stage.objective(finetune.TRAIN_SEED + 7, cfg.finetune_batch).mean()
+        late = stage.objective(finetune.LATE_SEED + 7, 4, start=a, steps=b - a).mean()
+        stage.iteration = 7
+        loss = stage.loss()
+    env = KSControlEnv(4, cfg.case, seed=0, mu_grid=cfg.mu_grid, episode_steps=E, staggered=False, **tr.env_kwargs)
+    y, _ = env.reset(seed=55)
+    policy, want = tr.policy_for()(env), torch.zeros(4)
+    for t in range(b):
+        y, r, term, trunc, _ = env.step(policy(y))
+        want += r if t >= a else 0
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(loss, -(head + (E - 1) / H * late))
+    # validation: the whole episode's return with a late batch
+    with torch.no_grad():
+        torch.testing.assert_close(torch.tensor(stage.validate()),
+                                   stage.objective(finetune.VAL_SEED, finetune.VAL_EPISODES, steps=E).mean())
+    full = train(cfg.replace(final_test=True), progress=False)
+    other = finetune.runs.RunStore(runs.runs_root() / "killed_late").path
+    assert not train(cfg.replace(final_test=True), run_dir=other, progress=False, stop_after_evals=1).completed
+    done = train(cfg.replace(final_test=True), run_dir=other, progress=False)
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
+    assert strip(finetune.read_rows(other)) == strip(finetune.read_rows(full.run_dir))
+    assert done.test["returns"] == full.test["returns"]
+
+
 def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
     cfg = _cfg(encoder="mlp")
     base = train(finetune.base_config(cfg), progress=False)
@@ -88,9 +133,12 @@ def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
 
 def test_finetune_fields_are_validated():
     for field, value, allowed in (("finetune_iters", -1, "an int >= 0"), ("finetune_horizon", 17, "an int in \\[1, episode_steps=16\\]"),
-                                  ("finetune_lr", 0, "a finite number > 0"), ("finetune_batch", 0, "an int >= 1")):
+                                  ("finetune_lr", 0, "a finite number > 0"), ("finetune_batch", 0, "an int >= 1"),
+                                  ("finetune_late_batch", -1, "an int >= 0")):
         with pytest.raises(ValueError, match=f"{field}={value!r} is invalid; allowed: {allowed}"):
             _cfg(**{field: value})
+    with pytest.raises(ValueError, match="finetune_late_batch=2 is invalid; .*finetune_horizon < episode_steps"):
+        _cfg(finetune_horizon=16, finetune_late_batch=2)
     make_config("smoke", finetune_horizon=60)  # the default horizon is only checked when fine-tuning is on
     with pytest.raises(ValueError, match="callback and env_hook"):
         train(_cfg(encoder="concat"), progress=False, callback=lambda tr, row: None)
