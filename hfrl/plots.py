@@ -250,16 +250,17 @@ def headroom(ax, table, title: str = ""):
     return ax
 
 
-def finetune_curves(ax, rows_by_label: dict, title: str = ""):
+def finetune_curves(ax, rows_by_label: dict, title: str = "", ylabel: str = "validation return (first H control steps)"):
     """The fine-tuning stage's validation return (:mod:`hfrl.finetune`, ``finetune.csv``) over its iterations:
     one line per run, one colour per label. ``rows_by_label``: label → list of runs' row lists
-    (:func:`hfrl.finetune.read_rows`)."""
+    (:func:`hfrl.finetune.read_rows`); ``ylabel``: what the validation return covers (the whole episode for
+    runs with a late batch)."""
     for i, (label, runs_rows) in enumerate(rows_by_label.items()):
         for j, rows in enumerate(r for r in runs_rows if r):
             ax.plot([r["iteration"] for r in rows], [r["val_return"] for r in rows], color=f"C{i}", marker="o", ms=3,
                     lw=1, label=label if j == 0 else None)
     ax.set_xlabel("fine-tuning iteration")
-    ax.set_ylabel("validation return (first H control steps)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     return ax

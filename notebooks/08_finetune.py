@@ -31,19 +31,26 @@
 #
 # Choices (parameters below, README's reproduction notes): horizon 60 control steps (the planner of notebook 07
 # gets 95 % of its gain within 21–32 steps, and by 60 every controller is near its fixed point), 200 iterations,
-# lr 10⁻⁴, 64 states per step. The validation return is still rising at 200 iterations: 600, or lr 3·10⁻⁴, add
-# about 0.001 to the wide-test mean gap of the MLP policy (`docs/what-we-tried.md`, session 25).
+# lr 3·10⁻⁴, 64 states per step, plus a *late batch* of 16 states per step (`finetune_late_batch`): the actor
+# first runs them to a random step without gradient, then its return over a window of up to 60 steps after
+# the horizon is added, weighted so that in expectation the objective is the whole 250-step episode's return.
+# Without it the fixed point the policy settles to after step 60 is never optimised (at |μ| ≥ 0.225 it cost
+# 0.0007–0.0014 of return after step 100, session 25). Measured on MLP seed 0 (`docs/what-we-tried.md`,
+# session 26): lr 10⁻⁴ → 3·10⁻⁴ adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
+# (all of it at the outer μ: after step 60 it cuts the loss to LQR at μ = −0.25 from 0.0012 to 0.0004) for
+# about 1.7 × the stage's time.
 
 # %% tags=["parameters"]
 profile = "auto"
 case = 1
 critic = "tqc"
 encoders = None  # None → ["mlp", "fourier", "kan", "concat"] (smoke: ["mlp", "concat"])
-seeds = None  # None → profile default (cpu: [0, 1], notebook 03's first two seeds)
+seeds = None  # None → profile default (cpu: case 1 [0, 1, 2, 3], notebook 03's seeds; cases 2–3 [0, 1], notebook 04's)
 finetune_iters = None  # None → 200 (smoke: 4)
 finetune_horizon = None  # None → 60 (smoke: 6)
-finetune_lr = 1e-4
+finetune_lr = 3e-4
 finetune_batch = None  # None → 64 (smoke: 6)
+finetune_late_batch = None  # None → 16 (smoke: 2); 0: the first finetune_horizon steps only
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64; smoke: 2)
 planner = True  # compare with notebook 07's planner (computed here if notebook 07 has not cached it)
 executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
@@ -62,10 +69,11 @@ profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
 encoders = list(encoders or (["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"]))
-seeds = list(seeds or {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+seeds = list(seeds or {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
           finetune_horizon=int(finetune_horizon or (6 if smoke else 60)), finetune_lr=float(finetune_lr),
-          finetune_batch=int(finetune_batch or (6 if smoke else 64)))
+          finetune_batch=int(finetune_batch or (6 if smoke else 64)),
+          finetune_late_batch=int((2 if smoke else 16) if finetune_late_batch is None else finetune_late_batch))
 base_cfgs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs)
 ft_cfgs = [c.replace(**ft) for c in base_cfgs]
 wide_E = int(wide_episodes or (2 if smoke else WIDE_EPISODES))
@@ -84,13 +92,15 @@ table[["policy", "seed", "status", "test_mean", "train_wall_s"]]
 
 # %% [markdown]
 # ## The fine-tuning curves
-# The return of the first H control steps on a fixed validation batch of 64 initial states (not test states),
-# every 25 iterations, one line per seed.
+# The return of the first H control steps — with a late batch, of the whole episode — on a fixed validation
+# batch of 64 initial states (not test states), every 25 iterations, one line per seed.
 
 # %%
 fig, ax = plt.subplots(figsize=(7, 4))
 plots.finetune_curves(ax, {e: [finetune.read_rows(runs.run_dir_for(c)) for c in ft_cfgs if c.encoder == e]
-                           for e in encoders}, title=f"fine-tuning through the solver, case {case}")
+                           for e in encoders}, title=f"fine-tuning through the solver, case {case}",
+                      ylabel="validation return (" + ("whole episode" if ft["finetune_late_batch"] else
+                                                      "first H control steps") + ")")
 ax.legend(fontsize=7)
 plots.save(fig, f"08_finetune_curves_case{case}_{profile}")
 
