@@ -95,7 +95,7 @@ def test_late_batch_counts_each_step_after_the_horizon_once_in_expectation():
         torch.testing.assert_close(torch.tensor(stage.validate()),
                                    stage.objective(finetune.VAL_SEED, finetune.VAL_EPISODES, steps=E).mean())
     full = train(cfg.replace(final_test=True), progress=False)
-    other = finetune.runs.RunStore(runs.runs_root() / "killed_late").path
+    other = runs.runs_root() / "killed_late"
     assert not train(cfg.replace(final_test=True), run_dir=other, progress=False, stop_after_evals=1).completed
     done = train(cfg.replace(final_test=True), run_dir=other, progress=False)
     strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
