@@ -26,9 +26,11 @@ Bookkeeping: a fine-tuned run is an ordinary run folder (its config has ``finetu
 the completed run with the same config and ``finetune_iters`` 0 (trained first if not stored). Its
 ``metrics.csv`` is that run's learning curve; ``finetune.csv`` holds one row per :data:`EVAL_EVERY` iterations
 (the mean training objective since the last row, the mean gradient norm before clipping — 0 in the start row,
-which has no step — and the H-step return — with a late batch, the whole episode's return — on a fixed validation batch of
-:data:`VAL_EPISODES` states from :data:`VAL_SEED`); the final test and the rollouts are those of the fine-tuned actor. Iteration i's states come from seed :data:`TRAIN_SEED` + i, and a checkpoint is
-written with every row, so a killed fine-tune resumes and ends as an uninterrupted one would (on CPU, exactly).
+which has no step — and, on a fixed validation batch of :data:`VAL_EPISODES` states from :data:`VAL_SEED`, the
+H-step return, or with a late batch the whole episode's); the final test and the rollouts are those of the
+fine-tuned actor. Iteration i's states come from seeds :data:`TRAIN_SEED` + i and :data:`LATE_SEED` + i, and a
+checkpoint is written with every row, so a killed fine-tune resumes and ends as an uninterrupted one would (on
+CPU, exactly).
 """
 
 from __future__ import annotations
