@@ -455,7 +455,7 @@ def test_config_hash_ignores_later_fields_at_their_default():
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
               "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
               "actor_q", "reward_mu_weight", "early_share", "early_steps", "critic_log_floor", "model_actor_steps",
-              "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch"):
+              "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch", "finetune_late_batch"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -471,6 +471,8 @@ def test_config_hash_ignores_later_fields_at_their_default():
     assert config_hash(cfg.replace(critic_log_floor=0.01)) != config_hash(cfg)
     assert config_hash(cfg.replace(model_actor_steps=3)) != config_hash(cfg)
     assert config_hash(cfg.replace(finetune_iters=3, finetune_horizon=8)) != config_hash(cfg)
+    ft = cfg.replace(finetune_iters=3, finetune_horizon=8)
+    assert config_hash(ft.replace(finetune_late_batch=2)) != config_hash(ft)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
 
 
