@@ -71,7 +71,7 @@ DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
 N_EVAL_EPISODES: int = 10
 
 __all__ = ["evaluate_policy", "periodic_eval", "final_test", "record_rollout", "periodic_eval_mu", "phase_returns", "phases_for",
-           "handover_returns", "planned_returns", "action_value_check", "fixed_point", "ring_modes",
+           "handover_returns", "mean_policy", "planned_returns", "action_value_check", "fixed_point", "ring_modes",
            "EVAL_SEED", "TEST_SEED", "DENSE_SEED", "ROLLOUT_SEED", "WIDE_SEED", "WIDE_EPISODES", "DENSE_MU",
            "N_EVAL_EPISODES"]
 
@@ -205,6 +205,23 @@ def _handover(first_for: PolicyFor, then_for: PolicyFor, k: int) -> PolicyFor:
             step[0] += 1
             return u
         return policy
+    return policy_for
+
+
+def mean_policy(policy_fors: Sequence[PolicyFor]) -> PolicyFor:
+    """The equal-weight ensemble of ``policy_fors``: its action is the mean of their actions on the same
+    observation (each is in [−1, 1], so the mean is too). Averaging several seeds' policies keeps what they
+    share and averages out each seed's own scatter around it, so on the same test states it tells a bias that
+    every seed has from per-seed noise (:func:`hfrl.sweep.ensemble_wide_test`)."""
+    fors = list(policy_fors)
+    if not fors:
+        raise ValueError("policy_fors must hold at least one policy_for, got none")
+    for f in fors:
+        _check_policy_for(f)
+
+    def policy_for(env):
+        pols = [f(env) for f in fors]
+        return lambda obs: torch.stack([p(obs) for p in pols]).mean(0)
     return policy_for
 
 

@@ -301,6 +301,54 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
                                                  env_kwargs=cfg.env_settings, device="cpu"), force)
 
 
+def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[int] = None, seed: Optional[int] = None,
+                       force: bool = False) -> Dict[str, Any]:
+    """:func:`wide_test` of the mean-action ensemble (:func:`hfrl.evaluate.mean_policy`) of the completed runs
+    of ``cfgs`` — typically one encoder's seeds — on the same states, so it pairs with LQR's and each member's
+    wide test. Against the members' own gaps it splits a policy's loss to LQR into what every seed shares (the
+    ensemble keeps it) and each seed's scatter (averaged out). The runs must share case, episode length and env
+    settings. Cached under ``runs/ensembles/``, keyed by the members' folders and test results, so a retrained
+    member is a new ensemble; the result lists its ``members``."""
+    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, final_test, mean_policy
+
+    cfgs = list(cfgs)
+    if not cfgs:
+        raise ValueError("cfgs must hold at least one config, got none")
+    for c in cfgs[1:]:
+        if (c.case, c.episode_steps, c.env_settings) != (cfgs[0].case, cfgs[0].episode_steps, cfgs[0].env_settings):
+            raise ValueError("cfgs must share case, episode_steps and env settings (one test protocol), got "
+                             f"case {c.case} / {c.episode_steps} steps against case {cfgs[0].case} / "
+                             f"{cfgs[0].episode_steps} steps")
+    E = _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu)
+    s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
+    stores = [runs.RunStore(runs.run_dir_for(c)) for c in cfgs]
+    for c, st in zip(cfgs, stores):
+        if not st.is_complete_for(c):
+            raise FileNotFoundError(f"run {st.path} is not complete; train it first (run_sweep)")
+    members = sorted(st.path.name for st in stores)
+    key = hashlib.sha1(json.dumps([[st.path.name, hashlib.sha1(st.test_path.read_bytes()).hexdigest()]
+                                   for st in sorted(stores, key=lambda st: st.path.name)]).encode()).hexdigest()[:12]
+    path = runs.runs_root() / "ensembles" / f"{key}_wide_E{E}_s{s}.json"
+
+    def compute():
+        res = final_test(mean_policy([_policy_for(c, "trained") for c in cfgs]), cfgs[0].case, episodes_per_mu=E,
+                         dense_mu=None, seed=s, episode_steps=cfgs[0].episode_steps, env_kwargs=cfgs[0].env_settings,
+                         device="cpu")
+        res["members"] = members
+        return res
+    return _cached_json(path, compute, force)
+
+
+def wide_episodes(profile: str, episodes_per_mu: Optional[int] = None) -> int:
+    """Initial states per μ of a notebook's wide test: ``episodes_per_mu`` when given (an int ≥ 1), else 2 on the
+    ``smoke`` profile (it checks mechanics, not gaps) and :data:`hfrl.evaluate.WIDE_EPISODES` (64) otherwise."""
+    from .evaluate import WIDE_EPISODES, _check_int
+
+    if episodes_per_mu is not None:
+        return _check_int("episodes_per_mu", episodes_per_mu)
+    return 2 if profile == "smoke" else WIDE_EPISODES
+
+
 def planned_test(cfg: TrainConfig, init: str = "lqr", plan_steps: int = 40, iters: int = 300, lr: float = 0.02,
                  force: bool = False, progress: bool = False, run_dir: Optional[Any] = None) -> Dict[str, Any]:
     """:func:`hfrl.evaluate.planned_returns` on the run's final-test states (``test_episodes`` per μ from
@@ -786,6 +834,6 @@ def mean_ci(values, confidence: float = 0.95):
     return float(v.mean()), float(t * v.std(ddof=1) / sqrt(v.size))
 
 
-__all__ = ["EXECUTORS", "expand_grid", "run_sweep", "results_table", "run_summary", "load_metrics", "load_test",
+__all__ = ["EXECUTORS", "expand_grid", "run_sweep", "wide_episodes", "ensemble_wide_test", "results_table", "run_summary", "load_metrics", "load_test",
            "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "paired_counts", "verdict", "rollout", "phase_breakdown",
            "phase_table", "handover_breakdown", "handover_table", "action_value_check", "action_value_table"]

@@ -213,9 +213,7 @@ if not paired.empty:
 # final test's pairing; right: the wide test's; whiskers ± 2 SE, so a whisker that stays below 0 is "worse".
 
 # %%
-from hfrl.evaluate import WIDE_EPISODES
-
-wide_E = int(wide_episodes or (2 if profile == "smoke" else WIDE_EPISODES))
+wide_E = sweep.wide_episodes(profile, wide_episodes)
 wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
 paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done_cfgs if c.encoder == e]
                                      for e in encoders}, wide_lqr)
@@ -235,6 +233,38 @@ from hfrl.runs import atomic_write
 from hfrl.config import figures_dir
 atomic_write(figures_dir() / f"03_verdict_case{case}_{profile}.md", text + "\n")
 print(text)
+
+# %% [markdown]
+# ### A bias every seed shares, or each seed's own scatter? The seeds' ensemble
+# The policy whose action is the mean of an encoder's seeds' actions (`sweep.ensemble_wide_test`, on the wide
+# test's states, cached under `runs/ensembles/`) keeps what the seeds share and averages out each seed's own
+# deviation from it. A deviation from the best control costs return roughly quadratically, so each seed pays for
+# its own scatter; where the ensemble gains on its seeds, that part of their gap to LQR is scatter (seed noise
+# of training), and what the ensemble still lacks is a bias the seeds share. The ensemble is a diagnostic, not a
+# policy of this profile: it takes one training run per seed and one network per seed at every action.
+
+# %%
+ens_members = {e: [c for c in done_cfgs if c.encoder == e and c.gs == gs0] for e in encoders}
+ens_members = {e: m for e, m in ens_members.items() if m}
+ens_tests = {}
+for e, members in ens_members.items():
+    ens_tests[e] = [sweep.wide_test(c, episodes_per_mu=wide_E) for c in members]
+    ens_tests[f"{e} ensemble"] = [sweep.ensemble_wide_test(members, episodes_per_mu=wide_E)]
+paired_ens = sweep.paired_lqr_gaps(ens_tests, wide_lqr)
+if not paired_ens.empty:
+    order = list(ens_tests)
+    print(plots.save_table(sweep.paired_wide(paired_ens, order), f"03_ensemble_wide_case{case}_{profile}"))
+    counts_ens = sweep.paired_counts(paired_ens)
+    print(plots.save_table(counts_ens, f"03_ensemble_counts_case{case}_{profile}", floatfmt="{:.4f}"))
+    fig, axes = plt.subplots(1, len(ens_members), figsize=(4 * len(ens_members), 3.8), sharey=True, squeeze=False)
+    for ax, e in zip(axes[0], ens_members):
+        plots.paired_gaps(ax, paired_ens[paired_ens.policy.isin([e, f"{e} ensemble"])], title=f"{e}, wide test, GS = {gs0}")
+        ax.legend(fontsize=7)
+    plots.save(fig, f"03_ensemble_case{case}_{profile}")
+    gap = dict(zip(counts_ens.policy, counts_ens.mean_gap))
+    for e in ens_members:
+        print(f"{e}: mean gap to LQR {gap[e]:+.4f} per seed, {gap[f'{e} ensemble']:+.4f} for the "
+              f"{len(ens_members[e])}-seed ensemble ({gap[f'{e} ensemble'] - gap[e]:+.4f} from averaging the scatter)")
 
 # %% [markdown]
 # ## Where the gap to LQR comes from: the phases of an episode

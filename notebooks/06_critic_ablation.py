@@ -62,7 +62,6 @@ import pandas as pd
 
 from hfrl import plots, sweep
 from hfrl.config import figures_dir, make_config, resolve_profile
-from hfrl.evaluate import WIDE_EPISODES
 from hfrl.runs import atomic_write
 
 profile = resolve_profile(profile)
@@ -102,7 +101,7 @@ done = table[table["status"] == "complete"]
 loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each test.json read once
 tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
 paired_final = sweep.paired_lqr_gaps(tests, baselines["lqr"])
-wide_E = int(wide_episodes or (2 if profile == "smoke" else WIDE_EPISODES))
+wide_E = sweep.wide_episodes(profile, wide_episodes)
 wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
 wide = {name: [sweep.wide_test(c, episodes_per_mu=wide_E) for c, (n, t) in zip(configs, loaded) if n == name and t is not None]
         for name in labels}

@@ -63,8 +63,6 @@ import pandas as pd
 
 from hfrl import finetune, plots, runs, sweep
 from hfrl.config import figures_dir, make_config, resolve_profile
-from hfrl.evaluate import WIDE_EPISODES
-
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
@@ -76,7 +74,7 @@ ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
           finetune_late_batch=int((2 if smoke else 16) if finetune_late_batch is None else finetune_late_batch))
 base_cfgs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs)
 ft_cfgs = [c.replace(**ft) for c in base_cfgs]
-wide_E = int(wide_episodes or (2 if smoke else WIDE_EPISODES))
+wide_E = sweep.wide_episodes(profile, wide_episodes)
 print(f"profile {profile}: {len(base_cfgs)} RL runs ({encoders} × seeds {seeds}), each fine-tuned with {ft}")
 
 # %% [markdown]

@@ -223,6 +223,31 @@ def test_handover_returns_switch_controllers_at_step_k():
             ev.handover_returns(const, Uncontrolled().policy_for, bad, **kw)
 
 
+def test_mean_policy_averages_the_members_actions():
+    """The ensemble of constant actions 0.75 and −0.25 returns exactly what constant 0.25 does; LQR with
+    u = 0 is half LQR's action at every step, checked against a hand-rolled env loop; one member is that member;
+    an empty or non-callable list is refused."""
+    kw = dict(case=1, mu_values=[0.0, -0.225], episodes_per_mu=2, seed=6, episode_steps=25)
+    mean = ev.mean_policy([_capturing([], 0.75), _capturing([], -0.25)])
+    np.testing.assert_array_equal(evaluate_policy(mean, **kw)["returns"], evaluate_policy(_capturing([], 0.25), **kw)["returns"])
+    half = evaluate_policy(ev.mean_policy([LQR().policy_for, Uncontrolled().policy_for]), **kw)["returns"]
+    env = KSControlEnv(num_envs=4, case=1, mu=torch.tensor([0.0, 0.0, -0.225, -0.225]), seed=6, staggered=False,
+                       episode_steps=25)
+    obs, _ = env.reset(seed=6)
+    lqr, total = LQR().policy_for(env), torch.zeros(4, dtype=torch.float64)
+    for _ in range(25):
+        obs, r, _, _, _ = env.step(0.5 * lqr(obs))
+        total += r.double()
+    np.testing.assert_allclose(half.flatten().numpy(), total.numpy(), rtol=0, atol=1e-12)
+    alone = evaluate_policy(LQR().policy_for, **kw)["returns"]
+    assert (half != alone).all()  # half the feedback is a different controller
+    np.testing.assert_array_equal(evaluate_policy(ev.mean_policy([LQR().policy_for]), **kw)["returns"], alone)
+    with pytest.raises(ValueError, match="policy_fors"):
+        ev.mean_policy([])
+    with pytest.raises((TypeError, ValueError), match="policy_for"):
+        ev.mean_policy([LQR().policy_for, 3])
+
+
 def test_planned_returns_replays_its_start_and_improves_on_it():
     """The planner (evaluate.planned_returns) starts from LQR's own actions, so with no iterations its replayed
     plan returns what LQR returns; a few projected-Adam steps through the differentiable solver raise every

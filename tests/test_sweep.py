@@ -228,6 +228,61 @@ def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_
     assert not store.wide_test_path(E, evaluate.WIDE_SEED).exists()
 
 
+def test_wide_episodes_is_the_notebooks_rule():
+    """Notebooks 03 / 06 / 08 size their wide test with it: 2 states per μ on smoke, WIDE_EPISODES otherwise,
+    a given number as it is; a bad number is refused by name."""
+    from hfrl import evaluate
+
+    assert sweep.wide_episodes("smoke") == 2
+    assert sweep.wide_episodes("cpu") == sweep.wide_episodes("paper") == evaluate.WIDE_EPISODES == 64
+    assert sweep.wide_episodes("smoke", 5) == sweep.wide_episodes("cpu", 5) == 5
+    for bad in (0, 2.5, "8"):
+        with pytest.raises(ValueError, match="episodes_per_mu"):
+            sweep.wide_episodes("cpu", bad)
+
+
+def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monkeypatch):
+    """The ensemble of one run is that run's wide test; of two seeds it lies on the same states (pairs with LQR
+    and each member), names its members and differs from both; cached under runs/ensembles/ (a second call
+    computes nothing), a changed member result is a new entry; mismatched protocols, incomplete runs and an
+    empty list are refused."""
+    from hfrl import evaluate, runs
+
+    cfgs = [make_config("smoke", encoder="concat", seed=s, **TINY) for s in (0, 1)]
+    with pytest.raises(FileNotFoundError, match="not complete"):
+        sweep.ensemble_wide_test(cfgs, episodes_per_mu=2)
+    sweep.run_sweep(cfgs, executor="local", progress=False)
+    E = 2
+    one = sweep.ensemble_wide_test(cfgs[:1], episodes_per_mu=E)
+    assert one["returns"] == sweep.wide_test(cfgs[0], episodes_per_mu=E)["returns"]
+    assert one["members"] == [runs.run_dir_for(cfgs[0]).name]
+    both = sweep.ensemble_wide_test(cfgs, episodes_per_mu=E)
+    assert both["members"] == sorted(runs.run_dir_for(c).name for c in cfgs)
+    assert both["seed"] == evaluate.WIDE_SEED and both["test_mu"] == one["test_mu"]
+    members = [np.asarray(sweep.wide_test(c, episodes_per_mu=E)["returns"]) for c in cfgs]
+    assert all((np.asarray(both["returns"]) != m).any() for m in members)
+    lqr = sweep.wide_test(cfgs[0], "lqr", episodes_per_mu=E)
+    assert sweep.paired_lqr_gaps({"ensemble": [both]}, lqr).episodes.tolist() == [E] * len(one["test_mu"])
+    assert len(list((runs_dir / "ensembles").glob("*.json"))) == 2
+
+    def recomputed(*args, **kwargs):
+        raise AssertionError("recomputed")
+
+    with monkeypatch.context() as m:
+        m.setattr(evaluate, "final_test", recomputed)
+        assert sweep.ensemble_wide_test(cfgs[::-1], episodes_per_mu=E) == both  # order does not matter
+        store = runs.RunStore(runs.run_dir_for(cfgs[1]))
+        store.test_path.write_text(store.test_path.read_text() + " ")  # a member's result changed
+        with pytest.raises(AssertionError, match="recomputed"):
+            sweep.ensemble_wide_test(cfgs, episodes_per_mu=E)
+    with pytest.raises(ValueError, match="share case"):
+        sweep.ensemble_wide_test([cfgs[0], make_config("smoke", encoder="concat", case=2, **TINY)])
+    with pytest.raises(ValueError, match="cfgs"):
+        sweep.ensemble_wide_test([])
+    with pytest.raises(ValueError, match="episodes_per_mu"):
+        sweep.ensemble_wide_test(cfgs, episodes_per_mu=0)
+
+
 def test_planned_test_is_cached_on_the_final_test_states_and_headroom_table_by_hand(runs_dir, monkeypatch):
     """``planned_test`` runs the planner on the run's final-test protocol (its start replays LQR's cached
     test exactly, up to the float64 model), caches under runs/baselines/ (a second call plans nothing), and
