@@ -3,7 +3,7 @@
     python -m hfrl train --profile cpu --encoder kan --gs 2 --seed 0 --case 1 [--set field=value ...] [--force]
     python -m hfrl evaluate RUN_DIR
     python -m hfrl baselines --case 1
-    python -m hfrl compare [RUN_DIR ...] [--profile cpu] [--wide [E]]
+    python -m hfrl compare [RUN_DIR ...] [--profile cpu] [--wide [E] [--ensemble]]
 
 ``train`` resolves a :class:`hfrl.config.TrainConfig` (profile + options), trains it with
 :func:`hfrl.trainer.train` (resuming a killed run, reusing a completed one) and prints the run folder.
@@ -145,7 +145,8 @@ def cmd_compare(args) -> int:
             from .evaluate import WIDE_EPISODES
 
             args.wide = WIDE_EPISODES
-        table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z, wide_episodes=args.wide)
+        table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z, wide_episodes=args.wide,
+                             ensemble=args.ensemble)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -218,6 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pair on the wide test instead of the runs' final test: E fresh initial states per test mu "
                         "(default E: 64, hfrl.evaluate.WIDE_EPISODES; computed once per run and cached in its "
                         "folder, seconds per run)")
+    c.add_argument("--ensemble", action="store_true",
+                   help="with --wide: also pair the mean-action ensemble of each variant's seeds with LQR "
+                        "(hfrl.sweep.ensemble_wide_test; what the seeds share, without their scatter; cached "
+                        "under runs/ensembles/)")
     c.add_argument("--csv", metavar="FILE", help="also write the table as CSV to FILE")
     c.set_defaults(func=cmd_compare)
     return p

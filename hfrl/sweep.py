@@ -302,13 +302,14 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
 
 
 def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[int] = None, seed: Optional[int] = None,
-                       force: bool = False) -> Dict[str, Any]:
+                       force: bool = False, run_dirs: Optional[Sequence[Any]] = None) -> Dict[str, Any]:
     """:func:`wide_test` of the mean-action ensemble (:func:`hfrl.evaluate.mean_policy`) of the completed runs
     of ``cfgs`` — typically one encoder's seeds — on the same states, so it pairs with LQR's and each member's
     wide test. Against the members' own gaps it splits a policy's loss to LQR into what every seed shares (the
     ensemble keeps it) and each seed's scatter (averaged out). The runs must share case, episode length and env
-    settings. Cached under ``runs/ensembles/``, keyed by the members' folders and test results, so a retrained
-    member is a new ensemble; the result lists its ``members``."""
+    settings. ``run_dirs`` (one per config) gives the members' folders, default the store's folder of each.
+    Cached under ``runs/ensembles/``, keyed by the members' folders and test results, so a retrained member is a
+    new ensemble; the result lists its ``members``."""
     from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, final_test, mean_policy
 
     cfgs = list(cfgs)
@@ -321,7 +322,10 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
                              f"{cfgs[0].episode_steps} steps")
     E = _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu)
     s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
-    stores = [runs.RunStore(runs.run_dir_for(c)) for c in cfgs]
+    if run_dirs is not None and len(run_dirs) != len(cfgs):
+        raise ValueError(f"run_dirs must give one folder per config ({len(cfgs)}), got {len(run_dirs)}")
+    stores = [runs.RunStore(runs.run_dir_for(c) if run_dirs is None else d)
+              for c, d in zip(cfgs, run_dirs if run_dirs is not None else cfgs)]
     for c, st in zip(cfgs, stores):
         if not st.is_complete_for(c):
             raise FileNotFoundError(f"run {st.path} is not complete; train it first (run_sweep)")
@@ -331,7 +335,8 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
     path = runs.runs_root() / "ensembles" / f"{key}_wide_E{E}_s{s}.json"
 
     def compute():
-        res = final_test(mean_policy([_policy_for(c, "trained") for c in cfgs]), cfgs[0].case, episodes_per_mu=E,
+        res = final_test(mean_policy([_policy_for(c, "trained", st.path) for c, st in zip(cfgs, stores)]),
+                         cfgs[0].case, episodes_per_mu=E,
                          dense_mu=None, seed=s, episode_steps=cfgs[0].episode_steps, env_kwargs=cfgs[0].env_settings,
                          device="cpu")
         res["members"] = members
@@ -770,7 +775,7 @@ def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:
 
 
 def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto", z: float = 2.0,
-                 wide_episodes: Optional[int] = None):
+                 wide_episodes: Optional[int] = None, ensemble: bool = False):
     """Finished runs grouped by variant and compared with LQR on the same episodes: the runs' final test, or
     with ``wide_episodes`` = E the wide test on E states per μ (:func:`wide_test`, computed where not cached).
 
@@ -779,8 +784,13 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
     episodes (``test_mean_per_seed``) and their mean, LQR's mean, the episodes per μ, and :func:`paired_lqr_gaps`
     pooled over the seeds (at how many test μ it is worse / level / better than LQR beyond ``z`` SE — ``n/a``
     with one episode — and the mean gap). ``run_dirs`` defaults to every finished run in the run store.
-    ValueError for a folder that is not a finished run (no config.json or test.json)."""
+    With ``ensemble`` (needs ``wide_episodes``) also the same counts and mean gap for the mean-action ensemble of
+    each variant's seeds (:func:`ensemble_wide_test`; empty for a single seed): what its seeds share, without
+    their scatter. ValueError for a folder that is not a finished run (no config.json or test.json)."""
     import pandas as pd
+
+    if ensemble and wide_episodes is None:
+        raise ValueError("ensemble=True needs wide_episodes (the ensemble is paired on the wide test)")
 
     if run_dirs is None:
         root = runs.runs_root()
@@ -795,23 +805,34 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
         key = (policy_label(cfg), cfg.critic, cfg.case, cfg.gs, delta or "(profile)")
         if wide_episodes is not None:
             test = wide_test(cfg, episodes_per_mu=wide_episodes, run_dir=d)
-        groups.setdefault(key, []).append((cfg, test))
+        groups.setdefault(key, []).append((cfg, test, d))
     rows = []
     by_case = sorted(groups.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][3], kv[0][4]))  # case, policy, gs
     for (policy, critic, case, gs, variant), items in by_case:
         items.sort(key=lambda it: it[0].seed)
         lqr = (baseline_results(items[0][0], names=("lqr",))["lqr"] if wide_episodes is None
                else wide_test(items[0][0], "lqr", episodes_per_mu=wide_episodes))
-        c = paired_counts(paired_lqr_gaps({policy: [t for _, t in items]}, lqr, z=z)).iloc[0]
-        means = [float(np.mean(t["returns"])) for _, t in items]
+        c = paired_counts(paired_lqr_gaps({policy: [t for _, t, _ in items]}, lqr, z=z)).iloc[0]
+        means = [float(np.mean(t["returns"])) for _, t, _ in items]
+        ens = {}
+        if ensemble:
+            e = None
+            if len(items) > 1:
+                ens_test = ensemble_wide_test([cfg for cfg, _, _ in items], episodes_per_mu=wide_episodes,
+                                              run_dirs=[d for _, _, d in items])
+                e = paired_counts(paired_lqr_gaps({policy: [ens_test]}, lqr, z=z)).iloc[0]
+            ens = {f"ensemble_{k}": (None if e is None else (float(e[k]) if k == "mean_gap" else int(e[k])))
+                   for k in ("worse", "level", "better", "mean_gap")}
         rows.append({"case": case, "policy": policy, "critic": critic, "gs": gs, "variant": variant,
-                     "seeds": " ".join(str(cfg.seed) for cfg, _ in items),
+                     "seeds": " ".join(str(cfg.seed) for cfg, _, _ in items),
                      "test_mean_per_seed": " ".join(f"{m:.4f}" for m in means), "test_mean": float(np.mean(means)),
                      "lqr_mean": float(np.mean(lqr["returns"])), "episodes": int(lqr["episodes_per_mu"]),
                      "worse": int(c.worse), "level": int(c.level),
-                     "better": int(c.better), "n/a": int(c["n/a"]), "mean_gap": float(c.mean_gap)})
+                     "better": int(c.better), "n/a": int(c["n/a"]), "mean_gap": float(c.mean_gap), **ens})
     cols = ["case", "policy", "critic", "gs", "variant", "seeds", "test_mean_per_seed", "test_mean", "lqr_mean",
             "episodes", "worse", "level", "better", "n/a", "mean_gap"]
+    if ensemble:
+        cols += ["ensemble_worse", "ensemble_level", "ensemble_better", "ensemble_mean_gap"]
     return pd.DataFrame(rows, columns=cols)
 
 

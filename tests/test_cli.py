@@ -49,6 +49,11 @@ def test_train_smoke_prints_run_folder_then_reuses_and_evaluates(tmp_path):
         assert w.returncode == 0, w.stderr
         assert (run_dir / f"wide_test_E{E}_s20252.json").is_file()
         assert f"| {E} |" in next(l for l in w.stdout.splitlines() if l.startswith("| 1 | kan |"))
+    ens = _run(["compare", "--profile", "smoke", "--wide", "3", "--ensemble"], tmp_path)
+    assert ens.returncode == 0, ens.stderr
+    assert "ensemble_mean_gap" in ens.stdout  # one seed: the ensemble columns stay empty
+    no_wide = _run(["compare", "--profile", "smoke", "--ensemble"], tmp_path)
+    assert no_wide.returncode == 2 and "needs wide_episodes" in no_wide.stderr
     bad = _run(["compare", str(tmp_path)], tmp_path)
     assert bad.returncode == 2 and "not a finished run" in bad.stderr
 

@@ -275,6 +275,11 @@ def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monke
         store.test_path.write_text(store.test_path.read_text() + " ")  # a member's result changed
         with pytest.raises(AssertionError, match="recomputed"):
             sweep.ensemble_wide_test(cfgs, episodes_per_mu=E)
+    # members given by folder (e.g. outside the store): the same ensemble
+    assert sweep.ensemble_wide_test(cfgs, episodes_per_mu=E, run_dirs=[runs.run_dir_for(c) for c in cfgs],
+                                    force=True)["returns"] == both["returns"]
+    with pytest.raises(ValueError, match="run_dirs"):
+        sweep.ensemble_wide_test(cfgs, episodes_per_mu=E, run_dirs=[runs.run_dir_for(cfgs[0])])
     with pytest.raises(ValueError, match="share case"):
         sweep.ensemble_wide_test([cfgs[0], make_config("smoke", encoder="concat", case=2, **TINY)])
     with pytest.raises(ValueError, match="cfgs"):
@@ -447,6 +452,17 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     assert wb["lqr_mean"] == pytest.approx(np.mean(w_lqr["returns"]))
     assert wb["mean_gap"] == pytest.approx(wb["test_mean"] - wb["lqr_mean"], abs=1e-9)
     assert wb["test_mean"] != b["test_mean"]  # other episodes than the final test's
+    # the seeds' mean-action ensemble beside them: the direct ensemble's pairing, nothing for one seed
+    ens = by_variant(sweep.compare_runs(profile="smoke", wide_episodes=3, ensemble=True))
+    eb, ev = ens[frozenset(common)], ens[frozenset(common | {'actor_q="target"'})]
+    want = sweep.paired_counts(sweep.paired_lqr_gaps({"e": [sweep.ensemble_wide_test(base, episodes_per_mu=3)]},
+                                                     w_lqr)).iloc[0]
+    assert eb["ensemble_mean_gap"] == pytest.approx(want.mean_gap, abs=1e-12) and eb["ensemble_mean_gap"] != wb["mean_gap"]
+    assert (eb["ensemble_worse"], eb["ensemble_level"], eb["ensemble_better"]) == (want.worse, want.level, want.better)
+    assert ev["ensemble_mean_gap"] is None or np.isnan(ev["ensemble_mean_gap"])
+    assert eb["mean_gap"] == pytest.approx(wb["mean_gap"])  # the members' own columns are unchanged
+    with pytest.raises(ValueError, match="needs wide_episodes"):
+        sweep.compare_runs(profile="smoke", ensemble=True)
     # a run folder outside the store: its wide test is computed from, and cached in, that folder
     import shutil
     moved = shutil.copytree(table["run_dir"].iloc[2], runs_dir.parent / "elsewhere" / "run")
