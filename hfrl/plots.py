@@ -313,7 +313,8 @@ def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
                 else:
                     cells.append(floatfmt.format(v))
             else:
-                cells.append("" if v is None else str(v))
+                missing = v is None or (type(v).__name__ == "NAType")  # pandas' NA of a nullable column
+                cells.append("" if missing else str(v))
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 

@@ -833,7 +833,11 @@ def compare_runs(run_dirs: Optional[Sequence[Any]] = None, profile: str = "auto"
             "episodes", "worse", "level", "better", "n/a", "mean_gap"]
     if ensemble:
         cols += ["ensemble_worse", "ensemble_level", "ensemble_better", "ensemble_mean_gap"]
-    return pd.DataFrame(rows, columns=cols)
+    out = pd.DataFrame(rows, columns=cols)
+    if ensemble:  # counts stay integers, empty for a single seed
+        out = out.astype({f"ensemble_{k}": "Int64" for k in ("worse", "level", "better")})
+        out["ensemble_mean_gap"] = out["ensemble_mean_gap"].astype(float)
+    return out
 
 
 def mean_ci(values, confidence: float = 0.95):

@@ -102,6 +102,9 @@ def test_table_markdown_formats_mu_as_a_parameter_and_counts_as_integers():
     assert lines[0] == "| policy | mu | seeds | du |"
     assert lines[2] == "| mlp | +0.2250 | 4 | 3.19e-02 |"
     assert lines[3] == "| lqr | +0.0000 |  | 1.20e-28 |"
+    # a nullable integer column (compare_runs' ensemble counts): integers, and empty where missing
+    nullable = pd.DataFrame({"policy": ["a", "b"], "worse": pd.array([2, None], dtype="Int64")})
+    assert plots.table_markdown(nullable).splitlines()[2:] == ["| a | 2 |", "| b |  |"]
 
 
 def test_headroom_and_planned_actions_draw_the_planner_and_the_policies():

@@ -3,6 +3,7 @@
 import os
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from hfrl import sweep
@@ -459,7 +460,7 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
                                                      w_lqr)).iloc[0]
     assert eb["ensemble_mean_gap"] == pytest.approx(want.mean_gap, abs=1e-12) and eb["ensemble_mean_gap"] != wb["mean_gap"]
     assert (eb["ensemble_worse"], eb["ensemble_level"], eb["ensemble_better"]) == (want.worse, want.level, want.better)
-    assert ev["ensemble_mean_gap"] is None or np.isnan(ev["ensemble_mean_gap"])
+    assert np.isnan(ev["ensemble_mean_gap"]) and pd.isna(ev["ensemble_worse"])
     assert eb["mean_gap"] == pytest.approx(wb["mean_gap"])  # the members' own columns are unchanged
     with pytest.raises(ValueError, match="needs wide_episodes"):
         sweep.compare_runs(profile="smoke", ensemble=True)
