@@ -336,9 +336,8 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
 
     def compute():
         res = final_test(mean_policy([_policy_for(c, "trained", st.path) for c, st in zip(cfgs, stores)]),
-                         cfgs[0].case, episodes_per_mu=E,
-                         dense_mu=None, seed=s, episode_steps=cfgs[0].episode_steps, env_kwargs=cfgs[0].env_settings,
-                         device="cpu")
+                         cfgs[0].case, episodes_per_mu=E, dense_mu=None, seed=s, episode_steps=cfgs[0].episode_steps,
+                         env_kwargs=cfgs[0].env_settings, device="cpu")
         res["members"] = members
         return res
     return _cached_json(path, compute, force)
@@ -859,6 +858,7 @@ def mean_ci(values, confidence: float = 0.95):
     return float(v.mean()), float(t * v.std(ddof=1) / sqrt(v.size))
 
 
-__all__ = ["EXECUTORS", "expand_grid", "run_sweep", "wide_episodes", "ensemble_wide_test", "results_table", "run_summary", "load_metrics", "load_test",
+__all__ = ["EXECUTORS", "expand_grid", "run_sweep", "wide_episodes", "ensemble_wide_test", "results_table",
+           "run_summary", "load_metrics", "load_test",
            "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "paired_counts", "verdict", "rollout", "phase_breakdown",
            "phase_table", "handover_breakdown", "handover_table", "action_value_check", "action_value_table"]
