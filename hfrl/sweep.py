@@ -282,7 +282,7 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
     them cannot resolve the 10⁻³ gaps left between the policies and LQR. On 4 states `concat` at exploration
     0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 5 (README, session 17)."""
     from .baselines import BASELINES
-    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, final_test
+    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int
 
     E = _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu)
     s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
@@ -296,9 +296,16 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
     else:
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
     # the policy is loaded only when the result is not cached
-    return _cached_json(path, lambda: final_test(_policy_for(cfg, policy, run_dir), cfg.case, episodes_per_mu=E,
-                                                 dense_mu=None, seed=s, episode_steps=cfg.episode_steps,
-                                                 env_kwargs=cfg.env_settings, device="cpu"), force)
+    return _cached_json(path, lambda: _wide_final_test(_policy_for(cfg, policy, run_dir), cfg, E, s), force)
+
+
+def _wide_final_test(policy_for, cfg: TrainConfig, E: int, s: int) -> Dict[str, Any]:
+    """The wide test's protocol: ``final_test`` on ``cfg``'s case, episode length and env settings, ``E`` states
+    per μ from seed ``s``, no dense sweep, on CPU."""
+    from .evaluate import final_test
+
+    return final_test(policy_for, cfg.case, episodes_per_mu=E, dense_mu=None, seed=s, episode_steps=cfg.episode_steps,
+                      env_kwargs=cfg.env_settings, device="cpu")
 
 
 def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[int] = None, seed: Optional[int] = None,
@@ -310,7 +317,7 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
     settings. ``run_dirs`` (one per config) gives the members' folders, default the store's folder of each.
     Cached under ``runs/ensembles/``, keyed by the members' folders and test results, so a retrained member is a
     new ensemble; the result lists its ``members``."""
-    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, final_test, mean_policy
+    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, mean_policy
 
     cfgs = list(cfgs)
     if not cfgs:
@@ -324,21 +331,19 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
     s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
     if run_dirs is not None and len(run_dirs) != len(cfgs):
         raise ValueError(f"run_dirs must give one folder per config ({len(cfgs)}), got {len(run_dirs)}")
-    stores = [runs.RunStore(runs.run_dir_for(c) if run_dirs is None else d)
-              for c, d in zip(cfgs, run_dirs if run_dirs is not None else cfgs)]
+    stores = [runs.RunStore(d) for d in ([runs.run_dir_for(c) for c in cfgs] if run_dirs is None else run_dirs)]
     for c, st in zip(cfgs, stores):
         if not st.is_complete_for(c):
             raise FileNotFoundError(f"run {st.path} is not complete; train it first (run_sweep)")
-    members = sorted(st.path.name for st in stores)
+    by_name = sorted(stores, key=lambda st: st.path.name)
     key = hashlib.sha1(json.dumps([[st.path.name, hashlib.sha1(st.test_path.read_bytes()).hexdigest()]
-                                   for st in sorted(stores, key=lambda st: st.path.name)]).encode()).hexdigest()[:12]
+                                   for st in by_name]).encode()).hexdigest()[:12]
     path = runs.runs_root() / "ensembles" / f"{key}_wide_E{E}_s{s}.json"
 
     def compute():
-        res = final_test(mean_policy([_policy_for(c, "trained", st.path) for c, st in zip(cfgs, stores)]),
-                         cfgs[0].case, episodes_per_mu=E, dense_mu=None, seed=s, episode_steps=cfgs[0].episode_steps,
-                         env_kwargs=cfgs[0].env_settings, device="cpu")
-        res["members"] = members
+        res = _wide_final_test(mean_policy([_policy_for(c, "trained", st.path) for c, st in zip(cfgs, stores)]),
+                               cfgs[0], E, s)
+        res["members"] = [st.path.name for st in by_name]
         return res
     return _cached_json(path, compute, force)
 

@@ -63,6 +63,7 @@ import pandas as pd
 
 from hfrl import finetune, plots, runs, sweep
 from hfrl.config import figures_dir, make_config, resolve_profile
+
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
