@@ -358,6 +358,36 @@ def wide_episodes(profile: str, episodes_per_mu: Optional[int] = None) -> int:
     return 2 if profile == "smoke" else WIDE_EPISODES
 
 
+def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tuple:
+    """A notebook's extra TrainConfig fields for every run, and the suffix its figure names get.
+
+    ``overrides``: None / ``{}`` (the profile as it is: suffix ""), a dict of fields, or that dict's JSON text
+    (as ``papermill -p overrides '{"model_actor_steps": 5}'`` passes it). The suffix is "_" + the sorted
+    ``field`` + value pairs with everything but letters, digits, ".", "-" and "_" dropped, e.g.
+    ``{"model_actor_steps": 5}`` → ``"_model_actor_steps5"``, so a variant's figures never overwrite the
+    profile's. Fields in ``reserved`` (those the notebook sets itself: its grid and case) are refused by name;
+    unknown fields are refused later by :func:`hfrl.config.make_config`. Returns ``(dict, suffix)``."""
+    import re
+
+    if overrides is None or overrides == "":
+        return {}, ""
+    if isinstance(overrides, str):
+        try:
+            overrides = json.loads(overrides)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"overrides must be a dict of TrainConfig fields or its JSON text, got {overrides!r} "
+                             f"({e})") from None
+    if not isinstance(overrides, Mapping) or not all(isinstance(k, str) for k in overrides):
+        raise ValueError(f"overrides must be a dict of TrainConfig field names to values, got {overrides!r}")
+    clash = sorted(set(overrides) & set(reserved))
+    if clash:
+        raise ValueError(f"overrides may not set {clash}: this notebook sets them through its own parameters "
+                         f"({', '.join(reserved)})")
+    parts = [re.sub(r"[^A-Za-z0-9._-]", "", f"{k}{json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v}")
+             for k, v in sorted(overrides.items())]
+    return dict(overrides), ("_" + "_".join(parts)) if parts else ""
+
+
 def planned_test(cfg: TrainConfig, init: str = "lqr", plan_steps: int = 40, iters: int = 300, lr: float = 0.02,
                  force: bool = False, progress: bool = False, run_dir: Optional[Any] = None) -> Dict[str, Any]:
     """:func:`hfrl.evaluate.planned_returns` on the run's final-test states (``test_episodes`` per μ from

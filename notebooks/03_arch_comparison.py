@@ -84,6 +84,11 @@
 # +0.0011 (KAN), −0.0010 → −0.0004 (`concat`), four seeds each: the hypernetworks lost some of their lead at the
 # outer μ and none at the inner ones. 1.5 × the steps was clearly worse (docs/what-we-tried.md, session 21).
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
+#
+# `overrides` runs the whole comparison under a variant of the profile: extra `TrainConfig` fields for every
+# run (e.g. `papermill … -p profile cpu -p overrides '{"model_actor_steps": 5}'`). Its runs are other folders
+# of the store, its figures get the variant as a suffix (`figures/03_*_case1_cpu_model_actor_steps5.*`), and
+# the prose of this notebook still describes the profile's own runs; the computed sentences follow the variant.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -101,6 +106,7 @@ slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
 
 # %%
 import matplotlib.pyplot as plt
@@ -115,11 +121,14 @@ defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 
 encoders = list(encoders or ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
 gs_list = list(gs_list or defaults["gs"])
 seeds = list(seeds or defaults["seeds"])
-fixed = dict(case=case, critic=critic)
+overrides, variant = sweep.notebook_variant(overrides, reserved=("encoder", "gs", "seed", "case", "critic",
+                                                                  "total_env_steps"))
+fixed = dict(case=case, critic=critic, **overrides)
 if total_env_steps is not None:
     fixed["total_env_steps"] = int(total_env_steps)
 configs = sweep.expand_grid(profile, {"encoder": encoders, "gs": gs_list, "seed": seeds}, **fixed)
-print(f"profile {profile}: {len(configs)} runs ({encoders} × GS {gs_list} × seeds {seeds}), "
+tag = f"case{case}_{profile}{variant}"  # every figure name of this run of the notebook
+print(f"profile {profile}{variant}: {len(configs)} runs ({encoders} × GS {gs_list} × seeds {seeds}), "
       f"{configs[0].total_env_steps:,} env steps each, {configs[0].num_envs} envs, batch {configs[0].batch_size}")
 
 # %% [markdown]
@@ -152,8 +161,8 @@ for row, gs in zip(axes, gs_list):
                        title=f"test return − LQR's, GS = {gs}")
     for ax in row:
         ax.legend(fontsize=7)
-fig.suptitle(f"Encoder comparison, case {case}, {critic.upper()}, profile {profile}")
-plots.save(fig, f"03_arch_comparison_case{case}_{profile}")
+fig.suptitle(f"Encoder comparison, case {case}, {critic.upper()}, profile {profile}{variant}")
+plots.save(fig, f"03_arch_comparison_{tag}")
 
 # %% [markdown]
 # ## Generalisation over μ (dense sweep, μ ∈ [−0.3, 0.3])
@@ -166,7 +175,7 @@ gs0 = gs_list[0]
 plots.test_profile(ax, {e: [sweep.load_test(c) for c in configs if c.encoder == e and c.gs == gs0] for e in encoders},
                    baselines, dense=True, title=f"dense μ sweep, GS = {gs0}, case {case}")
 ax.legend(fontsize=8)
-plots.save(fig, f"03_dense_mu_case{case}_{profile}")
+plots.save(fig, f"03_dense_mu_{tag}")
 
 # %% [markdown]
 # ## Table 3 — ours beside the paper's
@@ -180,7 +189,7 @@ plots.save(fig, f"03_dense_mu_case{case}_{profile}")
 paper_cols = {(e, g): TABLE3.get((e, g), TABLE3.get((e, 2))) for e in encoders for g in gs_list if (e, 2) in TABLE3}
 summary = sweep.summary_table(table, ("encoder", "gs"), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")},
                               paper=paper_cols)
-md = plots.save_table(summary, f"03_table3_case{case}_{profile}")
+md = plots.save_table(summary, f"03_table3_{tag}")
 print(md)
 
 # %% [markdown]
@@ -201,7 +210,7 @@ done_cfgs = [c for c in configs if sweep.load_test(c) is not None]
 paired = sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in done_cfgs if c.encoder == e] for e in encoders},
                                baselines["lqr"])
 if not paired.empty:
-    print(plots.save_table(sweep.paired_wide(paired, encoders), f"03_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired, encoders), f"03_lqr_paired_{tag}"))
 
 # %% [markdown]
 # ### The same pairing on 64 fresh initial states per μ (the wide test)
@@ -218,20 +227,20 @@ wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
 paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done_cfgs if c.encoder == e]
                                      for e in encoders}, wide_lqr)
 if not paired_wide.empty:
-    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"03_lqr_paired_wide_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"03_lqr_paired_wide_{tag}"))
     print(sweep.paired_counts(paired_wide).to_string(index=False))
     fig, axes = plt.subplots(1, 2, figsize=(15, 4.2), sharey=True)
     plots.paired_gaps(axes[0], paired, title=f"final test: return − LQR's on its {paired.episodes.max()} states per μ")
     plots.paired_gaps(axes[1], paired_wide, title=f"wide test: return − LQR's on {wide_E} other states per μ")
     for ax in axes:
         ax.legend(fontsize=7)
-    plots.save(fig, f"03_lqr_paired_case{case}_{profile}")
+    plots.save(fig, f"03_lqr_paired_{tag}")
 
 # %%
 text = sweep.verdict(table, baselines, paired=paired_wide)
 from hfrl.runs import atomic_write
 from hfrl.config import figures_dir
-atomic_write(figures_dir() / f"03_verdict_case{case}_{profile}.md", text + "\n")
+atomic_write(figures_dir() / f"03_verdict_{tag}.md", text + "\n")
 print(text)
 
 # %% [markdown]
@@ -253,14 +262,14 @@ for e, members in ens_members.items():
 paired_ens = sweep.paired_lqr_gaps(ens_tests, wide_lqr)
 if not paired_ens.empty:
     order = list(ens_tests)
-    print(plots.save_table(sweep.paired_wide(paired_ens, order), f"03_ensemble_wide_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired_ens, order), f"03_ensemble_wide_{tag}"))
     counts_ens = sweep.paired_counts(paired_ens)
-    print(plots.save_table(counts_ens, f"03_ensemble_counts_case{case}_{profile}", floatfmt="{:.4f}"))
+    print(plots.save_table(counts_ens, f"03_ensemble_counts_{tag}", floatfmt="{:.4f}"))
     fig, axes = plt.subplots(1, len(ens_members), figsize=(4 * len(ens_members), 3.8), sharey=True, squeeze=False)
     for ax, e in zip(axes[0], ens_members):
         plots.paired_gaps(ax, paired_ens[paired_ens.policy.isin([e, f"{e} ensemble"])], title=f"{e}, wide test, GS = {gs0}")
         ax.legend(fontsize=7)
-    plots.save(fig, f"03_ensemble_case{case}_{profile}")
+    plots.save(fig, f"03_ensemble_{tag}")
     gap = dict(zip(counts_ens.policy, counts_ens.mean_gap))
     for e in ens_members:
         print(f"{e}: mean gap to LQR {gap[e]:+.4f} per seed, {gap[f'{e} ensemble']:+.4f} for the "
@@ -286,8 +295,8 @@ phase_tab = sweep.phase_table(phases, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
 plots.phase_gap(ax, phase_tab, title=f"return − LQR's by episode phase, GS = {gs0}, seed {seeds[0]}, case {case}")
 ax.legend(fontsize=8)
-plots.save(fig, f"03_phase_gap_case{case}_{profile}")
-print(plots.save_table(phase_tab, f"03_phase_gap_case{case}_{profile}", floatfmt="{:.4f}"))
+plots.save(fig, f"03_phase_gap_{tag}")
+print(plots.save_table(phase_tab, f"03_phase_gap_{tag}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ## Which of the policy's actions cost it the gap: hand-over to LQR after k steps
@@ -304,8 +313,8 @@ ho = sweep.handover_table(handovers, reference="lqr")
 fig, ax = plt.subplots(figsize=(8, 4.2))
 plots.handover_gap(ax, ho, title=f"policy for k steps, then LQR: return − LQR's, seed {seeds[0]}, case {case}")
 ax.legend(fontsize=8)
-plots.save(fig, f"03_handover_case{case}_{profile}")
-print(plots.save_table(ho, f"03_handover_case{case}_{profile}", floatfmt="{:.4f}"))
+plots.save(fig, f"03_handover_{tag}")
+print(plots.save_table(ho, f"03_handover_{tag}", floatfmt="{:.4f}"))
 best = ho.loc[ho.groupby("policy")["minus_lqr_mean"].idxmax()]
 for _, r in best.iterrows():
     own = ho[(ho.policy == r.policy) & (ho.k == ho.k.max())].minus_lqr_mean.iloc[0]
@@ -325,7 +334,7 @@ for _, r in best.iterrows():
 # %%
 # the smoke profile only checks that the cell runs: a short settle and horizon keep CI's notebook run fast
 av_steps = dict(settle_steps=20, horizon=30) if profile == "smoke" else {}
-print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_value_case{case}_{profile}",
+print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_value_{tag}",
                        floatfmt="{:.2e}"))
 
 # %% [markdown]
@@ -352,8 +361,8 @@ fpt = sweep.fixed_point_table(first, mus=fp_mus, baselines={f"lqr γ {gamma:g}":
                               **fp_steps)
 fig, axes = plt.subplots(1, len(fp_mus), figsize=(5 * len(fp_mus), 4), sharey=True)
 plots.fixed_point_modes(axes, fpt, title=f"steady action minus LQR's by actuator mode, seed {seeds[0]}, case {case}")
-plots.save(fig, f"03_fixed_point_case{case}_{profile}")
-print(plots.save_table(fpt.drop(columns=["drift"]), f"03_fixed_point_case{case}_{profile}", floatfmt="{:.2e}"))
+plots.save(fig, f"03_fixed_point_{tag}")
+print(plots.save_table(fpt.drop(columns=["drift"]), f"03_fixed_point_{tag}", floatfmt="{:.2e}"))
 print(f"largest drift over the last step: {fpt.drift.max():.1e} (≈ 0: every controller has settled)")
 is_disc = fpt.policy.str.startswith("lqr γ")
 ratio = (fpt[~is_disc].groupby("mu").du.min() / fpt[is_disc].set_index("mu").du).drop(0.0, errors="ignore")

@@ -242,6 +242,30 @@ def test_wide_episodes_is_the_notebooks_rule():
             sweep.wide_episodes("cpu", bad)
 
 
+def test_notebook_variant_parses_overrides_and_names_their_figures():
+    """Notebook 03's ``overrides``: none → the profile's names; a dict or its JSON text (papermill -p) → the same
+    fields and a suffix that tells variants apart; the notebook's own fields and non-dicts are refused by name;
+    the fields reach the run configs (an unknown one is refused there)."""
+    assert sweep.notebook_variant(None) == sweep.notebook_variant("") == sweep.notebook_variant({}) == ({}, "")
+    d, sfx = sweep.notebook_variant({"model_actor_steps": 5})
+    assert d == {"model_actor_steps": 5} and sfx == "_model_actor_steps5"
+    assert sweep.notebook_variant('{"model_actor_steps": 5}') == (d, sfx)
+    # sorted, so the order the fields were given in does not matter; nested values keep their content
+    a = sweep.notebook_variant({"explore_noise": 0.3, "agent_kwargs": {"actor_skip": True}})
+    b = sweep.notebook_variant('{"agent_kwargs": {"actor_skip": true}, "explore_noise": 0.3}')
+    assert a == b and a[1] == "_agent_kwargsactor_skiptrue_explore_noise0.3"
+    assert sweep.notebook_variant({"explore_noise": 0.5})[1] != sweep.notebook_variant({"explore_noise": 0.3})[1]
+    with pytest.raises(ValueError, match=r"overrides may not set \['seed'\]"):
+        sweep.notebook_variant({"seed": 3, "tau": 0.01}, reserved=("encoder", "seed"))
+    for bad in ("not json", "[1, 2]", 5, {1: 2}):
+        with pytest.raises(ValueError, match="overrides must be"):
+            sweep.notebook_variant(bad)
+    cfg = sweep.expand_grid("smoke", {"seed": [0]}, **d)[0]
+    assert cfg.model_actor_steps == 5 and cfg != sweep.expand_grid("smoke", {"seed": [0]})[0]
+    with pytest.raises(ValueError, match="unknown"):
+        sweep.expand_grid("smoke", {"seed": [0]}, **sweep.notebook_variant({"no_such_field": 1})[0])
+
+
 def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monkeypatch):
     """The ensemble of one run is that run's wide test; of two seeds it lies on the same states (pairs with LQR
     and each member), names its members and differs from both; cached under runs/ensembles/ (a second call
