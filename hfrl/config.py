@@ -540,6 +540,11 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   (seeds 0 / 1, wide test), so sampling stays uniform.
     #   Session 23: log-cost critics (critic_log_floor 0.01 / 1) were worse at every μ (mlp seeds 0 / 1, wide-test
     #   mean gap +0.0016 → −0.0017 / −0.0021, the steady state 5-51·10⁻⁴ below LQR), so the critics learn returns.
+    #   Session 28: model_actor_steps 5 (a 5-step model return in the actor's objective, session 25) over four
+    #   seeds of every encoder, wide test: mean gap mlp / fourier / kan +0.0031 / +0.0028 / +0.0038 (the profile:
+    #   +0.0012 / +0.0004 / +0.0011), fourier and kan at or above LQR at all 9 μ, concat −0.0004 → −0.0014; 12-14 min
+    #   a run. Not adopted yet: it is model-based (the solver's gradient), which the paper's Algorithm 1 is not, and
+    #   notebooks 02 / 04 / 06 / 08 would have to be retrained (docs/what-we-tried.md).
     # * critic_hidden_layers 2 (session 18; Table 5 has one hidden layer per critic): two hidden layers of 256 in
     #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): mlp
     #   +0.0002, fourier −0.0001, kan +0.0005, concat −0.0039; with one layer −0.0062, −0.0073, −0.0067, −0.0045. It
