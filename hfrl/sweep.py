@@ -385,7 +385,7 @@ def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tup
                          f"({', '.join(reserved)})")
     parts = [re.sub(r"[^A-Za-z0-9._-]", "", f"{k}{json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v}")
              for k, v in sorted(overrides.items())]
-    return dict(overrides), ("_" + "_".join(parts)) if parts else ""
+    return dict(overrides), "".join("_" + part for part in parts)
 
 
 def planned_test(cfg: TrainConfig, init: str = "lqr", plan_steps: int = 40, iters: int = 300, lr: float = 0.02,
