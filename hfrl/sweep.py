@@ -282,10 +282,8 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
     them cannot resolve the 10⁻³ gaps left between the policies and LQR. On 4 states `concat` at exploration
     0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 5 (README, session 17)."""
     from .baselines import BASELINES
-    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int
 
-    E = _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu)
-    s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
+    E, s = _wide_size(episodes_per_mu, seed)
     if policy == "trained":
         store = runs.RunStore(runs.run_dir_for(cfg) if run_dir is None else run_dir)
         if not store.is_complete_for(cfg):
@@ -297,6 +295,15 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
         raise ValueError(f"policy must be 'trained' or one of {sorted(BASELINES)}, got {policy!r}")
     # the policy is loaded only when the result is not cached
     return _cached_json(path, lambda: _wide_final_test(_policy_for(cfg, policy, run_dir), cfg, E, s), force)
+
+
+def _wide_size(episodes_per_mu: Optional[int], seed: Optional[int]) -> tuple:
+    """``(E, s)`` of a wide test: ``episodes_per_mu`` (default :data:`hfrl.evaluate.WIDE_EPISODES`) and ``seed``
+    (default :data:`hfrl.evaluate.WIDE_SEED`), each checked by name."""
+    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int
+
+    return (_check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu),
+            _check_int("seed", WIDE_SEED if seed is None else seed, lo=0))
 
 
 def _wide_final_test(policy_for, cfg: TrainConfig, E: int, s: int) -> Dict[str, Any]:
@@ -317,7 +324,7 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
     settings. ``run_dirs`` (one per config) gives the members' folders, default the store's folder of each.
     Cached under ``runs/ensembles/``, keyed by the members' folders and test results, so a retrained member is a
     new ensemble; the result lists its ``members``."""
-    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int, mean_policy
+    from .evaluate import mean_policy
 
     cfgs = list(cfgs)
     if not cfgs:
@@ -327,8 +334,7 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
             raise ValueError("cfgs must share case, episode_steps and env settings (one test protocol), got "
                              f"case {c.case} / {c.episode_steps} steps against case {cfgs[0].case} / "
                              f"{cfgs[0].episode_steps} steps")
-    E = _check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu)
-    s = _check_int("seed", WIDE_SEED if seed is None else seed, lo=0)
+    E, s = _wide_size(episodes_per_mu, seed)
     if run_dirs is not None and len(run_dirs) != len(cfgs):
         raise ValueError(f"run_dirs must give one folder per config ({len(cfgs)}), got {len(run_dirs)}")
     stores = [runs.RunStore(d) for d in ([runs.run_dir_for(c) for c in cfgs] if run_dirs is None else run_dirs)]
