@@ -540,11 +540,6 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   (seeds 0 / 1, wide test), so sampling stays uniform.
     #   Session 23: log-cost critics (critic_log_floor 0.01 / 1) were worse at every μ (mlp seeds 0 / 1, wide-test
     #   mean gap +0.0016 → −0.0017 / −0.0021, the steady state 5-51·10⁻⁴ below LQR), so the critics learn returns.
-    #   Session 28: model_actor_steps 5 (a 5-step model return in the actor's objective, session 25) over four
-    #   seeds of every encoder, wide test: mean gap mlp / fourier / kan +0.0031 / +0.0028 / +0.0038 (the profile:
-    #   +0.0012 / +0.0004 / +0.0011), fourier and kan at or above LQR at all 9 μ, concat −0.0004 → −0.0014; 12-14 min
-    #   a run. Not adopted yet: it is model-based (the solver's gradient), which the paper's Algorithm 1 is not, and
-    #   notebooks 02 / 04 / 06 / 08 would have to be retrained (docs/what-we-tried.md).
     # * critic_hidden_layers 2 (session 18; Table 5 has one hidden layer per critic): two hidden layers of 256 in
     #   every critic, generated or plain. Four seeds each on the wide test, mean gap to LQR (notebook 03): mlp
     #   +0.0002, fourier −0.0001, kan +0.0005, concat −0.0039; with one layer −0.0062, −0.0073, −0.0067, −0.0045. It
@@ -559,10 +554,18 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   the wide test: mean gap to LQR +0.0015 → +0.0012; 576k (1.5 ×) was clearly worse (−0.0012, evals drifting
     #   after 320-352k while the lr was still high). Sharing the critics' hidden layer (critic_shared_hidden) was
     #   as fast but cost 0.0008 (session 21, docs/what-we-tried.md).
+    # * model_actor_steps 5 (sessions 25 / 28, adopted in session 29; not in the paper, whose Algorithm 1 is
+    #   model-free): the actor maximises the 5-step return of the env's own solver under π plus γ⁵ Q there, so the
+    #   first 5 steps' action gradient comes from the model, not from the critics, whose action gradient is poor in
+    #   the transient. Critics, replay and updates are Algorithm 1's. Four seeds of every encoder, wide test, mean gap
+    #   to LQR: mlp +0.0012 → +0.0031, fourier +0.0004 → +0.0028, kan +0.0011 → +0.0038 (fourier / kan at or above LQR
+    #   at all 9 μ), concat −0.0004 → −0.0014; in cases 2-3 (seed 0) mlp / kan gained 0.029-0.044 (case 2) and
+    #   0.018-0.030 (case 3), concat 0.014 / 0.020, and their final-test means passed LQR's (docs/what-we-tried.md).
+    #   12-14 min a run two side by side, as before. `model_actor_steps=0` gives session 28's model-free profile.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
-                tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True,
+                tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True, model_actor_steps=5,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
                                   fourier_features=32, kan_basis=4, mu_dependent_init=0.1, critic_hidden_layers=2)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
@@ -629,4 +632,6 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     if "mu_flip" not in overrides and kw.get("mu_flip") and (kw.get("symmetry", "none") == "none"
                                                             or kw.get("sampling", "uniform") != "uniform"):
         kw["mu_flip"] = False  # a profile's mu_flip needs its symmetry and uniform sampling; an explicit one is checked
+    if "model_actor_steps" not in overrides and kw.get("critic_log_floor") is not None:
+        kw["model_actor_steps"] = 0  # a profile's model return needs return critics; an explicit one is checked
     return TrainConfig(**kw).validate()

@@ -14,6 +14,11 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
+# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
+# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
+# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
+# README says which figures were made with which.
+#
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
 # paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but
 # gains little asymptotically at a large wall-clock cost; **GS = 2 trades a statistically minor reward

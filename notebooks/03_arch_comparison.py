@@ -25,7 +25,7 @@
 # Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
 # completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
 # GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
-# `executor = "slurm"`); `cpu` = 4 seeds, GS = 1, B = 256, 3.84·10⁵ env steps, small hypernetworks, two runs
+# `executor = "slurm"`); `cpu` = 4 seeds, GS = 1, B = 256, 2.88·10⁵ env steps, small hypernetworks, two runs
 # at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each).
 # Four seeds, not two, since session 16: the seeds of one policy span 0.0014–0.0016 in the test mean, while a
 # change of the profile moved one seed by 0.006 (session 15), so two seeds cannot separate differences of
@@ -83,12 +83,22 @@
 # and the wide-test mean gaps to LQR moved +0.0015 → +0.0012 (MLP), +0.0009 → +0.0004 (Fourier), +0.0013 →
 # +0.0011 (KAN), −0.0010 → −0.0004 (`concat`), four seeds each: the hypernetworks lost some of their lead at the
 # outer μ and none at the inner ones. 1.5 × the steps was clearly worse (docs/what-we-tried.md, session 21).
+# Since session 29 the actor's objective has a 5-step model return (`model_actor_steps = 5`; sessions 25 and 28,
+# docs/what-we-tried.md). It is not in the paper, whose Algorithm 1 is model-free, and it is the one departure
+# that uses the solver in training. From each sampled state the actor rolls the env's own solver 5 control steps
+# forward under π and maximises the discounted rewards on the way plus γ⁵ Q at the end. The gradient goes through
+# the solver, so the first five steps' action gradient is the model's, not the critics'. The critics' action
+# gradient is poorest in the transient from a chaotic state, which is where the policies lost to LQR. Critics,
+# replay and updates are unchanged. Over four seeds on the wide test it took the mean gap to LQR from +0.0012 /
+# +0.0004 / +0.0011 (MLP / Fourier / KAN) to +0.0031 / +0.0028 / +0.0038, with Fourier and KAN at or above LQR at
+# every test μ, and `concat`'s from −0.0004 to −0.0014. A run takes as long as before.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 #
 # `overrides` runs the whole comparison under a variant of the profile: extra `TrainConfig` fields for every
-# run (e.g. `papermill … -p profile cpu -p overrides '{"model_actor_steps": 5}'`). Its runs are other folders
-# of the store, its figures get the variant as a suffix (`figures/03_*_case1_cpu_model_actor_steps5.*`), and
-# the prose of this notebook still describes the profile's own runs; the computed sentences follow the variant.
+# run (e.g. `papermill … -p profile cpu -p overrides '{"model_actor_steps": 0}'` for the model-free profile of
+# session 28). Its runs are other folders of the store, its figures get the variant as a suffix
+# (`figures/03_*_case1_cpu_model_actor_steps0.*`), and the prose of this notebook still describes the profile's
+# own runs; the computed sentences follow the variant.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -106,7 +116,7 @@ slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
-overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
+overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 0}; figures get a suffix
 
 # %%
 import matplotlib.pyplot as plt

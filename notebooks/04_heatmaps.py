@@ -14,6 +14,11 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
+# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
+# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
+# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
+# README says which figures were made with which.
+#
 # Three tasks: **case 1** drive y to 0; **case 2** track a four-mode cosine
 # $y_{\rm ref}=\sum_{m=1}^4 a_m\cos(2\pi m x/L)$ (our amplitudes $a = (0.4, 0.3, 0.2, 0.1)$ — the paper gives
 # none); **case 3** the same with a mean 0.5 pinned in the $k=0$ mode. The paper shows, for μ = 0.1125

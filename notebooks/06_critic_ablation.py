@@ -14,6 +14,11 @@
 # %% [markdown]
 # # 06 — Which hypernetwork loses to `concat`: the actor's or the critics'? (ablation, not in the paper)
 #
+# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
+# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
+# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
+# README says which figures were made with which.
+#
 # `concat` is the same actor and critic sizes as plain MLPs that take μ̃ as an extra input. When this notebook
 # was written (session 9) the hypernetwork policies stayed 0.002–0.006 short of `concat`; on the current `cpu`
 # profile (deeper critics, exploration 0.5, 288k env steps) they are above it, and above LQR on the mean, but

@@ -14,6 +14,11 @@
 # %% [markdown]
 # # 07 — Headroom: how far are LQR and the policies from the optimum?
 #
+# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
+# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
+# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
+# README says which figures were made with which.
+#
 # Notebooks 03 and 06 hold every policy against LQR, the optimal controller of the *linearised* problem. On
 # the nonlinear, saturated problem LQR is not optimal, and the paper gives no optimum to compare with. This
 # notebook computes one from above, for the same initial states: a **planner** that knows the exact model and

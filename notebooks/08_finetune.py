@@ -14,6 +14,11 @@
 # %% [markdown]
 # # 08 — Closing the gap: fine-tuning the actor through the solver
 #
+# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
+# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
+# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
+# README says which figures were made with which.
+#
 # Notebooks 03 and 07 leave the RL policies level with LQR at the inner μ and far below a planner's optimum
 # everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, session 24) put the loss in the transient
 # from the chaotic initial state, where the critics' action gradient does not point uphill. This notebook
