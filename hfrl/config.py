@@ -561,7 +561,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   to LQR: mlp +0.0012 → +0.0031, fourier +0.0004 → +0.0028, kan +0.0011 → +0.0038 (fourier / kan at or above LQR
     #   at all 9 μ), concat −0.0004 → −0.0014; in cases 2-3 (seed 0) mlp / kan gained 0.029-0.044 (case 2) and
     #   0.018-0.030 (case 3), concat 0.014 / 0.020, and their final-test means passed LQR's (docs/what-we-tried.md).
-    #   12-14 min a run two side by side, as before. `model_actor_steps=0` gives session 28's model-free profile.
+    #   12-14 min a run two side by side in session 28, as before (20-28 min on session 29's slower VM).
+    #   `model_actor_steps=0` gives session 28's model-free profile.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
