@@ -674,7 +674,7 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
         tr.metrics = store.read_metrics()[: tr.n_evals]
     bar = _progress_bar(cfg, progress, tr.env_steps)
     evals_here, t0, wall0 = 0, time.perf_counter(), tr.wall_s
-    last_eval = "n/a"
+    last_eval = f"{tr.metrics[-1]['eval_mean']:.3f}" if tr.metrics else "n/a"  # a resumed run shows its last eval
     try:
         while tr.step < cfg.vector_steps:
             tr.env_step()
