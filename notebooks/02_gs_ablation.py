@@ -14,10 +14,9 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
-# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
-# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
-# README says which figures were made with which.
+# *Profile note (session 31):* the committed figures `figures/02_*_case1_cpu.*` were made with the current `cpu`
+# profile, whose actor objective adds a 5-step model return (`model_actor_steps` 5, not in the paper; notebook 03).
+# The model-free profile's figures are `git show 8a7434b:figures/02_table2_case1_cpu.md` and siblings.
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
 # paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but
@@ -37,6 +36,7 @@ total_env_steps = None
 executor = "local"
 workers = 1
 force = False
+wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 
 # %%
 import matplotlib.pyplot as plt
@@ -98,6 +98,29 @@ paired = sweep.paired_lqr_gaps(tests, baselines["lqr"])
 if not paired.empty:
     print(plots.save_table(sweep.paired_wide(paired, list(tests)), f"02_lqr_paired_case{case}_{profile}"))
     print(paired.groupby("policy", sort=False)["vs_lqr"].value_counts().unstack(fill_value=0))
+
+# %% [markdown]
+# ### The same pairing on 64 fresh initial states per μ (the wide test)
+# The final test's 4 states per μ (`cpu`) give a rough standard error, so "level" above often means "not
+# resolved". As in notebook 03, the wide test (`sweep.wide_test`, cached in each run folder; seed
+# `hfrl.evaluate.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and pairs
+# each GS with LQR on those. The GS = 1 run is notebook 03's seed 0, so its row equals that run's.
+
+# %%
+wide_E = sweep.wide_episodes(profile, wide_episodes)
+wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
+wide = {f"GS={g}": [sweep.wide_test(c, episodes_per_mu=wide_E) for c in configs if c.gs == g and sweep.load_test(c)]
+        for g in gs_list}
+paired_wide = sweep.paired_lqr_gaps(wide, wide_lqr)
+if not paired_wide.empty:
+    print(plots.save_table(sweep.paired_wide(paired_wide, list(wide)), f"02_lqr_paired_wide_case{case}_{profile}"))
+    print(sweep.paired_counts(paired_wide).to_string(index=False))
+    fig, axes = plt.subplots(1, 2, figsize=(15, 4.2), sharey=True)
+    plots.paired_gaps(axes[0], paired, title=f"final test: return − LQR's on its {paired.episodes.max()} states per μ")
+    plots.paired_gaps(axes[1], paired_wide, title=f"wide test: return − LQR's on {wide_E} other states per μ")
+    for ax in axes:
+        ax.legend(fontsize=7)
+    plots.save(fig, f"02_lqr_paired_case{case}_{profile}")
 
 # %% [markdown]
 # ## What we see
