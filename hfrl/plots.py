@@ -6,6 +6,8 @@ panels. ``save(fig, name)`` writes ``figures/<name>.png`` with a stable name.
 
 from __future__ import annotations
 
+from typing import Any, Sequence, Tuple
+
 import matplotlib
 
 matplotlib.use("Agg", force=False)
@@ -183,6 +185,18 @@ def paired_gaps(ax, paired, title: str = ""):
     ax.set_title(title)
     ax.grid(alpha=0.3)
     return ax
+
+
+def paired_gap_panels(panels: Sequence[Tuple[Any, str]]):
+    """One :func:`paired_gaps` panel per ``(paired, title)`` in ``panels``, side by side on a shared y axis (e.g. the
+    final test's pairing beside the wide test's), each with its legend; returns the figure."""
+    if not panels:
+        raise ValueError("panels must hold at least one (paired, title) pair")
+    fig, axes = plt.subplots(1, len(panels), figsize=(7.5 * len(panels), 4.2), sharey=True, squeeze=False)
+    for ax, (paired, title) in zip(axes[0], panels):
+        paired_gaps(ax, paired, title=title)
+        ax.legend(fontsize=7)
+    return fig
 
 
 def fixed_point_modes(axes, table, title: str = ""):

@@ -239,11 +239,8 @@ paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide
 if not paired_wide.empty:
     print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"03_lqr_paired_wide_{tag}"))
     print(sweep.paired_counts(paired_wide).to_string(index=False))
-    fig, axes = plt.subplots(1, 2, figsize=(15, 4.2), sharey=True)
-    plots.paired_gaps(axes[0], paired, title=f"final test: return − LQR's on its {paired.episodes.max()} states per μ")
-    plots.paired_gaps(axes[1], paired_wide, title=f"wide test: return − LQR's on {wide_E} other states per μ")
-    for ax in axes:
-        ax.legend(fontsize=7)
+    fig = plots.paired_gap_panels([(paired, f"final test: return − LQR's on its {paired.episodes.max()} states per μ"),
+                                   (paired_wide, f"wide test: return − LQR's on {wide_E} other states per μ")])
     plots.save(fig, f"03_lqr_paired_{tag}")
 
 # %%

@@ -142,11 +142,8 @@ order = [f"{e} (RL)" for e in encoders] + [f"{e} + fine-tune" for e in encoders]
 print(plots.save_table(sweep.paired_wide(both, order), f"08_lqr_paired_wide_case{case}_{profile}"))
 counts = sweep.paired_counts(both)
 print(plots.save_table(counts, f"08_lqr_paired_counts_case{case}_{profile}", floatfmt="{:.4f}"))
-fig, axes = plt.subplots(1, 2, figsize=(15, 4.2), sharey=True)
-plots.paired_gaps(axes[0], paired_rl, title=f"RL policies: return − LQR's, {wide_E} states per μ")
-plots.paired_gaps(axes[1], paired_ft, title=f"fine-tuned through the solver: return − LQR's, {wide_E} states per μ")
-for a in axes:
-    a.legend(fontsize=7)
+fig = plots.paired_gap_panels([(paired_rl, f"RL policies: return − LQR's, {wide_E} states per μ"),
+                               (paired_ft, f"fine-tuned through the solver: return − LQR's, {wide_E} states per μ")])
 plots.save(fig, f"08_lqr_paired_wide_case{case}_{profile}")
 
 # %%

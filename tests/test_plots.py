@@ -134,3 +134,20 @@ def test_headroom_and_planned_actions_draw_the_planner_and_the_policies():
     np.testing.assert_allclose(np.ma.getdata(img)[:8, 0], 0.2)  # rows = actuators, columns = plan steps
     np.testing.assert_allclose(np.ma.getdata(img)[9:, 1], 0.5)
     plt.close("all")
+
+
+def test_paired_gap_panels_puts_each_pairing_on_its_own_shared_axis():
+    lqr = {"test_mu": [0.1, 0.0], "episodes_per_mu": 3, "seed": 5, "returns": [[-1.0, -1.0, -1.0], [-2.0, -2.0, -2.0]]}
+    a = sweep.paired_lqr_gaps({"mlp": [dict(lqr, returns=[[-1.1, -1.0, -0.9], [-2.3, -2.0, -2.0]])]}, lqr)
+    b = sweep.paired_lqr_gaps({"kan": [dict(lqr, returns=[[-0.5, -0.5, -0.5], [-1.0, -1.0, -1.0]])]}, lqr)
+    fig = plots.paired_gap_panels([(a, "left"), (b, "right")])
+    left, right = fig.axes
+    assert [ax.get_title() for ax in fig.axes] == ["left", "right"]
+    assert left.get_shared_y_axes().joined(left, right)
+    # each panel shows its own frame: mlp's gaps (μ = 0, 0.1) −0.1 / 0, kan's +1.0 / +0.5
+    np.testing.assert_allclose(left.containers[0].lines[0].get_ydata(), [-0.1, 0.0], atol=1e-12)
+    np.testing.assert_allclose(right.containers[0].lines[0].get_ydata(), [1.0, 0.5], atol=1e-12)
+    assert [t.get_text() for t in right.get_legend().get_texts()] == ["kan (3 episodes × 1 seeds)"]
+    plt.close(fig)
+    with pytest.raises(ValueError, match="panels"):
+        plots.paired_gap_panels([])
