@@ -364,6 +364,39 @@ def wide_episodes(profile: str, episodes_per_mu: Optional[int] = None) -> int:
     return 2 if profile == "smoke" else WIDE_EPISODES
 
 
+def notebook_list(value: Any, name: str, default: Optional[Sequence[Any]] = None) -> list:
+    """A notebook's list parameter (``seeds``, ``encoders``, ``cases``, ``gs_list``, …) as a list.
+
+    ``value`` None → ``default``; a list or tuple as it is; a number (``papermill -p seeds 3``) → ``[3]``; a
+    string as papermill's ``-p`` passes it: JSON (``'[0, 1]'``, ``'["mlp", "kan"]'``) or comma-separated
+    (``'0,1'``, ``'mlp,kan'``, ``'mlp'``), numbers parsed as numbers. Without this, ``list("[0, 1]")`` would
+    quietly become ``['[', '0', ',', …]``. Anything else, an empty list, or nested lists raise ValueError
+    naming ``name``."""
+    if value is None:
+        value = default
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = [_scalar(item.strip()) for item in text.split(",")]
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value]
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"{name} must be a list, e.g. [0, 1] or its text '[0, 1]' / '0,1', got {value!r}")
+    if not value or any(isinstance(v, (list, tuple, dict)) or v in ("", None) for v in value):
+        raise ValueError(f"{name} must be a non-empty list of names or numbers, e.g. [0, 1], got {value!r}")
+    return list(value)
+
+
+def _scalar(text: str) -> Any:
+    """``"3"`` → 3, ``"0.5"`` → 0.5, anything else the string itself."""
+    try:
+        return json.loads(text) if text not in ("", "true", "false", "null") else text
+    except json.JSONDecodeError:
+        return text
+
+
 def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tuple:
     """A notebook's extra TrainConfig fields for every run, and the suffix its figure names get.
 
@@ -899,7 +932,7 @@ def mean_ci(values, confidence: float = 0.95):
     return float(v.mean()), float(t * v.std(ddof=1) / sqrt(v.size))
 
 
-__all__ = ["EXECUTORS", "expand_grid", "run_sweep", "wide_episodes", "ensemble_wide_test", "results_table",
+__all__ = ["EXECUTORS", "notebook_list", "expand_grid", "run_sweep", "wide_episodes", "ensemble_wide_test", "results_table",
            "run_summary", "load_metrics", "load_test",
            "baseline_results", "mean_ci", "summary_table", "paired_lqr_gaps", "paired_counts", "verdict", "rollout", "phase_breakdown",
            "phase_table", "handover_breakdown", "handover_table", "action_value_check", "action_value_table"]

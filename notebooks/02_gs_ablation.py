@@ -48,7 +48,8 @@ from hfrl.paper import TABLE2
 profile = resolve_profile(profile)
 defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0]),
             "paper": dict(gs=[1, 2, 3, 4, 6, 8], seeds=[0])}[profile]
-gs_list, seeds = list(gs_list or defaults["gs"]), list(seeds or defaults["seeds"])
+gs_list = sweep.notebook_list(gs_list, "gs_list", defaults["gs"])
+seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
 fixed = dict(case=case, encoder=encoder)
 if total_env_steps is not None:
     fixed["total_env_steps"] = int(total_env_steps)

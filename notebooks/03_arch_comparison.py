@@ -128,9 +128,9 @@ from hfrl.paper import TABLE3
 profile = resolve_profile(profile)
 gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
 defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1, 2, 3]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
-encoders = list(encoders or ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
-gs_list = list(gs_list or defaults["gs"])
-seeds = list(seeds or defaults["seeds"])
+encoders = sweep.notebook_list(encoders, "encoders", ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
+gs_list = sweep.notebook_list(gs_list, "gs_list", defaults["gs"])
+seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
 overrides, variant = sweep.notebook_variant(overrides, reserved=("encoder", "gs", "seed", "case", "critic",
                                                                   "total_env_steps"))
 fixed = dict(case=case, critic=critic, **overrides)

@@ -57,9 +57,11 @@ from hfrl.config import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = int(gs or make_config(profile).gs)
-encoders = list(encoders or {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
+encoders = sweep.notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
                              "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
-seeds = list(seeds or {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+cases = sweep.notebook_list(cases, "cases")
+heat_mu = [float(m) for m in sweep.notebook_list(heat_mu, "heat_mu")]
 if profile == "smoke":
     T_heat, control_from = 40, 20
 configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, gs=gs, critic=critic)

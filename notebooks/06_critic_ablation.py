@@ -73,8 +73,9 @@ profile = resolve_profile(profile)
 gs = make_config(profile).gs
 defaults = {"smoke": dict(encoders=["mlp"], seeds=[0]), "cpu": dict(encoders=["mlp", "fourier", "kan"], seeds=[0, 1]),
             "paper": dict(encoders=["mlp", "fourier", "kan"], seeds=[0, 1, 2])}[profile]
-encoders = list(encoders or defaults["encoders"])
-seeds = list(seeds or defaults["seeds"])
+encoders = sweep.notebook_list(encoders, "encoders", defaults["encoders"])
+parts = sweep.notebook_list(parts, "parts")
+seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
 configs = []
 for part in parts:
     kw = {} if part == "none" else {"agent_kwargs": {"plain_part": part}}  # "none" keeps notebook 03's hash

@@ -64,8 +64,8 @@ from hfrl.config import make_config, resolve_profile
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
-encoders = list(encoders or (["concat"] if smoke else ["mlp", "fourier", "kan", "concat"]))
-seeds = list(seeds or {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+encoders = sweep.notebook_list(encoders, "encoders", ["concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
+seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 plan = dict(plan_steps=int(plan_steps or (3 if smoke else 40)), iters=int(plan_iters or (2 if smoke else 300)),
             lr=float(plan_lr))
 configs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs)

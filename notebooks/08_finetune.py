@@ -72,8 +72,8 @@ from hfrl.config import figures_dir, make_config, resolve_profile
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
-encoders = list(encoders or (["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"]))
-seeds = list(seeds or {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+encoders = sweep.notebook_list(encoders, "encoders", ["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
+seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
           finetune_horizon=int(finetune_horizon or (6 if smoke else 60)), finetune_lr=float(finetune_lr),
           finetune_batch=int(finetune_batch or (6 if smoke else 64)),

@@ -266,6 +266,23 @@ def test_notebook_variant_parses_overrides_and_names_their_figures():
         sweep.expand_grid("smoke", {"seed": [0]}, **sweep.notebook_variant({"no_such_field": 1})[0])
 
 
+def test_notebook_list_takes_papermill_text_and_refuses_what_is_not_a_list():
+    """A list parameter given through ``papermill -p`` reaches the notebook as papermill's CLI parses it (text, or
+    a number); each form becomes the intended list, never a list of characters; bad values are refused by name."""
+    from papermill.cli import _resolve_type  # what `papermill -p NAME VALUE` hands the parameters cell
+
+    cases = {"[0, 1]": [0, 1], "0,1": [0, 1], " 0, 1 ": [0, 1], "2": [2], "mlp": ["mlp"], "mlp,kan": ["mlp", "kan"],
+             '["mlp", "kan"]': ["mlp", "kan"], "0.1125,-0.25": [0.1125, -0.25], "[0.1125, -0.25]": [0.1125, -0.25]}
+    for text, want in cases.items():
+        got = sweep.notebook_list(_resolve_type(text), "seeds")
+        assert got == want and all(type(g) is type(w) for g, w in zip(got, want)), (text, got)
+    assert sweep.notebook_list(None, "seeds", [0, 1, 2, 3]) == [0, 1, 2, 3]
+    assert sweep.notebook_list(("none", "actor"), "parts") == ["none", "actor"]
+    for bad in ("", "[]", "a,,b", "[[0, 1]]", '{"a": 1}', True, {"a": 1}, None):
+        with pytest.raises(ValueError, match="^seeds must be"):
+            sweep.notebook_list(bad, "seeds")
+
+
 def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monkeypatch):
     """The ensemble of one run is that run's wide test; of two seeds it lies on the same states (pairs with LQR
     and each member), names its members and differs from both; cached under runs/ensembles/ (a second call
