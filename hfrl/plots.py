@@ -164,6 +164,11 @@ def phase_gap(ax, table, reference: str = "lqr", title: str = ""):
     return ax
 
 
+def _count(n, noun: str) -> str:
+    """``3, "seed"`` → "3 seeds"; ``1, "seed"`` → "1 seed"."""
+    return f"{int(n)} {noun}{'' if int(n) == 1 else 's'}"
+
+
 def paired_gaps(ax, paired, title: str = ""):
     """Per policy and test μ: the paired return minus LQR's on the same episodes, with whiskers of ± z standard
     errors (z = ``paired.attrs["z"]``, default 2): a whisker that stays below 0 is "worse", above 0 "better".
@@ -178,7 +183,7 @@ def paired_gaps(ax, paired, title: str = ""):
         rows = paired[paired["policy"] == label].sort_values("mu")
         x = rows["mu"].to_numpy() + (i - (len(labels) - 1) / 2) * 0.6 * step / max(len(labels), 1)
         ax.errorbar(x, rows["gap"].to_numpy(float), yerr=z * rows["se"].to_numpy(float), fmt="o", ms=3, capsize=2,
-                    label=f"{label} ({int(rows['episodes'].iloc[0])} episodes × {int(rows['seeds'].iloc[0])} seeds)")
+                    label=f"{label} ({_count(rows['episodes'].iloc[0], 'episode')} × {_count(rows['seeds'].iloc[0], 'seed')})")
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xlabel("μ")
     ax.set_ylabel(f"return − LQR's, same episodes (± {z:g} SE)")

@@ -90,7 +90,7 @@ def test_paired_gaps_points_and_whiskers_are_the_paired_frames():
     se = np.array([np.std([-0.3, 0, 0], ddof=1), np.std([-0.1, 0, 0.1], ddof=1)]) / np.sqrt(3)
     np.testing.assert_allclose([sorted(seg[:, 1]) for seg in bars.get_segments()],
                                [[-0.1 - 3 * se[0], -0.1 + 3 * se[0]], [-3 * se[1], 3 * se[1]]], atol=1e-12)
-    assert "3 episodes × 1 seeds" in ax.get_legend_handles_labels()[1][0]
+    assert ax.get_legend_handles_labels()[1][0].endswith("(3 episodes × 1 seed)")
     plt.close(fig)
 
 
@@ -147,7 +147,7 @@ def test_paired_gap_panels_puts_each_pairing_on_its_own_shared_axis():
     # each panel shows its own frame: mlp's gaps (μ = 0, 0.1) −0.1 / 0, kan's +1.0 / +0.5
     np.testing.assert_allclose(left.containers[0].lines[0].get_ydata(), [-0.1, 0.0], atol=1e-12)
     np.testing.assert_allclose(right.containers[0].lines[0].get_ydata(), [1.0, 0.5], atol=1e-12)
-    assert [t.get_text() for t in right.get_legend().get_texts()] == ["kan (3 episodes × 1 seeds)"]
+    assert [t.get_text() for t in right.get_legend().get_texts()] == ["kan (3 episodes × 1 seed)"]
     plt.close(fig)
     with pytest.raises(ValueError, match="panels"):
         plots.paired_gap_panels([])
