@@ -47,6 +47,7 @@ control_from = 500
 executor = "local"
 workers = 1
 force = False
+wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 
 # %%
 import matplotlib.pyplot as plt
@@ -62,6 +63,8 @@ encoders = sweep.notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"]
 seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 cases = sweep.notebook_list(cases, "cases")
 heat_mu = [float(m) for m in sweep.notebook_list(heat_mu, "heat_mu")]
+# the tables over all cases get a suffix when only some cases run, so a partial rerun keeps the full book's
+tag = "" if sorted(cases) == [1, 2, 3] else "_cases" + "".join(str(c) for c in cases)
 if profile == "smoke":
     T_heat, control_from = 40, 20
 configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, gs=gs, critic=critic)
@@ -89,7 +92,7 @@ for row, case in zip(axes, cases):
                        title=f"case {case}: test")
     for ax in row:
         ax.legend(fontsize=7)
-plots.save(fig, f"04_rewards_cases_{profile}")
+plots.save(fig, f"04_rewards_cases_{profile}{tag}")
 
 # %% [markdown]
 # ## Test returns per case, beside LQR and the uncontrolled flow
@@ -102,7 +105,7 @@ summary = pd.concat([sweep.summary_table(table[table["case"] == case], ("encoder
                                          baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}).assign(case=case)
                      for case in cases], ignore_index=True)
 print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_min", "test_max", "test_mean"]],
-                       f"04_test_by_case_{profile}"))
+                       f"04_test_by_case_{profile}{tag}"))
 
 # %% [markdown]
 # ## Against LQR on the same test episodes
@@ -117,7 +120,37 @@ paired_by_case = pd.concat(
                                                 for e in encoders}, base[case]["lqr"])).assign(case=case)
      for case in cases], ignore_index=True)
 print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
-                       f"04_lqr_paired_by_case_{profile}", floatfmt="{:.4f}"))
+                       f"04_lqr_paired_by_case_{profile}{tag}", floatfmt="{:.4f}"))
+
+# %% [markdown]
+# ### The same pairing on 64 fresh initial states per μ (the wide test)
+# Four states per μ cannot resolve gaps of 10⁻³ (notebook 03). As there, each completed run and LQR are also
+# tested on `wide_episodes` other initial states per μ (`sweep.wide_test`, cached in each run folder; LQR's
+# under `runs/baselines/`), and paired on them. Per case: the counts over the 9 μ, the per-μ gaps
+# (`figures/04_lqr_paired_wide_case{N}_{profile}.md`) and both pairings side by side.
+
+# %%
+wide_E = sweep.wide_episodes(profile, wide_episodes)
+paired_wide_counts = []
+for case in cases:
+    done = {e: [c for c in configs if c.case == case and c.encoder == e and sweep.load_test(c) is not None]
+            for e in encoders}  # wide_test needs a completed run
+    done = {e: cc for e, cc in done.items() if cc}
+    if not done:
+        continue
+    paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in cc] for e, cc in done.items()},
+                                        sweep.wide_test(next(iter(done.values()))[0], "lqr", episodes_per_mu=wide_E))
+    print(f"case {case}:")
+    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}"))
+    paired_wide_counts.append(sweep.paired_counts(paired_wide).assign(case=case))
+    paired = sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in cc] for e, cc in done.items()}, base[case]["lqr"])
+    fig = plots.paired_gap_panels([(paired, f"case {case}, final test: return − LQR's on the same states"),
+                                   (paired_wide, f"case {case}, wide test: {wide_E} other states per μ")])
+    plots.save(fig, f"04_lqr_paired_case{case}_{profile}")
+if paired_wide_counts:
+    print(plots.save_table(pd.concat(paired_wide_counts, ignore_index=True)[
+        ["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
+        f"04_lqr_paired_wide_by_case_{profile}{tag}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ## Spacetime heatmaps y(x, t)
