@@ -65,7 +65,7 @@ encoders = sweep.notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"]
 seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 cases = sweep.notebook_list(cases, "cases")
 heat_mu = [float(m) for m in sweep.notebook_list(heat_mu, "heat_mu")]
-# the tables over all cases get a suffix when only some cases run, so a partial rerun keeps the full book's
+# the tables over all cases get a suffix when only some cases run: a partial rerun leaves the full book's files alone
 tag = "" if sorted(cases) == [1, 2, 3] else "_cases" + "".join(str(c) for c in cases)
 if profile == "smoke":
     T_heat, control_from = 40, 20
