@@ -117,10 +117,9 @@ print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_m
 # mean gap over μ (above 0 = better).
 
 # %%
-paired_by_case = pd.concat(
-    [sweep.paired_counts(sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs if c.case == case and c.encoder == e]
-                                                for e in encoders}, base[case]["lqr"])).assign(case=case)
-     for case in cases], ignore_index=True)
+paired_final = {case: sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs if c.case == case and c.encoder == e]
+                                             for e in encoders}, base[case]["lqr"]) for case in cases}
+paired_by_case = pd.concat([sweep.paired_counts(p).assign(case=case) for case, p in paired_final.items()], ignore_index=True)
 print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
                        f"04_lqr_paired_by_case_{profile}{tag}", floatfmt="{:.4f}"))
 
@@ -135,18 +134,16 @@ print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "bett
 wide_E = sweep.wide_episodes(profile, wide_episodes)
 paired_wide_counts = []
 for case in cases:
-    done = {e: [c for c in configs if c.case == case and c.encoder == e and sweep.load_test(c) is not None]
-            for e in encoders}  # wide_test needs a completed run
-    done = {e: cc for e, cc in done.items() if cc}
+    cc = [c for c in configs if c.case == case]
+    done = [c for c in cc if sweep.load_test(c) is not None]  # wide_test needs a completed run
     if not done:
         continue
-    paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in cc] for e, cc in done.items()},
-                                        sweep.wide_test(next(iter(done.values()))[0], "lqr", episodes_per_mu=wide_E))
+    paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done if c.encoder == e]
+                                         for e in encoders}, sweep.wide_test(cc[0], "lqr", episodes_per_mu=wide_E))
     print(f"case {case}:")
     print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}"))
     paired_wide_counts.append(sweep.paired_counts(paired_wide).assign(case=case))
-    paired = sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in cc] for e, cc in done.items()}, base[case]["lqr"])
-    fig = plots.paired_gap_panels([(paired, f"case {case}, final test: return − LQR's on the same states"),
+    fig = plots.paired_gap_panels([(paired_final[case], f"case {case}, final test: return − LQR's on the same states"),
                                    (paired_wide, f"case {case}, wide test: {wide_E} other states per μ")])
     plots.save(fig, f"04_lqr_paired_case{case}_{profile}")
 if paired_wide_counts:
