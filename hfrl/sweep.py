@@ -16,7 +16,8 @@ the three cases of §3.3) — locally or on SLURM through submitit.
   kept and tabulated (``status`` column).
 * :func:`baseline_results` evaluates (and caches) the uncontrolled / random / LQR baselines on the same test
   protocol, so every results table can carry them; :func:`wide_test` tests a run or a baseline on many more
-  initial states per μ (cached too), for paired comparisons that resolve gaps of 10⁻³.
+  initial states per μ (cached too), for paired comparisons that resolve gaps of 10⁻³;
+  :func:`paired_wide_test` pairs groups of runs with LQR on it.
 """
 
 from __future__ import annotations
@@ -326,14 +327,7 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
     new ensemble; the result lists its ``members``."""
     from .evaluate import mean_policy
 
-    cfgs = list(cfgs)
-    if not cfgs:
-        raise ValueError("cfgs must hold at least one config, got none")
-    for c in cfgs[1:]:
-        if (c.case, c.episode_steps, c.env_settings) != (cfgs[0].case, cfgs[0].episode_steps, cfgs[0].env_settings):
-            raise ValueError("cfgs must share case, episode_steps and env settings (one test protocol), got "
-                             f"case {c.case} / {c.episode_steps} steps against case {cfgs[0].case} / "
-                             f"{cfgs[0].episode_steps} steps")
+    cfgs = _one_protocol(cfgs, "cfgs")
     E, s = _wide_size(episodes_per_mu, seed)
     if run_dirs is not None and len(run_dirs) != len(cfgs):
         raise ValueError(f"run_dirs must give one folder per config ({len(cfgs)}), got {len(run_dirs)}")
@@ -352,6 +346,37 @@ def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[in
         res["members"] = [st.path.name for st in by_name]
         return res
     return _cached_json(path, compute, force)
+
+
+def _one_protocol(cfgs: Sequence[TrainConfig], name: str) -> list:
+    """``cfgs`` as a list, checked to hold at least one config and to share one wide-test protocol (case,
+    episode length, env settings); ValueError naming ``name`` otherwise."""
+    cfgs = list(cfgs)
+    if not cfgs:
+        raise ValueError(f"{name} must hold at least one config, got none")
+    for c in cfgs[1:]:
+        if (c.case, c.episode_steps, c.env_settings) != (cfgs[0].case, cfgs[0].episode_steps, cfgs[0].env_settings):
+            raise ValueError(f"{name} must share case, episode_steps and env settings (one test protocol), got "
+                             f"case {c.case} / {c.episode_steps} steps against case {cfgs[0].case} / "
+                             f"{cfgs[0].episode_steps} steps")
+    return cfgs
+
+
+def paired_wide_test(groups: Mapping[str, Sequence[TrainConfig]], episodes_per_mu: Optional[int] = None,
+                     seed: Optional[int] = None, z: float = 2.0):
+    """The notebooks' wide-test pairing: each group's *completed* runs (label → configs, typically one policy's
+    seeds; runs not trained yet are left out, so a notebook reports what is done) tested by :func:`wide_test`
+    and paired with LQR's wide test on the same states by :func:`paired_lqr_gaps`.
+
+    All configs must share one test protocol (case, episode length, env settings): LQR is tested once, on it.
+    Returns ``(paired, tests, lqr)``: the :func:`paired_lqr_gaps` frame, label → the wide tests of its completed
+    runs (for plots), and LQR's wide test. Everything is cached where :func:`wide_test` caches it."""
+    _one_protocol([c for cs in groups.values() for c in cs], "groups")
+    first = next(c for cs in groups.values() for c in cs)
+    tests = {label: [wide_test(c, episodes_per_mu=episodes_per_mu, seed=seed) for c in cs if load_test(c) is not None]
+             for label, cs in groups.items()}
+    lqr = wide_test(first, "lqr", episodes_per_mu=episodes_per_mu, seed=seed)
+    return paired_lqr_gaps(tests, lqr, z=z), tests, lqr
 
 
 def wide_episodes(profile: str, episodes_per_mu: Optional[int] = None) -> int:

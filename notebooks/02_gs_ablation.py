@@ -109,10 +109,8 @@ if not paired.empty:
 
 # %%
 wide_E = sweep.wide_episodes(profile, wide_episodes)
-wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
-done_cfgs = [c for c in configs if sweep.load_test(c) is not None]  # wide_test needs a completed run
-wide = {f"GS={g}": [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done_cfgs if c.gs == g] for g in gs_list}
-paired_wide = sweep.paired_lqr_gaps(wide, wide_lqr)
+paired_wide, wide, _ = sweep.paired_wide_test({f"GS={g}": [c for c in configs if c.gs == g] for g in gs_list},
+                                              episodes_per_mu=wide_E)
 if not paired_wide.empty:
     print(plots.save_table(sweep.paired_wide(paired_wide, list(wide)), f"02_lqr_paired_wide_case{case}_{profile}"))
     print(sweep.paired_counts(paired_wide).to_string(index=False))

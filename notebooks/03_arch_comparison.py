@@ -233,9 +233,8 @@ if not paired.empty:
 
 # %%
 wide_E = sweep.wide_episodes(profile, wide_episodes)
-wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
-paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done_cfgs if c.encoder == e]
-                                     for e in encoders}, wide_lqr)
+paired_wide, _, wide_lqr = sweep.paired_wide_test({e: [c for c in configs if c.encoder == e] for e in encoders},
+                                                  episodes_per_mu=wide_E)
 if not paired_wide.empty:
     print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"03_lqr_paired_wide_{tag}"))
     print(sweep.paired_counts(paired_wide).to_string(index=False))

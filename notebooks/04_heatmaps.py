@@ -134,12 +134,10 @@ print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "bett
 wide_E = sweep.wide_episodes(profile, wide_episodes)
 paired_wide_counts = []
 for case in cases:
-    cc = [c for c in configs if c.case == case]
-    done = [c for c in cc if sweep.load_test(c) is not None]  # wide_test needs a completed run
-    if not done:
+    paired_wide = sweep.paired_wide_test({e: [c for c in configs if c.case == case and c.encoder == e] for e in encoders},
+                                         episodes_per_mu=wide_E)[0]
+    if paired_wide.empty:  # no completed run of this case yet
         continue
-    paired_wide = sweep.paired_lqr_gaps({e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in done if c.encoder == e]
-                                         for e in encoders}, sweep.wide_test(cc[0], "lqr", episodes_per_mu=wide_E))
     print(f"case {case}:")
     print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}"))
     paired_wide_counts.append(sweep.paired_counts(paired_wide).assign(case=case))

@@ -108,10 +108,8 @@ loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each 
 tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
 paired_final = sweep.paired_lqr_gaps(tests, baselines["lqr"])
 wide_E = sweep.wide_episodes(profile, wide_episodes)
-wide_lqr = sweep.wide_test(configs[0], "lqr", episodes_per_mu=wide_E)
-wide = {name: [sweep.wide_test(c, episodes_per_mu=wide_E) for c, (n, t) in zip(configs, loaded) if n == name and t is not None]
-        for name in labels}
-paired = sweep.paired_lqr_gaps(wide, wide_lqr)
+paired, wide, wide_lqr = sweep.paired_wide_test({name: [c for c in configs if sweep.policy_label(c) == name]
+                                                 for name in labels}, episodes_per_mu=wide_E)
 summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 summary["test_mean_per_seed"] = [" / ".join(f"{v:.4f}" for v in done.loc[done["policy"] == p, "test_mean"])
                                  for p in summary["policy"]]

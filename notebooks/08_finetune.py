@@ -126,15 +126,8 @@ print(plots.save_table(summary[["policy", "seeds", "time_s", "test_min", "test_m
 # 2 SE. The verdict below is the fine-tuned policies' (named by their encoder there).
 
 # %%
-wide_lqr = sweep.wide_test(base_cfgs[0], "lqr", episodes_per_mu=wide_E)
-
-
-def wide(cfgs):
-    return {e: [sweep.wide_test(c, episodes_per_mu=wide_E) for c in cfgs if c.encoder == e] for e in encoders}
-
-
-paired_ft = sweep.paired_lqr_gaps(wide(ft_cfgs), wide_lqr)
-paired_rl = sweep.paired_lqr_gaps(wide(base_cfgs), wide_lqr)
+paired_ft = sweep.paired_wide_test({e: [c for c in ft_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
+paired_rl = sweep.paired_wide_test({e: [c for c in base_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
 both = pd.concat([paired_rl.assign(policy=paired_rl["policy"] + " (RL)"),
                   paired_ft.assign(policy=paired_ft["policy"] + " + fine-tune")], ignore_index=True)
 both.attrs = paired_ft.attrs

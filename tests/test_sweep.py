@@ -287,7 +287,8 @@ def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monke
     """The ensemble of one run is that run's wide test; of two seeds it lies on the same states (pairs with LQR
     and each member), names its members and differs from both; cached under runs/ensembles/ (a second call
     computes nothing), a changed member result is a new entry; mismatched protocols, incomplete runs and an
-    empty list are refused."""
+    empty list are refused. ``paired_wide_test`` pairs the members' wide tests with LQR's, leaving untrained runs
+    out."""
     from hfrl import evaluate, runs
 
     cfgs = [make_config("smoke", encoder="concat", seed=s, **TINY) for s in (0, 1)]
@@ -305,6 +306,17 @@ def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monke
     assert all((np.asarray(both["returns"]) != m).any() for m in members)
     lqr = sweep.wide_test(cfgs[0], "lqr", episodes_per_mu=E)
     assert sweep.paired_lqr_gaps({"ensemble": [both]}, lqr).episodes.tolist() == [E] * len(one["test_mu"])
+    # the notebooks' pairing helper: completed runs only (seed 2 is not trained), LQR tested once on their protocol
+    untrained = make_config("smoke", encoder="concat", seed=2, **TINY)
+    paired, tests, lqr_w = sweep.paired_wide_test({"concat": cfgs + [untrained], "none yet": [untrained]},
+                                                  episodes_per_mu=E)
+    assert lqr_w == lqr and [t["returns"] for t in tests["concat"]] == [m.tolist() for m in members]
+    assert tests["none yet"] == [] and set(paired.policy) == {"concat"} and set(paired.seeds) == {2}
+    pd.testing.assert_frame_equal(paired, sweep.paired_lqr_gaps({"concat": tests["concat"]}, lqr))
+    with pytest.raises(ValueError, match="groups must share case"):
+        sweep.paired_wide_test({"a": cfgs[:1], "b": [make_config("smoke", encoder="concat", case=2, **TINY)]})
+    with pytest.raises(ValueError, match="groups must hold"):
+        sweep.paired_wide_test({"a": []})
     assert len(list((runs_dir / "ensembles").glob("*.json"))) == 2
 
     def recomputed(*args, **kwargs):
