@@ -166,17 +166,21 @@ def build_parser() -> argparse.ArgumentParser:
                                 "baselines (paper Algorithm 1; protocol of §2.5).")
     sub = p.add_subparsers(dest="command", required=True)
 
+    from .config import PROFILES, make_config
+
+    gs_defaults = " / ".join(f"{name} {make_config(name).gs}" for name in PROFILES)
     t = sub.add_parser("train", help="train one configuration (resumes a killed run, reuses a completed one)",
                        description="Train one configuration and print its run folder. Results go to "
                                    "$HFRL_RUNS_DIR (default <repo>/runs)/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/.")
     t.add_argument("--profile", default="auto", choices=["auto", "smoke", "cpu", "paper"],
-                   help="size preset: smoke (<1 min, mechanics only), cpu (<=15 min on 2 cores), paper (Table 4); "
+                   help="size preset: smoke (<1 min, mechanics only), cpu (sized for ~15 min a run on 2 cores; 12-31 min "
+                        "measured, README), paper (Table 4); "
                         "auto = $HFRL_PROFILE, else paper with CUDA and cpu without (default: auto)")
     t.add_argument("--encoder", choices=["mlp", "fourier", "kan", "concat"], default=None,
                    help="hypernetwork encoder (concat = plain MLPs with mu concatenated; default: mlp)")
     t.add_argument("--critic", choices=["tqc", "td3"], default=None,
                    help="distributional TQC critic or the TD3 twin-critic baseline (default: tqc)")
-    t.add_argument("--gs", type=int, default=None, help="gradient steps per vectorised env step (default: 2)")
+    t.add_argument("--gs", type=int, default=None, help=f"gradient steps per vectorised env step (default: the profile's, {gs_defaults})")
     t.add_argument("--seed", type=int, default=None, help="random seed of env, networks and sampling (default: 0)")
     t.add_argument("--case", type=int, choices=[1, 2, 3], default=None,
                    help="control case: 1 zero reference, 2 cosine reference, 3 reference with mean (default: 1)")
