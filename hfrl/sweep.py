@@ -715,8 +715,9 @@ def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines:
                   paper: Optional[Mapping[Any, tuple]] = None):
     """Paper-style summary (Tables 2/3): per group — seeds, training time (summed over seeds, like Table 3),
     final train / eval return (mean ± σ over seeds), test range [min, max] over seeds and μ, test σ (σ over the
-    per-μ test means, averaged over seeds); baseline rows (test columns only); paper values in adjacent columns
-    when ``paper`` maps the group key to a TABLE2/TABLE3 tuple."""
+    per-μ test means, averaged over seeds), each seed's test mean (``test_mean_per_seed``, "s0 / s1 / …" in seed
+    order, 4 decimals: the gaps between policies are 10⁻³); baseline rows (test columns only); paper values in
+    adjacent columns when ``paper`` maps the group key to a TABLE2/TABLE3 tuple."""
     import pandas as pd
 
     mu_cols = [c for c in table.columns if c.startswith("test_mu_")]
@@ -736,6 +737,8 @@ def summary_table(table, group_by: Sequence[str] = ("encoder", "gs"), baselines:
         r["test_min"], r["test_max"] = float(per_mu.min()), float(per_mu.max())
         r["test_mean"] = float(per_mu.mean())
         r["test_sd"] = float(per_mu.std(axis=1).mean())
+        by_seed = np.argsort(g["seed"].to_numpy(), kind="stable") if "seed" in g else np.arange(len(g))
+        r["test_mean_per_seed"] = " / ".join(f"{v:.4f}" for v in per_mu.mean(axis=1)[by_seed])
         pk = key if len(key) > 1 else key[0]
         if paper is not None and pk in paper:
             p = paper[pk]

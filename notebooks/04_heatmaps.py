@@ -98,7 +98,7 @@ plots.save(fig, f"04_rewards_cases_{profile}{tag}")
 
 # %% [markdown]
 # ## Test returns per case, beside LQR and the uncontrolled flow
-# Mean over the 9 test μ (and seeds); test range = [min, max] of the per-μ means.
+# Mean over the 9 test μ (and seeds), and each seed's; test range = [min, max] of the per-μ means.
 
 # %%
 import pandas as pd
@@ -106,8 +106,8 @@ import pandas as pd
 summary = pd.concat([sweep.summary_table(table[table["case"] == case], ("encoder",),
                                          baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}).assign(case=case)
                      for case in cases], ignore_index=True)
-print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_min", "test_max", "test_mean"]],
-                       f"04_test_by_case_{profile}{tag}"))
+print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_min", "test_max", "test_mean",
+                               "test_mean_per_seed"]], f"04_test_by_case_{profile}{tag}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ## Against LQR on the same test episodes

@@ -103,7 +103,6 @@ table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 # reference rows.
 
 # %%
-done = table[table["status"] == "complete"]
 loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each test.json read once
 tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
 paired_final = sweep.paired_lqr_gaps(tests, baselines["lqr"])
@@ -111,8 +110,6 @@ wide_E = sweep.wide_episodes(profile, wide_episodes)
 paired, wide, wide_lqr = sweep.paired_wide_test({name: [c for c in configs if sweep.policy_label(c) == name]
                                                  for name in labels}, episodes_per_mu=wide_E)
 summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
-summary["test_mean_per_seed"] = [" / ".join(f"{v:.4f}" for v in done.loc[done["policy"] == p, "test_mean"])
-                                 for p in summary["policy"]]
 if not paired.empty:
     counts = paired.groupby("policy")["vs_lqr"].value_counts().unstack(fill_value=0)
     gaps = paired.groupby("policy")["gap"].mean()
@@ -153,7 +150,7 @@ if not paired.empty:
 if not paired_final.empty:
     print(plots.save_table(sweep.paired_wide(paired_final, labels), f"06_lqr_paired_case{case}_{profile}"))
 text = sweep.verdict(table, baselines, policy_col="policy", paired=paired)
-means = done.groupby("policy")["test_mean"].mean()
+means = table[table["status"] == "complete"].groupby("policy")["test_mean"].mean()
 for e in encoders:
     full, pc, pa = (means.get(n) for n in (e, f"{e} actor + plain critics", f"plain actor + {e} critics"))
     if full is not None and pc is not None and pa is not None:

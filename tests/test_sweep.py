@@ -111,6 +111,9 @@ def test_summary_table_against_a_hand_worked_two_seed_table():
     assert (b.test_min, b.test_max, b.test_mean, b.test_sd) == pytest.approx((-0.3, -0.1, -0.2, 0.1))
     lqr_line = table_markdown(out).split("\n")[-1].split(" | ")
     assert lqr_line[list(out.columns).index("seeds")] == ""
+    # each seed's test mean, in seed order whatever the table's row order
+    table["seed"], table.loc[0, "test_mu_a"] = [1, 0, 2], -0.1  # seed 1: (-0.1 - 0.6) / 2
+    assert sweep.summary_table(table).test_mean_per_seed.iloc[0] == "-0.4000 / -0.3500"
 
 
 def test_mean_ci_beyond_the_table_uses_t_not_z():
