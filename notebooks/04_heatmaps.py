@@ -14,12 +14,11 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
-# *Profile note (session 32):* since session 29 the `cpu` profile adds a 5-step model return to the actor's
-# objective (notebook 03). Cases 2–3 were retrained on it in sessions 31–32 and this notebook was rerun on them
-# with `-p cases 2,3` (its all-case tables and reward plot are then suffixed `_cases23`; the per-case files are
-# the current profile's). Case 1's heatmap and the unsuffixed all-case tables are still from the model-free
-# profile of session 28 (`model_actor_steps` 0); README says which figures were made with which. A rerun trains
-# whatever is missing, so its computed output always follows the current profile.
+# *Profile note (session 33):* since session 29 the `cpu` profile adds a 5-step model return to the actor's
+# objective (notebook 03). All 24 runs (3 cases × 4 policies × seeds 0 / 1) were retrained on it in sessions
+# 31–33, and every figure of this notebook is the current profile's. `-p cases 2,3` runs a subset; its all-case
+# tables and reward plot are then suffixed (`_cases23`) so that they do not overwrite the full book's files. A
+# rerun trains whatever is missing, so its computed output always follows the current profile.
 #
 # Three tasks: **case 1** drive y to 0; **case 2** track a four-mode cosine
 # $y_{\rm ref}=\sum_{m=1}^4 a_m\cos(2\pi m x/L)$ (our amplitudes $a = (0.4, 0.3, 0.2, 0.1)$ — the paper gives
