@@ -371,8 +371,7 @@ def paired_wide_test(groups: Mapping[str, Sequence[TrainConfig]], episodes_per_m
     All configs must share one test protocol (case, episode length, env settings): LQR is tested once, on it.
     Returns ``(paired, tests, lqr)``: the :func:`paired_lqr_gaps` frame, label → the wide tests of its completed
     runs (for plots), and LQR's wide test. Everything is cached where :func:`wide_test` caches it."""
-    _one_protocol([c for cs in groups.values() for c in cs], "groups")
-    first = next(c for cs in groups.values() for c in cs)
+    first = _one_protocol([c for cs in groups.values() for c in cs], "groups")[0]
     tests = {label: [wide_test(c, episodes_per_mu=episodes_per_mu, seed=seed) for c in cs if load_test(c) is not None]
              for label, cs in groups.items()}
     lqr = wide_test(first, "lqr", episodes_per_mu=episodes_per_mu, seed=seed)

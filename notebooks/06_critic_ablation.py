@@ -103,7 +103,7 @@ table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 # reference rows.
 
 # %%
-loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each test.json read once
+loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each run's label and final test
 tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
 paired_final = sweep.paired_lqr_gaps(tests, baselines["lqr"])
 wide_E = sweep.wide_episodes(profile, wide_episodes)
