@@ -14,10 +14,9 @@
 # %% [markdown]
 # # 06 — Which hypernetwork loses to `concat`: the actor's or the critics'? (ablation, not in the paper)
 #
-# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
-# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
-# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
-# README says which figures were made with which.
+# *Profile note (session 34):* the measured numbers quoted in this notebook's prose are the current `cpu`
+# profile's (5-step model return, `model_actor_steps` 5, since session 29). Those of the model-free profile
+# (session 23) are in `git show 25a55be:README.md`, section "Actor or critics?".
 #
 # `concat` is the same actor and critic sizes as plain MLPs that take μ̃ as an extra input. When this notebook
 # was written (session 9) the hypernetwork policies stayed 0.002–0.006 short of `concat`; on the current `cpu`
@@ -33,12 +32,14 @@
 # Everything else is the same: the profile, seeds, training loop, symmetry and test episodes. If a
 # variant comes out level with `concat`, the part it swapped out carries the difference.
 #
-# Measured on the `cpu` profile (session 23, seeds 0 / 1, wide test; README "Actor or critics?"): with plain
-# critics every generated actor is worse than LQR beyond 2 SE at all four inner μ, as `concat` is; with
-# generated critics and a plain actor 1–4 are (KAN's critics 1); only the full MLP hypernetwork is nowhere
-# worse. So on this profile the inner μ need the generated critics — the reverse of session 9, when the
-# one-layer generated critics were what lost to `concat`. The full hypernetwork and
-# `concat` runs are the ones of notebook 03 (same configs), so the run store reuses them.
+# Measured on the `cpu` profile (session 34, seeds 0 / 1, wide test; README "Actor or critics?"): the
+# generated *actor* carries the gain. With a plain actor every variant is worse than LQR beyond 2 SE at 4–5 μ
+# (the four inner μ and −0.15), close to `concat` (6), whatever encoder generates its critics; with plain
+# critics the generated actors keep most of the full hypernetwork's wide-test gain (MLP and KAN nowhere worse,
+# Fourier worse at one μ). This reverses the model-free profile of session 23, where the inner μ needed the
+# generated critics (and session 9, with one-layer critics, where the generated critics lost to `concat`).
+# The full hypernetwork and `concat` runs are the ones of notebook 03 (same configs), so the run store reuses
+# them.
 #
 # Every policy and LQR are tested on the same episodes. So, as in notebook 03, each μ is compared with LQR
 # episode by episode (`sweep.paired_lqr_gaps`): the gap ± its standard error, and whether it is worse /
