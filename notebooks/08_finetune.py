@@ -14,10 +14,10 @@
 # %% [markdown]
 # # 08 — Closing the gap: fine-tuning the actor through the solver
 #
-# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
-# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
-# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
-# README says which figures were made with which.
+# *Profile note (session 34):* the design measurements quoted in this notebook's prose (sessions 25–26) come
+# from the model-free `cpu` profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a
+# 5-step model return to the actor's objective (notebook 03); README's tables for all three cases are this
+# notebook's output on the current profile's runs (case 1 session 29, cases 2–3 session 34).
 #
 # Notebooks 03 and 07 leave the RL policies level with LQR at the inner μ and far below a planner's optimum
 # everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, session 24) put the loss in the transient
