@@ -8,6 +8,9 @@ Layout of ``<runs root>/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/``:
 * ``checkpoint.pt`` — everything for an exact resume (see :mod:`hfrl.trainer`), written after every eval.
 * ``test.json`` — the final test (:func:`hfrl.evaluate.final_test`); its presence marks a completed run.
 * ``rollouts/`` — heatmap rollouts (``mu_<μ>.npz``).
+* ``.lock`` — only while a process trains the run: its host and pid (:meth:`RunStore.lock`). A second process
+  asked to train the same config (another notebook, sweep worker or shell) is refused with
+  :class:`RunLockedError` instead of writing the same files at the same time.
 
 The root is ``<repo root>/runs`` unless the environment variable ``HFRL_RUNS_DIR`` is set. Every file is
 written to a temporary file in the same folder and moved into place with :func:`os.replace`, so a killed
@@ -24,6 +27,7 @@ import io
 import json
 import os
 import pickle
+import socket
 import subprocess
 import tempfile
 import time
@@ -35,7 +39,7 @@ import torch
 from .config import TrainConfig, repo_root
 
 __all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "config_hash", "run_name", "run_dir_for", "atomic_write",
-           "save_checkpoint", "load_checkpoint", "RunStore"]
+           "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError"]
 
 RUNS_ENV_VAR = "HFRL_RUNS_DIR"
 
@@ -166,6 +170,20 @@ def _fmt(v) -> str:
     return str(v)
 
 
+class RunLockedError(RuntimeError):
+    """The run folder is being trained by another process (its ``.lock`` names the host and pid)."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
 class RunStore:
     """Files of one run folder (see module docstring)."""
 
@@ -177,6 +195,50 @@ class RunStore:
     checkpoint_path = property(lambda self: self.path / "checkpoint.pt")
     test_path = property(lambda self: self.path / "test.json")
     rollouts_dir = property(lambda self: self.path / "rollouts")
+    lock_path = property(lambda self: self.path / ".lock")
+
+    # ---------------------------------------------------------------- lock
+    def lock(self) -> None:
+        """Mark the folder as trained by this process: ``.lock`` holding ``"<host> <pid>"``, created atomically
+        (a hard link of a complete temporary file, so no reader sees it half-written). A lock held by any live
+        process, this one included, raises :class:`RunLockedError`. A lock left by a process that is gone from
+        this host (killed, crashed kernel) is taken over. One from another host (a cluster's shared file system)
+        cannot be checked and is refused: delete it by hand if its job has ended."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        me = f"{socket.gethostname()} {os.getpid()}"
+        fd, tmp = tempfile.mkstemp(prefix=".lock.", suffix=".tmp", dir=self.path)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(me + "\n")
+            for _ in range(2):
+                try:
+                    os.link(tmp, self.lock_path)
+                    return
+                except FileExistsError:
+                    holder = self.lock_holder()
+                    host, _, pid = (holder or "").partition(" ")
+                    if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
+                        self.lock_path.unlink(missing_ok=True)  # stale: its process is gone
+                        continue
+                    raise RunLockedError(
+                        f"run folder {self.path} is being trained by process {holder!r} (host pid; lock file "
+                        f"{self.lock_path}); wait for it to finish (the run is then reused), or delete the lock "
+                        f"file if that process has ended") from None
+            raise RunLockedError(f"could not take the lock {self.lock_path}: another process keeps creating it")
+        finally:
+            os.unlink(tmp)
+
+    def lock_holder(self) -> Optional[str]:
+        """``"<host> <pid>"`` of the process training this run, or None when the folder is not locked."""
+        try:
+            return self.lock_path.read_text().strip()
+        except FileNotFoundError:
+            return None
+
+    def unlock(self) -> None:
+        """Remove this process's lock (a lock held by another process is left alone)."""
+        if self.lock_holder() == f"{socket.gethostname()} {os.getpid()}":
+            self.lock_path.unlink(missing_ok=True)
 
     # ---------------------------------------------------------------- config
     def _read_meta(self) -> Optional[Dict[str, Any]]:

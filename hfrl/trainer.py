@@ -662,6 +662,15 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
     store, cached = open_store(cfg, run_dir, force)
     if cached is not None:
         return cached
+    try:
+        return _train_locked(store, cfg, progress, stop_after_evals, callback, env_hook)
+    finally:
+        store.unlock()
+
+
+def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_after_evals: Optional[int],
+                  callback, env_hook) -> RunResult:
+    """The body of :func:`train` once :func:`open_store` has locked ``store`` for this process."""
     store.init(cfg)
     tr = Trainer(cfg, env_hook=env_hook)
     ck = store.load_checkpoint(map_location=tr.device)
@@ -704,13 +713,25 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
 
 
 def open_store(cfg: TrainConfig, run_dir, force: bool):
-    """The run's store (``run_dir``, default :func:`hfrl.runs.run_dir_for`), cleared with ``force``, and the
-    stored :class:`RunResult` (``cached=True``) if the run is already complete for ``cfg``, else None."""
+    """The run's store (``run_dir``, default :func:`hfrl.runs.run_dir_for`) and the stored :class:`RunResult`
+    (``cached=True``) if the run is already complete for ``cfg`` (never with ``force``), else None.
+
+    With None the folder is locked for this process (:meth:`hfrl.runs.RunStore.lock`;
+    :class:`hfrl.runs.RunLockedError` if another process is training it) and, with ``force``, cleared; the
+    caller trains and then releases it with ``store.unlock()``."""
     store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
+
+    def stored():
+        return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+
+    if not force and store.is_complete_for(cfg):
+        return store, stored()
+    store.lock()
     if force:
         store.clear()
-    if store.is_complete_for(cfg):
-        return store, RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
+    elif store.is_complete_for(cfg):  # finished by another process between the check and the lock
+        store.unlock()
+        return store, stored()
     return store, None
 
 

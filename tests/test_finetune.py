@@ -142,3 +142,18 @@ def test_finetune_fields_are_validated():
     make_config("smoke", finetune_horizon=60)  # the default horizon is only checked when fine-tuning is on
     with pytest.raises(ValueError, match="callback and env_hook"):
         train(_cfg(encoder="concat"), progress=False, callback=lambda tr, row: None)
+
+
+def test_a_fine_tune_being_run_by_another_process_is_refused(tmp_path):
+    import os
+    import socket
+
+    cfg = _cfg(encoder="concat")
+    store = runs.RunStore(tmp_path / "ft")
+    store.path.mkdir(parents=True)
+    store.lock_path.write_text(f"{socket.gethostname()} {os.getppid()}\n")
+    with pytest.raises(runs.RunLockedError, match="being trained"):
+        train(cfg, run_dir=store.path, progress=False)
+    assert not store.config_path.exists()
+    store.lock_path.unlink()
+    assert train(cfg, run_dir=store.path, progress=False).completed and store.lock_holder() is None

@@ -803,3 +803,60 @@ def test_model_actor_steps_is_validated():
         make_config("cpu", critic_log_floor=0.01, model_actor_steps=5)
     assert make_config("cpu", model_actor_steps=0).model_actor_steps == 0
     assert make_config("paper").model_actor_steps == 0 and make_config("smoke").model_actor_steps == 0
+
+
+def _ended_pid() -> int:
+    """The pid of a process that has just exited (so no process on this host has it, barring reuse)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", ""])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_run_being_trained_by_another_process_is_refused_and_a_stale_lock_is_taken_over(tmp_path):
+    import os
+    import socket
+
+    cfg, host = _cfg(encoder="concat"), socket.gethostname()
+    store = runs.RunStore(tmp_path / "r")
+    store.path.mkdir(parents=True)
+    store.lock_path.write_text(f"{host} {os.getppid()}\n")  # a live process on this host
+    with pytest.raises(runs.RunLockedError, match=f"{host} {os.getppid()}"):
+        train(cfg, run_dir=store.path, progress=False)
+    assert not store.config_path.exists() and store.lock_holder() == f"{host} {os.getppid()}"  # nothing touched
+    store.lock_path.write_text(f"other-host {os.getpid()}\n")  # another host's process cannot be checked
+    with pytest.raises(runs.RunLockedError, match="other-host"):
+        train(cfg, run_dir=store.path, progress=False)
+
+    store.lock_path.write_text(f"{host} {_ended_pid()}\n")  # its process has ended: taken over
+    held = []
+    res = train(cfg, run_dir=store.path, progress=False, callback=lambda tr, row: held.append(store.lock_holder()))
+    assert res.completed and held and set(held) == {f"{host} {os.getpid()}"}
+    assert store.lock_holder() is None  # released at the end
+
+    store.lock_path.write_text(f"{host} {os.getppid()}\n")
+    assert train(cfg, run_dir=store.path, progress=False).cached  # reading a completed run needs no lock
+    with pytest.raises(runs.RunLockedError):
+        train(cfg, run_dir=store.path, progress=False, force=True)
+    assert store.test_path.exists()  # the refused force cleared nothing
+
+
+def test_the_lock_is_released_when_training_raises_and_a_process_cannot_lock_a_run_twice(tmp_path):
+    cfg = _cfg(encoder="concat")
+    store = runs.RunStore(tmp_path / "r")
+
+    def kill(tr, row):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, run_dir=store.path, progress=False, callback=kill)
+    assert store.lock_holder() is None and store.checkpoint_path.exists()
+    store.lock()
+    with pytest.raises(runs.RunLockedError, match="being trained"):
+        store.lock()  # the same process, e.g. two threads of one kernel
+    with pytest.raises(runs.RunLockedError):
+        train(cfg, run_dir=store.path, progress=False)
+    store.unlock()
+    assert train(cfg, run_dir=store.path, progress=False).completed  # resumes once the lock is gone
