@@ -65,7 +65,13 @@ def cmd_train(args) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
+    from .runs import RunLockedError
+
+    try:
+        res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
+    except RunLockedError as e:  # another process trains this config right now
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if res.cached:
         print("completed run with identical config found; reused (use --force to retrain)", file=sys.stderr)
     if res.metrics:

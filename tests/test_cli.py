@@ -67,6 +67,17 @@ def test_bad_set_value_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "TrainConfig.gs=0" in r.stderr
 
 
+def test_train_of_a_run_another_process_is_training_is_a_clear_error(tmp_path):
+    import socket
+
+    run_dir = tmp_path / "locked"
+    run_dir.mkdir()
+    (run_dir / ".lock").write_text(f"{socket.gethostname()} {os.getpid()}\n")  # this test's process is alive
+    r = _run(["train", "--profile", "smoke", "--run-dir", str(run_dir), "--no-progress"], tmp_path)
+    assert r.returncode == 2 and "is being trained by process" in r.stderr and "Traceback" not in r.stderr
+    assert sorted(p.name for p in run_dir.iterdir()) == [".lock"]
+
+
 def test_baselines_table(tmp_path):
     r = _run(["baselines", "--case", "1", "--episodes", "1", "--only", "uncontrolled", "lqr"], tmp_path)
     assert r.returncode == 0, r.stderr
