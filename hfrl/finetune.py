@@ -239,6 +239,7 @@ def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, sto
                     bar.set_postfix_str(f"val={rows[-1]['val_return']:.4f}", refresh=False)
                 _write_rows(store, rows)
                 store.save_checkpoint({**tr.state_dict(with_buffer=False), "finetune": stage.state_dict()})
+                store.refresh_lock()
                 written += 1
                 if stop_after_rows is not None and written >= stop_after_rows and stage.iteration < cfg.finetune_iters:
                     return RunResult(store.path, cfg, list(base.metrics), None, completed=False, trainer=tr)

@@ -39,9 +39,14 @@ import torch
 from .config import TrainConfig, repo_root
 
 __all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "config_hash", "run_name", "run_dir_for", "atomic_write",
-           "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError"]
+           "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError", "LOCK_STALE_S"]
 
 RUNS_ENV_VAR = "HFRL_RUNS_DIR"
+
+#: A run folder's ``.lock`` written on another host counts as stale (its job ended without removing it, e.g. a
+#: SLURM job killed at its time limit and requeued elsewhere) once it is this many seconds old: the trainer
+#: refreshes its lock at every periodic evaluation, minutes apart in every profile.
+LOCK_STALE_S = 3600.0
 
 METRIC_FIELDS = ("n_eval", "env_steps", "vector_steps", "grad_steps", "wall_s", "train_return", "train_episodes",
                  "eval_mean", "eval_min", "eval_max", "eval_std", "eval_terminated", "critic_loss", "actor_loss",
@@ -202,8 +207,9 @@ class RunStore:
         """Mark the folder as trained by this process: ``.lock`` holding ``"<host> <pid>"``, created atomically
         (a hard link of a complete temporary file, so no reader sees it half-written). A lock held by any live
         process, this one included, raises :class:`RunLockedError`. A lock left by a process that is gone from
-        this host (killed, crashed kernel) is taken over. One from another host (a cluster's shared file system)
-        cannot be checked and is refused: delete it by hand if its job has ended."""
+        this host (killed, crashed kernel) is taken over. One from another host (a cluster's shared file system,
+        a requeued job) cannot be checked: it is taken over once it has not been refreshed
+        (:meth:`refresh_lock`, every periodic evaluation) for :data:`LOCK_STALE_S` seconds."""
         self.path.mkdir(parents=True, exist_ok=True)
         me = f"{socket.gethostname()} {os.getpid()}"
         fd, tmp = tempfile.mkstemp(prefix=".lock.", suffix=".tmp", dir=self.path)
@@ -217,13 +223,15 @@ class RunStore:
                 except FileExistsError:
                     holder = self.lock_holder()
                     host, _, pid = (holder or "").partition(" ")
-                    if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
+                    age = self._lock_age()
+                    if (host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))) or (
+                            host != socket.gethostname() and age > LOCK_STALE_S):
                         self.lock_path.unlink(missing_ok=True)  # stale: its process is gone
                         continue
                     raise RunLockedError(
                         f"run folder {self.path} is being trained by process {holder!r} (host pid; lock file "
-                        f"{self.lock_path}); wait for it to finish (the run is then reused), or delete the lock "
-                        f"file if that process has ended") from None
+                        f"{self.lock_path}, refreshed {age:.0f} s ago); wait for it to finish (the run is then "
+                        f"reused), or delete the lock file if that process has ended") from None
             raise RunLockedError(f"could not take the lock {self.lock_path}: another process keeps creating it")
         finally:
             os.unlink(tmp)
@@ -234,6 +242,17 @@ class RunStore:
             return self.lock_path.read_text().strip()
         except FileNotFoundError:
             return None
+
+    def _lock_age(self) -> float:
+        try:
+            return time.time() - self.lock_path.stat().st_mtime
+        except FileNotFoundError:
+            return 0.0
+
+    def refresh_lock(self) -> None:
+        """Mark this process's lock as alive now (its mtime), so no other host takes it over as stale."""
+        if self.lock_holder() == f"{socket.gethostname()} {os.getpid()}":
+            os.utime(self.lock_path)
 
     def unlock(self) -> None:
         """Remove this process's lock (a lock held by another process is left alone)."""

@@ -699,6 +699,7 @@ def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_a
                 last_eval = f"{row['eval_mean']:.3f}"
                 store.write_metrics(tr.metrics)
                 store.save_checkpoint(tr.state_dict())
+                store.refresh_lock()
                 evals_here += 1
                 if callback is not None:
                     callback(tr, row)

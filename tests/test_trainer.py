@@ -5,6 +5,7 @@ import csv
 import json
 import math
 import pickle
+import time
 
 import pytest
 import torch
@@ -829,11 +830,22 @@ def test_a_run_being_trained_by_another_process_is_refused_and_a_stale_lock_is_t
     store.lock_path.write_text(f"other-host {os.getpid()}\n")  # another host's process cannot be checked
     with pytest.raises(runs.RunLockedError, match="other-host"):
         train(cfg, run_dir=store.path, progress=False)
+    old = time.time() - runs.LOCK_STALE_S - 60  # ... until it has gone unrefreshed for LOCK_STALE_S
+    os.utime(store.lock_path, (old, old))
+    store.lock()
+    assert store.lock_holder() == f"{host} {os.getpid()}"
+    store.unlock()
 
     store.lock_path.write_text(f"{host} {_ended_pid()}\n")  # its process has ended: taken over
+    os.utime(store.lock_path, (old, old))
     held = []
-    res = train(cfg, run_dir=store.path, progress=False, callback=lambda tr, row: held.append(store.lock_holder()))
-    assert res.completed and held and set(held) == {f"{host} {os.getpid()}"}
+
+    def seen(tr, row):  # during training the lock is this process's, refreshed at every evaluation
+        held.append((store.lock_holder(), time.time() - store.lock_path.stat().st_mtime < 60))
+        os.utime(store.lock_path, (old, old))  # so the next evaluation must refresh it
+
+    res = train(cfg, run_dir=store.path, progress=False, callback=seen)
+    assert res.completed and len(held) >= 2 and set(held) == {(f"{host} {os.getpid()}", True)}
     assert store.lock_holder() is None  # released at the end
 
     store.lock_path.write_text(f"{host} {os.getppid()}\n")
