@@ -79,6 +79,13 @@ class _CheckpointableRun:
     def checkpoint(self, cfg_dict, force=False):
         import submitit
 
+        from .finetune import base_config
+
+        # this job is about to be killed, and the requeued one may start on another node: release its run
+        # locks (the fine-tune's and its base run's) so that the requeued job can take them at once
+        cfg = TrainConfig.from_dict(cfg_dict)
+        for c in ([cfg, base_config(cfg)] if cfg.finetune_iters else [cfg]):
+            runs.RunStore(runs.run_dir_for(c)).unlock()
         return submitit.helpers.DelayedSubmission(self, cfg_dict, False)
 
 

@@ -69,6 +69,20 @@ def test_submitit_local_executor_runs_the_same_code_path(runs_dir):
     assert sweep.run_sweep(cfgs, executor="local", progress=False)["test_mean"].iloc[0] == table["test_mean"].iloc[0]
 
 
+def test_a_requeued_slurm_job_releases_its_run_locks_before_it_is_killed(runs_dir):
+    from hfrl import runs
+    from hfrl.finetune import base_config
+
+    cfg = make_config("smoke", encoder="concat", finetune_iters=2, finetune_horizon=2, finetune_batch=2, **TINY)
+    ft, base = runs.RunStore(runs.run_dir_for(cfg)), runs.RunStore(runs.run_dir_for(base_config(cfg)))
+    ft.lock(), base.lock()  # as while this job trains the fine-tune's base run
+    other = runs.RunStore(runs.run_dir_for(cfg.replace(seed=cfg.seed + 1)))
+    other.lock()  # a run of another job of this process: not this job's to release
+    again = sweep._CheckpointableRun().checkpoint(cfg.to_dict())
+    assert ft.lock_holder() is None and base.lock_holder() is None and other.lock_holder() is not None
+    assert again.args == (cfg.to_dict(), False)  # submitit requeues the same call
+
+
 def test_bad_arguments():
     cfgs = sweep.expand_grid("smoke", {"seed": [0]})
     with pytest.raises(ValueError, match="executor"):
