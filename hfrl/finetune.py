@@ -185,20 +185,14 @@ def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: b
     test and write the run folder of ``cfg`` (see module docstring). Called by :func:`hfrl.trainer.train` for a
     config with ``finetune_iters`` > 0, with the same arguments; ``stop_after_rows=k`` returns after k
     ``finetune.csv`` rows in this call (``completed=False``; tests use it as a kill)."""
-    from .trainer import open_store
+    from .trainer import in_store
 
     cfg = cfg.validate()
-    store, cached = open_store(cfg, run_dir, force)
-    if cached is not None:
-        return cached
-    try:
-        return _finetune_locked(store, cfg, progress, stop_after_rows)
-    finally:
-        store.unlock()
+    return in_store(cfg, run_dir, force, lambda store: _finetune_locked(store, cfg, progress, stop_after_rows))
 
 
 def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_after_rows: Optional[int]):
-    """The body of :func:`finetune_run` once ``open_store`` has locked ``store`` for this process."""
+    """The body of :func:`finetune_run` once ``in_store`` has locked ``store`` for this process."""
     from .trainer import RunResult, load_trained, train, write_results
 
     base = train(base_config(cfg), progress=progress)

@@ -189,6 +189,11 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _this_process() -> str:
+    """What this process writes into a ``.lock``: ``"<host> <pid>"``."""
+    return f"{socket.gethostname()} {os.getpid()}"
+
+
 class RunStore:
     """Files of one run folder (see module docstring)."""
 
@@ -211,11 +216,10 @@ class RunStore:
         a requeued job) cannot be checked: it is taken over once it has not been refreshed
         (:meth:`refresh_lock`, every periodic evaluation) for :data:`LOCK_STALE_S` seconds."""
         self.path.mkdir(parents=True, exist_ok=True)
-        me = f"{socket.gethostname()} {os.getpid()}"
         fd, tmp = tempfile.mkstemp(prefix=".lock.", suffix=".tmp", dir=self.path)
         try:
             with os.fdopen(fd, "w") as f:
-                f.write(me + "\n")
+                f.write(_this_process() + "\n")
             for _ in range(2):
                 try:
                     os.link(tmp, self.lock_path)
@@ -251,12 +255,12 @@ class RunStore:
 
     def refresh_lock(self) -> None:
         """Mark this process's lock as alive now (its mtime), so no other host takes it over as stale."""
-        if self.lock_holder() == f"{socket.gethostname()} {os.getpid()}":
+        if self.lock_holder() == _this_process():
             os.utime(self.lock_path)
 
     def unlock(self) -> None:
         """Remove this process's lock (a lock held by another process is left alone)."""
-        if self.lock_holder() == f"{socket.gethostname()} {os.getpid()}":
+        if self.lock_holder() == _this_process():
             self.lock_path.unlink(missing_ok=True)
 
     # ---------------------------------------------------------------- config

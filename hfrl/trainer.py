@@ -659,18 +659,13 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
         if callback is not None or env_hook is not None:
             raise ValueError("callback and env_hook apply to RL training; pass them for finetune_iters=0")
         return finetune_run(cfg, run_dir=run_dir, progress=progress, force=force, stop_after_rows=stop_after_evals)
-    store, cached = open_store(cfg, run_dir, force)
-    if cached is not None:
-        return cached
-    try:
-        return _train_locked(store, cfg, progress, stop_after_evals, callback, env_hook)
-    finally:
-        store.unlock()
+    return in_store(cfg, run_dir, force,
+                    lambda store: _train_locked(store, cfg, progress, stop_after_evals, callback, env_hook))
 
 
 def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_after_evals: Optional[int],
                   callback, env_hook) -> RunResult:
-    """The body of :func:`train` once :func:`open_store` has locked ``store`` for this process."""
+    """The body of :func:`train` once :func:`in_store` has locked ``store`` for this process."""
     store.init(cfg)
     tr = Trainer(cfg, env_hook=env_hook)
     ck = store.load_checkpoint(map_location=tr.device)
@@ -713,27 +708,29 @@ def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_a
     return RunResult(store.path, cfg, list(tr.metrics), test, completed=True, trainer=tr)
 
 
-def open_store(cfg: TrainConfig, run_dir, force: bool):
-    """The run's store (``run_dir``, default :func:`hfrl.runs.run_dir_for`) and the stored :class:`RunResult`
-    (``cached=True``) if the run is already complete for ``cfg`` (never with ``force``), else None.
+def in_store(cfg: TrainConfig, run_dir, force: bool, body: Callable[[runs.RunStore], RunResult]) -> RunResult:
+    """``body(store)`` on the run's store (``run_dir``, default :func:`hfrl.runs.run_dir_for`), or the stored
+    :class:`RunResult` (``cached=True``) if the run is already complete for ``cfg`` (never with ``force``).
 
-    With None the folder is locked for this process (:meth:`hfrl.runs.RunStore.lock`;
-    :class:`hfrl.runs.RunLockedError` if another process is training it) and, with ``force``, cleared; the
-    caller trains and then releases it with ``store.unlock()``."""
+    ``body`` runs with the folder locked for this process (:meth:`hfrl.runs.RunStore.lock`;
+    :class:`hfrl.runs.RunLockedError` if another process is training it) and, with ``force``, cleared first;
+    the lock is released when it returns or raises."""
     store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
 
     def stored():
         return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
 
     if not force and store.is_complete_for(cfg):
-        return store, stored()
+        return stored()
     store.lock()
-    if force:
-        store.clear()
-    elif store.is_complete_for(cfg):  # finished by another process between the check and the lock
+    try:
+        if force:
+            store.clear()
+        elif store.is_complete_for(cfg):  # finished by another process between the check and the lock
+            return stored()
+        return body(store)
+    finally:
         store.unlock()
-        return store, stored()
-    return store, None
 
 
 def write_results(tr: Trainer, store: runs.RunStore, **extra) -> Dict[str, Any]:
