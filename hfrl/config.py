@@ -563,10 +563,16 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   0.018-0.030 (case 3), concat 0.014 / 0.020, and their final-test means passed LQR's (docs/what-we-tried.md).
     #   12-14 min a run two side by side in session 28, as before (20-28 min on session 29's slower VM).
     #   `model_actor_steps=0` gives session 28's model-free profile.
+    # * model_actor_steps 2 instead of 5 (session 35): the actor's six policy passes per update (8 symmetry images
+    #   each) become three, so a run is 1.30 × faster (benchmarks/full_run.py alone: 336 against 258
+    #   env-steps/s), 14.7-15.5 min two side by side against 18-29 min for K = 5 on the same VM (sessions 33-35).
+    #   Seeds 0 / 1 on the wide test, worse / level / better than LQR and mean gap, K = 5 → 2: mlp 0/4/5 +0.0031 →
+    #   0/4/5 +0.0030, fourier 0/3/6 +0.0024 → 0/4/5 +0.0023; final-test means −0.4795 → −0.4791 (mlp), −0.4802 →
+    #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34.
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
-                tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True, model_actor_steps=5,
+                tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True, model_actor_steps=2,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",
                                   fourier_features=32, kan_basis=4, mu_dependent_init=0.1, critic_hidden_layers=2)),
     # ≤ 60 s, every code path: random phase, updates with both actor and critic steps, 2 evals, final test.
