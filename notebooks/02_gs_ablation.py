@@ -14,8 +14,12 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# *Profile note (session 31):* the committed figures `figures/02_*_case1_cpu.*` were made with the current `cpu`
-# profile, whose actor objective adds a 5-step model return (`model_actor_steps` 5, not in the paper; notebook 03).
+# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
+# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
+# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
+#
+# *Profile note (session 31):* the committed figures `figures/02_*_case1_cpu.*` were made with the `cpu`
+# profile of sessions 29–34, whose actor objective adds a 5-step model return (`model_actor_steps` 5, not in the paper; notebook 03).
 # The model-free profile's figures are `git show 8a7434b:figures/02_table2_case1_cpu.md` and siblings.
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The

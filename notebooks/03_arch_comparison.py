@@ -83,15 +83,18 @@
 # and the wide-test mean gaps to LQR moved +0.0015 → +0.0012 (MLP), +0.0009 → +0.0004 (Fourier), +0.0013 →
 # +0.0011 (KAN), −0.0010 → −0.0004 (`concat`), four seeds each: the hypernetworks lost some of their lead at the
 # outer μ and none at the inner ones. 1.5 × the steps was clearly worse (docs/what-we-tried.md, session 21).
-# Since session 29 the actor's objective has a 5-step model return (`model_actor_steps = 5`; sessions 25 and 28,
-# docs/what-we-tried.md). It is not in the paper, whose Algorithm 1 is model-free, and it is the one departure
-# that uses the solver in training. From each sampled state the actor rolls the env's own solver 5 control steps
-# forward under π and maximises the discounted rewards on the way plus γ⁵ Q at the end. The gradient goes through
-# the solver, so the first five steps' action gradient is the model's, not the critics'. The critics' action
-# gradient is poorest in the transient from a chaotic state, which is where the policies lost to LQR. Critics,
-# replay and updates are unchanged. Over four seeds on the wide test it took the mean gap to LQR from +0.0012 /
-# +0.0004 / +0.0011 (MLP / Fourier / KAN) to +0.0031 / +0.0028 / +0.0038, with Fourier and KAN at or above LQR at
-# every test μ, and `concat`'s from −0.0004 to −0.0014. A run takes as long as before.
+# Since session 29 the actor's objective has a K-step model return (`model_actor_steps`; K = 5 in sessions 29–34,
+# K = 2 since session 35; sessions 25, 28 and 35 in docs/what-we-tried.md). It is not in the paper, whose
+# Algorithm 1 is model-free, and it is the one departure that uses the solver in training. From each sampled state
+# the actor rolls the env's own solver K control steps forward under π and maximises the discounted rewards on the
+# way plus γ^K Q at the end. The gradient goes through the solver, so the first steps' action gradient is the
+# model's, not the critics'. The critics' action gradient is poorest in the transient from a chaotic state, which
+# is where the policies lost to LQR. Critics, replay and updates are unchanged. Over four seeds on the wide test
+# K = 5 took the mean gap to LQR from +0.0012 / +0.0004 / +0.0011 (MLP / Fourier / KAN) to +0.0031 / +0.0028 /
+# +0.0038, and `concat`'s from −0.0004 to −0.0014. K = 2 runs 1.30 × faster (each model step is one more pass of
+# the 8-image group-averaged actor), which brings a run back under issue 4's 15 min on this VM; on seeds 0 / 1 it
+# kept MLP's and Fourier's gaps (+0.0030, +0.0023) and KAN gave up part of its lead (+0.0039 → +0.0028), none of
+# them worse than LQR beyond 2 SE at any μ. `-p overrides '{"model_actor_steps": 5}'` reruns the K = 5 profile.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 #
 # `overrides` runs the whole comparison under a variant of the profile: extra `TrainConfig` fields for every

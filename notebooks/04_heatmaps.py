@@ -14,9 +14,13 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
+# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
+# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
+# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
+#
 # *Profile note (session 33):* since session 29 the `cpu` profile adds a 5-step model return to the actor's
 # objective (notebook 03). All 24 runs (3 cases × 4 policies × seeds 0 / 1) were retrained on it in sessions
-# 31–33, and every figure of this notebook is the current profile's. `-p cases 2,3` runs a subset; its all-case
+# 31–33, and every figure of this notebook is that profile's. `-p cases 2,3` runs a subset; its all-case
 # tables and reward plot are then suffixed (`_cases23`) so that they do not overwrite the full book's files. A
 # rerun trains whatever is missing, so its computed output always follows the current profile.
 #

@@ -14,8 +14,12 @@
 # %% [markdown]
 # # 06 — Which hypernetwork loses to `concat`: the actor's or the critics'? (ablation, not in the paper)
 #
-# *Profile note (session 34):* the measured numbers quoted in this notebook's prose are the current `cpu`
-# profile's (5-step model return, `model_actor_steps` 5, since session 29). Those of the model-free profile
+# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
+# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
+# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
+#
+# *Profile note (session 34):* the measured numbers quoted in this notebook's prose are the `cpu`
+# profile's of sessions 29–34 (5-step model return, `model_actor_steps` 5, since session 29). Those of the model-free profile
 # (session 23) are in `git show 25a55be:README.md`, section "Actor or critics?".
 #
 # `concat` is the same actor and critic sizes as plain MLPs that take μ̃ as an extra input. When this notebook

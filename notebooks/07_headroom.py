@@ -14,9 +14,13 @@
 # %% [markdown]
 # # 07 — Headroom: how far are LQR and the policies from the optimum?
 #
+# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
+# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
+# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
+#
 # *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
 # profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
-# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the current profile;
+# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the profile;
 # README says which figures were made with which.
 #
 # Notebooks 03 and 06 hold every policy against LQR, the optimal controller of the *linearised* problem. On
