@@ -92,9 +92,9 @@
 # is where the policies lost to LQR. Critics, replay and updates are unchanged. Over four seeds on the wide test
 # K = 5 took the mean gap to LQR from +0.0012 / +0.0004 / +0.0011 (MLP / Fourier / KAN) to +0.0031 / +0.0028 /
 # +0.0038, and `concat`'s from −0.0004 to −0.0014. K = 2 runs 1.30 × faster (each model step is one more pass of
-# the 8-image group-averaged actor), which brings a run back under issue 4's 15 min on this VM; on seeds 0 / 1 it
-# kept MLP's and Fourier's gaps (+0.0030, +0.0023) and KAN gave up part of its lead (+0.0039 → +0.0028), none of
-# them worse than LQR beyond 2 SE at any μ. `-p overrides '{"model_actor_steps": 5}'` reruns the K = 5 profile.
+# the 8-image group-averaged actor), which brings a run to ≈ 14–15 min on this VM (issue 4 asks ≤ 15). Over four
+# seeds MLP and Fourier kept most of their gaps (+0.0029, +0.0026) and KAN gave up part of its lead (+0.0038 →
+# +0.0029), none of them worse than LQR beyond 2 SE at any μ. `-p overrides '{"model_actor_steps": 5}'` reruns the K = 5 profile.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 #
 # `overrides` runs the whole comparison under a variant of the profile: extra `TrainConfig` fields for every
