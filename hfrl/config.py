@@ -568,7 +568,8 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   env-steps/s), 14.7-15.5 min two side by side against 18-29 min for K = 5 on the same VM (sessions 33-35).
     #   Seeds 0 / 1 on the wide test, worse / level / better than LQR and mean gap, K = 5 → 2: mlp 0/4/5 +0.0031 →
     #   0/4/5 +0.0030, fourier 0/3/6 +0.0024 → 0/4/5 +0.0023; final-test means −0.4795 → −0.4791 (mlp), −0.4802 →
-    #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34.
+    #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34. Cases 2-3 keep K = 5
+    #   (TRACKING_MODEL_ACTOR_STEPS).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
@@ -582,6 +583,13 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
                   agent_kwargs=dict(widths=(8, 16), blocks_per_stage=1, hidden=16, fourier_features=8, kan_basis=2,
                                     sn_init_iters=1)),
 }
+
+
+#: ``model_actor_steps`` of a profile in cases 2-3 (tracking), where it differs from the profile's (case 1's) K.
+#: Session 35: with K = 2 instead of 5 the final-test means fell in case 2 (MLP seeds 0 / 1 −0.6161 / −0.6157 →
+#: −0.6370 / −0.6278, `concat` −0.6248 / −0.6258 → −0.6306 / −0.6327; LQR −0.6208) and in case 3 (`concat`
+#: −0.4952 / −0.4926 → −0.5098 / −0.5067), while case 1 kept its wide-test bar; so cases 2-3 keep K = 5.
+TRACKING_MODEL_ACTOR_STEPS = {"cpu": 5}
 
 
 def _coerce(name: str, value: str):
@@ -608,7 +616,8 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     (from ``--set field=value``) are parsed as JSON where possible. Unknown fields raise ValueError. A profile's
     ``symmetry`` holds for case 1 only: with another ``case`` it becomes "none" unless ``symmetry`` is given; its
     ``mu_flip`` likewise becomes False without a symmetry or with ``sampling`` other than "uniform", and its
-    ``agent_kwargs.mu_dependent_init`` is dropped (the default ρ = 1) for another ``case`` unless it is given."""
+    ``agent_kwargs.mu_dependent_init`` is dropped (the default ρ = 1) for another ``case`` unless it is given, and its
+    ``model_actor_steps`` becomes :data:`TRACKING_MODEL_ACTOR_STEPS`'s for another ``case`` unless it is given."""
     profile = resolve_profile(profile)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(overrides) - names)
@@ -639,6 +648,9 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     if "mu_flip" not in overrides and kw.get("mu_flip") and (kw.get("symmetry", "none") == "none"
                                                             or kw.get("sampling", "uniform") != "uniform"):
         kw["mu_flip"] = False  # a profile's mu_flip needs its symmetry and uniform sampling; an explicit one is checked
+    if "model_actor_steps" not in overrides and kw.get("case", 1) != 1 and profile in TRACKING_MODEL_ACTOR_STEPS:
+        # the profile's K is case 1's; the tracking cases keep a longer model return (session 35, see below)
+        kw["model_actor_steps"] = TRACKING_MODEL_ACTOR_STEPS[profile]
     if "model_actor_steps" not in overrides and kw.get("critic_log_floor") is not None:
         kw["model_actor_steps"] = 0  # a profile's model return needs return critics; an explicit one is checked
     return TrainConfig(**kw).validate()

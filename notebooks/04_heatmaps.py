@@ -14,7 +14,8 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
-# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
+# *Session 35:* the profile's model return is now K = 2 steps in case 1 (`model_actor_steps` 2; notebook 03);
+# cases 2–3 keep K = 5 (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current. The
 # committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
 # reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
 #

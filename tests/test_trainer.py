@@ -796,9 +796,13 @@ def test_model_actor_steps_is_validated():
     with pytest.raises(ValueError, match="model_actor_steps=2 is invalid; allowed: 0 with critic_log_floor"):
         _cfg(model_actor_steps=2, critic_log_floor=0.01)
     assert make_config("smoke", model_actor_steps="4").model_actor_steps == 4
-    # the cpu profile's K = 2 (session 35; 5 in sessions 29-34) gives way to log-cost critics, which have no return
-    # to add rewards to; an explicit K with them is still refused, and K = 0 gives the model-free profile of session 28
-    assert make_config("cpu").model_actor_steps == 2 and make_config("cpu", case=3).model_actor_steps == 2
+    # the cpu profile's K = 2 in case 1 (session 35; 5 in sessions 29-34) and 5 in the tracking cases 2-3 gives way
+    # to log-cost critics, which have no return to add rewards to; an explicit K with them is still refused, an
+    # explicit K holds in every case, and K = 0 gives the model-free profile of session 28
+    assert make_config("cpu").model_actor_steps == 2 and make_config("cpu", case=1).model_actor_steps == 2
+    assert make_config("cpu", case=2).model_actor_steps == 5 and make_config("cpu", case=3).model_actor_steps == 5
+    assert make_config("cpu", case=3, model_actor_steps=2).model_actor_steps == 2
+    assert make_config("cpu", case=2, critic_log_floor=0.01).model_actor_steps == 0
     assert make_config("cpu", critic_log_floor=0.01).model_actor_steps == 0
     with pytest.raises(ValueError, match="model_actor_steps=5 is invalid; allowed: 0 with critic_log_floor"):
         make_config("cpu", critic_log_floor=0.01, model_actor_steps=5)
