@@ -649,7 +649,7 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
                                                             or kw.get("sampling", "uniform") != "uniform"):
         kw["mu_flip"] = False  # a profile's mu_flip needs its symmetry and uniform sampling; an explicit one is checked
     if "model_actor_steps" not in overrides and kw.get("case", 1) != 1 and profile in TRACKING_MODEL_ACTOR_STEPS:
-        # the profile's K is case 1's; the tracking cases keep a longer model return (session 35, see below)
+        # the profile's K is case 1's; the tracking cases keep a longer one (TRACKING_MODEL_ACTOR_STEPS)
         kw["model_actor_steps"] = TRACKING_MODEL_ACTOR_STEPS[profile]
     if "model_actor_steps" not in overrides and kw.get("critic_log_floor") is not None:
         kw["model_actor_steps"] = 0  # a profile's model return needs return critics; an explicit one is checked
