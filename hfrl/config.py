@@ -565,7 +565,7 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   `model_actor_steps=0` gives session 28's model-free profile.
     # * model_actor_steps 2 instead of 5 (session 35): the actor's six policy passes per update (8 symmetry images
     #   each) become three, so a run is 1.30 × faster (benchmarks/full_run.py alone: 336 against 258
-    #   env-steps/s), 14.7-15.5 min two side by side against 18-29 min for K = 5 on the same VM (sessions 33-35).
+    #   env-steps/s), 14.2-16.2 min two side by side (four seeds) against 18-29 min for K = 5 on this VM (sessions 33-35).
     #   Seeds 0 / 1 on the wide test, worse / level / better than LQR and mean gap, K = 5 → 2: mlp 0/4/5 +0.0031 →
     #   0/4/5 +0.0030, fourier 0/3/6 +0.0024 → 0/4/5 +0.0023; final-test means −0.4795 → −0.4791 (mlp), −0.4802 →
     #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34. Cases 2-3 keep K = 5
