@@ -73,6 +73,33 @@ def test_kan_count_matches_layout_formula(full_agents):
     assert count_parameters(full_agents["kan"]) == {"trainable": expected, "non_trainable": 0, "total": expected}
 
 
+def test_kan_head_inputs_are_each_heads_edge_functions():
+    # φ_j(t) = Σ_k β_jk ψ̂_k(t), ψ̂_k(t) = (sin(w_k t + φ_k) − e^{−w_k²/2} sin φ_k) / √(Var + eps), per head, by hand
+    torch.manual_seed(3)
+    hyper = build_agent("kan", **SMALL, critic_hidden_layers=2, critic_shared_hidden=True).critic_hypers[0]
+    heads = hyper.heads
+    with torch.no_grad():  # a non-zero phase, so the mean term is exercised
+        heads.basis.phase.uniform_(-1.0, 1.0)
+    z = torch.randn(5, SMALL["widths"][-1], dtype=torch.float64)
+    heads = heads.double()
+    b = heads.basis
+    w, ph = (b.omega * b.w0).tolist(), b.phase.tolist()
+    betas = iter(heads.betas)
+    got = heads.head_inputs(z)
+    assert len(got) == len(heads.heads) and not all(heads._takes_z)  # a rank-0 shared W takes z itself
+    for h, takes_z in enumerate(heads._takes_z):
+        if not takes_z:
+            assert got[h] is z
+            continue
+        beta = next(betas).detach()
+        want = torch.zeros_like(z)
+        for k in range(len(w)):
+            mean = math.exp(-0.5 * w[k] ** 2) * math.sin(ph[k])
+            var = 0.5 - 0.5 * math.exp(-2 * w[k] ** 2) * math.cos(2 * ph[k]) - mean ** 2
+            want += beta[:, k] * (torch.sin(w[k] * z + ph[k]) - mean) / math.sqrt(var + b.eps)
+        torch.testing.assert_close(got[h], want, rtol=1e-10, atol=1e-10)
+
+
 def test_param_groups_partition_trainables(full_agents):
     a = full_agents["mlp"]
     ids_a = {id(p) for p in a.actor_parameters()}
