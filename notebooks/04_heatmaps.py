@@ -14,16 +14,14 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
-# *Session 35:* the profile's model return is now K = 2 steps in case 1 (`model_actor_steps` 2; notebook 03);
-# cases 2–3 keep K = 5 (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current. The
-# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
-# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
-#
-# *Profile note (session 33):* since session 29 the `cpu` profile adds a 5-step model return to the actor's
-# objective (notebook 03). All 24 runs (3 cases × 4 policies × seeds 0 / 1) were retrained on it in sessions
-# 31–33, and every figure of this notebook is that profile's. `-p cases 2,3` runs a subset; its all-case
-# tables and reward plot are then suffixed (`_cases23`) so that they do not overwrite the full book's files. A
-# rerun trains whatever is missing, so its computed output always follows the current profile.
+# *Profile note (session 36):* the `cpu` profile adds a model return to the actor's objective (notebook 03):
+# K = 2 steps in case 1 since session 35 (`model_actor_steps` 2), K = 5 in cases 2–3
+# (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every committed
+# figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1 (session 35), cases
+# 2–3's were trained in sessions 31–33. The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`.
+# `-p cases 2,3` runs a subset; its all-case tables and reward plot are then suffixed (`_cases23`) so that they
+# do not overwrite the full book's files. A rerun trains whatever is missing, so its computed output always
+# follows the current profile.
 #
 # Three tasks: **case 1** drive y to 0; **case 2** track a four-mode cosine
 # $y_{\rm ref}=\sum_{m=1}^4 a_m\cos(2\pi m x/L)$ (our amplitudes $a = (0.4, 0.3, 0.2, 0.1)$ — the paper gives
