@@ -14,10 +14,10 @@
 # %% [markdown]
 # # 07 — Headroom: how far are LQR and the policies from the optimum?
 #
-# *Session 35:* the profile's model return is now K = 2 steps in case 1 (`model_actor_steps` 2; notebook 03);
-# cases 2–3 keep K = 5 (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current. The
-# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
-# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
+# *Profile note (session 36):* case 1's committed figures are the current profile's (notebook 03's runs,
+# `model_actor_steps` 2 since session 35; the K = 5 ones are `git show 5ecda6e:figures/07_…`); cases 2–3 keep
+# K = 5 (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current too. The measured numbers in
+# the prose below are older, as the next note says; README has the current ones.
 #
 # *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
 # profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
