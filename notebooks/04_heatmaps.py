@@ -18,7 +18,9 @@
 # K = 2 steps in case 1 since session 35 (`model_actor_steps` 2), K = 5 in cases 2–3
 # (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every committed
 # figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1 (session 35), cases
-# 2–3's were trained in sessions 31–33. The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`.
+# 2–3's were trained in sessions 31–33. The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`;
+# `-p overrides '{"model_actor_steps": 5}'` reruns that profile (every figure name then gets the suffix
+# `_model_actor_steps5`; cases 2–3 have K = 5 anyway, so their runs are reused).
 # `-p cases 2,3` runs a subset; its all-case tables and reward plot are then suffixed (`_cases23`) so that they
 # do not overwrite the full book's files. A rerun trains whatever is missing, so its computed output always
 # follows the current profile.
@@ -52,6 +54,7 @@ executor = "local"
 workers = 1
 force = False
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
 
 # %%
 import matplotlib.pyplot as plt
@@ -67,11 +70,14 @@ encoders = sweep.notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"]
 seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 cases = sweep.notebook_list(cases, "cases")
 heat_mu = [float(m) for m in sweep.notebook_list(heat_mu, "heat_mu")]
-# the tables over all cases get a suffix when only some cases run: a partial rerun leaves the full book's files alone
-tag = "" if sorted(cases) == [1, 2, 3] else "_cases" + "".join(str(c) for c in cases)
+overrides, variant = sweep.notebook_variant(overrides, reserved=("case", "encoder", "seed", "gs", "critic"))
+# every figure name gets the variant's suffix; the tables over all cases also get one when only some cases run,
+# so a partial rerun leaves the full book's files alone
+tag = variant + ("" if sorted(cases) == [1, 2, 3] else "_cases" + "".join(str(c) for c in cases))
 if profile == "smoke":
     T_heat, control_from = 40, 20
-configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, gs=gs, critic=critic)
+configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, gs=gs, critic=critic,
+                            **overrides)
 print(f"profile {profile}: {len(configs)} runs (cases {cases} × {encoders} × seeds {seeds}); heatmaps of seed "
       f"{seeds[0]} at μ = {heat_mu}, T_heat = {T_heat}, control from step {control_from}")
 
@@ -141,11 +147,11 @@ for case in cases:
     if paired_wide.empty:  # no completed run of this case yet
         continue
     print(f"case {case}:")
-    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}{variant}"))
     paired_wide_counts.append(sweep.paired_counts(paired_wide).assign(case=case))
     fig = plots.paired_gap_panels([(paired_final[case], f"case {case}, final test: return − LQR's on the same states"),
                                    (paired_wide, f"case {case}, wide test: {wide_E} other states per μ")])
-    plots.save(fig, f"04_lqr_paired_case{case}_{profile}")
+    plots.save(fig, f"04_lqr_paired_case{case}_{profile}{variant}")
 if paired_wide_counts:
     print(plots.save_table(pd.concat(paired_wide_counts, ignore_index=True)[
         ["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
@@ -176,4 +182,4 @@ for case in cases:
             axes[-1, j].plot(r["x"], r["y"][-1], "r--", label="LQR final field")
             axes[-1, j].set_title("reference profile y_ref (black)"); axes[-1, j].set_xlabel("x"); axes[-1, j].legend()
     fig.suptitle(f"case {case}: uncontrolled until t = {control_from * float(r['dt_ctrl']):.0f}, controlled after")
-    plots.save(fig, f"04_heatmaps_case{case}_{profile}")
+    plots.save(fig, f"04_heatmaps_case{case}_{profile}{variant}")

@@ -64,6 +64,7 @@ slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
 
 # %%
 import matplotlib.pyplot as plt
@@ -81,12 +82,16 @@ defaults = {"smoke": dict(encoders=["mlp"], seeds=[0]), "cpu": dict(encoders=["m
 encoders = sweep.notebook_list(encoders, "encoders", defaults["encoders"])
 parts = sweep.notebook_list(parts, "parts")
 seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
+overrides, variant = sweep.notebook_variant(overrides, reserved=("encoder", "seed", "case", "critic", "gs", "agent_kwargs"))
+tag = f"case{case}_{profile}{variant}"  # every figure name of this run of the notebook
 configs = []
 for part in parts:
     kw = {} if part == "none" else {"agent_kwargs": {"plain_part": part}}  # "none" keeps notebook 03's hash
-    configs += sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs, **kw)
+    configs += sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs, **kw,
+                                 **overrides)
 if include_concat:
-    configs += sweep.expand_grid(profile, {"encoder": ["concat"], "seed": seeds}, case=case, critic=critic, gs=gs)
+    configs += sweep.expand_grid(profile, {"encoder": ["concat"], "seed": seeds}, case=case, critic=critic, gs=gs,
+                                 **overrides)
 labels = list(dict.fromkeys(sweep.policy_label(c) for c in configs))
 print(f"profile {profile}: {len(configs)} runs, {len(labels)} policies × seeds {seeds}, GS {gs}")
 
@@ -125,7 +130,7 @@ if not paired.empty:
     summary["mean_gap_to_lqr"] = [float(gaps.get(p, np.nan)) for p in summary["policy"]]
 cols = ["policy", "seeds", "test_mean", "test_mean_per_seed", "mean_gap_to_lqr", "mu_worse_than_lqr",
         "mu_level_than_lqr", "mu_better_than_lqr", "time_s"]
-print(plots.save_table(summary[[c for c in cols if c in summary]], f"06_critic_ablation_case{case}_{profile}",
+print(plots.save_table(summary[[c for c in cols if c in summary]], f"06_critic_ablation_{tag}",
                        floatfmt="{:.4f}"))
 
 # %% [markdown]
@@ -142,7 +147,7 @@ for ax, e in zip(axes[0], encoders):
                        title=f"{e}: wide-test return − LQR's")
     ax.legend(fontsize=7)
 fig.suptitle(f"Hypernetwork actor vs critics, case {case}, {critic.upper()}, GS {gs}, profile {profile}", y=1.03)
-plots.save(fig, f"06_critic_ablation_case{case}_{profile}")
+plots.save(fig, f"06_critic_ablation_{tag}")
 
 # %% [markdown]
 # ## Paired per-μ tables and verdict
@@ -151,9 +156,9 @@ plots.save(fig, f"06_critic_ablation_case{case}_{profile}")
 
 # %%
 if not paired.empty:
-    print(plots.save_table(sweep.paired_wide(paired, labels), f"06_lqr_paired_wide_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired, labels), f"06_lqr_paired_wide_{tag}"))
 if not paired_final.empty:
-    print(plots.save_table(sweep.paired_wide(paired_final, labels), f"06_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(sweep.paired_wide(paired_final, labels), f"06_lqr_paired_{tag}"))
 text = sweep.verdict(table, baselines, policy_col="policy", paired=paired)
 means = table[table["status"] == "complete"].groupby("policy")["test_mean"].mean()
 for e in encoders:
@@ -161,7 +166,7 @@ for e in encoders:
     if full is not None and pc is not None and pa is not None:
         text += (f"\n- {e}: plain critics change the hypernetwork's test mean by {pc - full:+.4f}, a plain actor by "
                  f"{pa - full:+.4f}.")
-atomic_write(figures_dir() / f"06_verdict_case{case}_{profile}.md", text + "\n")
+atomic_write(figures_dir() / f"06_verdict_{tag}.md", text + "\n")
 print(text)
 
 # %% [markdown]
@@ -174,4 +179,4 @@ print(text)
 
 # %%
 first = {n: c for c, (n, t) in zip(configs, loaded) if c.seed == seeds[0] and t is not None}
-print(plots.save_table(sweep.action_value_table(first), f"06_action_value_case{case}_{profile}", floatfmt="{:.2e}"))
+print(plots.save_table(sweep.action_value_table(first), f"06_action_value_{tag}", floatfmt="{:.2e}"))

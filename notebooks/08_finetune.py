@@ -62,6 +62,7 @@ finetune_lr = 3e-4
 finetune_batch = None  # None → 64 (smoke: 6)
 finetune_late_batch = None  # None → 16 (smoke: 2); 0: the first finetune_horizon steps only
 wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64; smoke: 2)
+overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
 planner = True  # compare with notebook 07's planner (computed here if notebook 07 has not cached it)
 executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
 workers = 2
@@ -83,7 +84,10 @@ ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
           finetune_horizon=int(finetune_horizon or (6 if smoke else 60)), finetune_lr=float(finetune_lr),
           finetune_batch=int(finetune_batch or (6 if smoke else 64)),
           finetune_late_batch=int((2 if smoke else 16) if finetune_late_batch is None else finetune_late_batch))
-base_cfgs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs)
+overrides, variant = sweep.notebook_variant(overrides, reserved=("encoder", "seed", "case", "critic", "gs", *ft))
+tag = f"case{case}_{profile}{variant}"  # every figure name of this run of the notebook
+base_cfgs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs,
+                              **overrides)
 ft_cfgs = [c.replace(**ft) for c in base_cfgs]
 wide_E = sweep.wide_episodes(profile, wide_episodes)
 print(f"profile {profile}: {len(base_cfgs)} RL runs ({encoders} × seeds {seeds}), each fine-tuned with {ft}")
@@ -111,7 +115,7 @@ plots.finetune_curves(ax, {e: [finetune.read_rows(runs.run_dir_for(c)) for c in 
                       ylabel="validation return (" + ("whole episode" if ft["finetune_late_batch"] else
                                                       "first H control steps") + ")")
 ax.legend(fontsize=7)
-plots.save(fig, f"08_finetune_curves_case{case}_{profile}")
+plots.save(fig, f"08_finetune_curves_{tag}")
 
 # %% [markdown]
 # ## Results: before and after, beside uncontrolled and LQR
@@ -122,7 +126,7 @@ plots.save(fig, f"08_finetune_curves_case{case}_{profile}")
 baselines = sweep.baseline_results(base_cfgs[0])
 summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 print(plots.save_table(summary[["policy", "seeds", "time_s", "test_min", "test_max", "test_mean", "test_sd"]],
-                       f"08_table_case{case}_{profile}", floatfmt="{:.4f}"))
+                       f"08_table_{tag}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ## Per μ against LQR on the wide test
@@ -137,17 +141,17 @@ both = pd.concat([paired_rl.assign(policy=paired_rl["policy"] + " (RL)"),
                   paired_ft.assign(policy=paired_ft["policy"] + " + fine-tune")], ignore_index=True)
 both.attrs = paired_ft.attrs
 order = [f"{e} (RL)" for e in encoders] + [f"{e} + fine-tune" for e in encoders]
-print(plots.save_table(sweep.paired_wide(both, order), f"08_lqr_paired_wide_case{case}_{profile}"))
+print(plots.save_table(sweep.paired_wide(both, order), f"08_lqr_paired_wide_{tag}"))
 counts = sweep.paired_counts(both)
-print(plots.save_table(counts, f"08_lqr_paired_counts_case{case}_{profile}", floatfmt="{:.4f}"))
+print(plots.save_table(counts, f"08_lqr_paired_counts_{tag}", floatfmt="{:.4f}"))
 fig = plots.paired_gap_panels([(paired_rl, f"RL policies: return − LQR's, {wide_E} states per μ"),
                                (paired_ft, f"fine-tuned through the solver: return − LQR's, {wide_E} states per μ")])
-plots.save(fig, f"08_lqr_paired_wide_case{case}_{profile}")
+plots.save(fig, f"08_lqr_paired_wide_{tag}")
 
 # %%
 ft_table = sweep.results_table(ft_cfgs)
 text = sweep.verdict(ft_table, baselines, paired=paired_ft)
-runs.atomic_write(figures_dir() / f"08_verdict_case{case}_{profile}.md", text + "\n")
+runs.atomic_write(figures_dir() / f"08_verdict_{tag}.md", text + "\n")
 print(text)
 
 # %% [markdown]
@@ -161,12 +165,12 @@ print(text)
 if planner:
     plan = dict(plan_steps=3, iters=2) if smoke else dict(plan_steps=40, iters=300)
     planned = sweep.planned_test(base_cfgs[0], "lqr", progress=True, lr=0.02, **plan)
-    tests = {f"{e}{tag}": [sweep.load_test(c) for c in cfgs if c.encoder == e]
-             for tag, cfgs in (("", base_cfgs), (" + fine-tune", ft_cfgs)) for e in encoders}
+    tests = {f"{e}{stage}": [sweep.load_test(c) for c in cfgs if c.encoder == e]
+             for stage, cfgs in (("", base_cfgs), (" + fine-tune", ft_cfgs)) for e in encoders}
     head = sweep.headroom_table(planned, tests, baselines["lqr"])
-    print(plots.save_table(head, f"08_headroom_case{case}_{profile}", floatfmt="{:.4f}"))
+    print(plots.save_table(head, f"08_headroom_{tag}", floatfmt="{:.4f}"))
     fig, ax = plt.subplots(figsize=(8, 4.2))
     plots.headroom(ax, head[["mu", "planned_gain"] + [f"gain_{e} + fine-tune" for e in encoders]],
                    title=f"gain over LQR on the final test's states, case {case}: planner and fine-tuned policies")
     ax.legend(fontsize=7)
-    plots.save(fig, f"08_headroom_case{case}_{profile}")
+    plots.save(fig, f"08_headroom_{tag}")
