@@ -638,19 +638,18 @@ def make_config(profile: str = "auto", **overrides) -> TrainConfig:
     for key in ("mu_grid", "rollout_mu"):
         if isinstance(kw.get(key), list):
             kw[key] = tuple(kw[key])
-    if "symmetry" not in overrides and kw.get("case", 1) != 1:
-        kw["symmetry"] = "none"  # a profile's symmetry is case 1's (cases 2-3 have none); an explicit one is checked
-    if kw.get("case", 1) != 1 and "mu_dependent_init" in (kw.get("agent_kwargs") or {}) \
-            and "mu_dependent_init" not in given_agent:
-        # a profile's shared start (ρ < 1) is case 1's: in cases 2-3 it cost every encoder 0.009-0.098 of test
-        # mean (notebook 04, session 12); ρ = 1 is the paper's fully μ-dependent init. An explicit one is kept.
-        kw["agent_kwargs"] = {k: v for k, v in kw["agent_kwargs"].items() if k != "mu_dependent_init"}
+    if kw.get("case", 1) != 1:  # a profile's settings are case 1's; in the tracking cases three differ unless given
+        if "symmetry" not in overrides:
+            kw["symmetry"] = "none"  # the references break the symmetry; an explicit one is checked
+        if "mu_dependent_init" in (kw.get("agent_kwargs") or {}) and "mu_dependent_init" not in given_agent:
+            # the shared start (ρ < 1) cost every encoder 0.009-0.098 of test mean in cases 2-3 (notebook 04,
+            # session 12); ρ = 1 is the paper's fully μ-dependent init
+            kw["agent_kwargs"] = {k: v for k, v in kw["agent_kwargs"].items() if k != "mu_dependent_init"}
+        if "model_actor_steps" not in overrides and profile in TRACKING_MODEL_ACTOR_STEPS:
+            kw["model_actor_steps"] = TRACKING_MODEL_ACTOR_STEPS[profile]  # a longer model return pays there
     if "mu_flip" not in overrides and kw.get("mu_flip") and (kw.get("symmetry", "none") == "none"
                                                             or kw.get("sampling", "uniform") != "uniform"):
         kw["mu_flip"] = False  # a profile's mu_flip needs its symmetry and uniform sampling; an explicit one is checked
-    if "model_actor_steps" not in overrides and kw.get("case", 1) != 1 and profile in TRACKING_MODEL_ACTOR_STEPS:
-        # the profile's K is case 1's; the tracking cases keep a longer one (TRACKING_MODEL_ACTOR_STEPS)
-        kw["model_actor_steps"] = TRACKING_MODEL_ACTOR_STEPS[profile]
     if "model_actor_steps" not in overrides and kw.get("critic_log_floor") is not None:
         kw["model_actor_steps"] = 0  # a profile's model return needs return critics; an explicit one is checked
     return TrainConfig(**kw).validate()
