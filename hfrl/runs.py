@@ -220,7 +220,7 @@ class RunStore:
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(_this_process() + "\n")
-            for _ in range(2):
+            for _ in range(3):
                 try:
                     os.link(tmp, self.lock_path)
                     return
@@ -228,9 +228,9 @@ class RunStore:
                     holder = self.lock_holder()
                     host, _, pid = (holder or "").partition(" ")
                     age = self._lock_age()
-                    if (host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))) or (
-                            host != socket.gethostname() and age > LOCK_STALE_S):
-                        self.lock_path.unlink(missing_ok=True)  # stale: its process is gone
+                    if holder is None or (host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))) \
+                            or (host != socket.gethostname() and age > LOCK_STALE_S):
+                        self._remove_stale_lock(holder)  # its process is gone (or it was just released)
                         continue
                     raise RunLockedError(
                         f"run folder {self.path} is being trained by process {holder!r} (host pid; lock file "
@@ -239,6 +239,28 @@ class RunStore:
             raise RunLockedError(f"could not take the lock {self.lock_path}: another process keeps creating it")
         finally:
             os.unlink(tmp)
+
+    def _remove_stale_lock(self, stale: Optional[str]) -> None:
+        """Remove ``.lock`` if it still is the stale lock that was read (holder ``stale``). Two processes may find
+        the same stale lock; a plain unlink by the slower one would delete the lock the faster one has just
+        created. So the file is first renamed away (atomic: of several renames of one file, one succeeds),
+        then checked: a lock of another holder, created since it was read, is put back."""
+        if stale is None:
+            return
+        fd, grave = tempfile.mkstemp(prefix=".lock.", suffix=".stale", dir=self.path)
+        os.close(fd)
+        try:
+            try:
+                os.replace(self.lock_path, grave)
+            except FileNotFoundError:
+                return  # another process removed it first
+            if Path(grave).read_text().strip() != stale:  # a live lock, created after the stale one was read
+                try:
+                    os.link(grave, self.lock_path)
+                except FileExistsError:
+                    pass  # a third process has locked the folder meanwhile; the next link attempt sees it
+        finally:
+            os.unlink(grave)
 
     def lock_holder(self) -> Optional[str]:
         """``"<host> <pid>"`` of the process training this run, or None when the folder is not locked."""

@@ -859,6 +859,30 @@ def test_a_run_being_trained_by_another_process_is_refused_and_a_stale_lock_is_t
     assert store.test_path.exists()  # the refused force cleared nothing
 
 
+def test_taking_over_a_stale_lock_never_removes_a_live_one_created_meanwhile(tmp_path, monkeypatch):
+    # Two processes find the same stale lock; the faster takes it over before the slower acts on what it read.
+    # The slower one must then be refused, and the faster one's lock must stay.
+    import os
+    import socket
+
+    host = socket.gethostname()
+    stale, live = f"{host} {_ended_pid()}", f"{host} {os.getppid()}"  # the faster process: a live pid
+    store = runs.RunStore(tmp_path / "r")
+    store.path.mkdir(parents=True)
+    store.lock_path.write_text(live + "\n")
+    reads = iter([stale])  # the slower process read the lock before it was taken over
+    real = runs.RunStore.lock_holder
+    monkeypatch.setattr(runs.RunStore, "lock_holder", lambda self: next(reads, None) or real(self))
+    with pytest.raises(runs.RunLockedError, match=live):
+        store.lock()
+    assert real(store) == live and sorted(p.name for p in store.path.iterdir()) == [".lock"]  # no temporary left
+
+    store.lock_path.write_text(stale + "\n")  # with no race, the stale lock is taken over
+    store.lock()
+    assert real(store) == f"{host} {os.getpid()}"
+    store.unlock()
+
+
 def test_the_lock_is_released_when_training_raises_and_a_process_cannot_lock_a_run_twice(tmp_path):
     cfg = _cfg(encoder="concat")
     store = runs.RunStore(tmp_path / "r")
