@@ -14,15 +14,13 @@
 # %% [markdown]
 # # 08 — Closing the gap: fine-tuning the actor through the solver
 #
-# *Session 35:* the profile's model return is now K = 2 steps in case 1 (`model_actor_steps` 2; notebook 03);
-# cases 2–3 keep K = 5 (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current. The
-# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
-# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
-#
-# *Profile note (session 34):* the design measurements quoted in this notebook's prose (sessions 25–26) come
-# from the model-free `cpu` profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a
-# 5-step model return to the actor's objective (notebook 03); README's tables for all three cases are this
-# notebook's output on the K = 5 profile's runs (case 1 session 29, cases 2–3 session 34).
+# *Profile note (session 36):* the design measurements quoted in this notebook's prose (sessions 25–26) come
+# from the model-free `cpu` profile of session 28 (`model_actor_steps` 0). The profile now adds a model return
+# to the actor's objective (notebook 03): K = 2 steps in case 1 (since session 35), K = 5 in cases 2–3
+# (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`). README's tables for all three cases are this notebook's output on
+# that profile's runs (case 1 session 36 on notebook 03's seeds 0 / 1, cases 2–3 session 34). The K = 5 case-1
+# figures are `git show 5ecda6e:figures/08_…`; `-p overrides '{"model_actor_steps": 5}'` reruns that profile
+# (every figure name then gets the suffix `_model_actor_steps5`).
 #
 # Notebooks 03 and 07 leave the RL policies level with LQR at the inner μ and far below a planner's optimum
 # everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, session 24) put the loss in the transient
