@@ -14,13 +14,11 @@
 # %% [markdown]
 # # 06 — Which hypernetwork loses to `concat`: the actor's or the critics'? (ablation, not in the paper)
 #
-# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
-# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
-# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
-#
-# *Profile note (session 34):* the measured numbers quoted in this notebook's prose are the `cpu`
-# profile's of sessions 29–34 (5-step model return, `model_actor_steps` 5, since session 29). Those of the model-free profile
-# (session 23) are in `git show 25a55be:README.md`, section "Actor or critics?".
+# *Profile note (session 36):* the committed figures and the measured numbers below are the current `cpu`
+# profile's (2-step model return, `model_actor_steps` 2, since session 35; notebook 03). The K = 5 profile of
+# sessions 29–34 is `git show 5ecda6e:README.md`, section "Actor or critics?", and `-p overrides
+# '{"model_actor_steps": 5}'` reruns it (figure names then get the suffix `_model_actor_steps5`); the
+# model-free profile's (session 23) is `git show 25a55be:README.md`.
 #
 # `concat` is the same actor and critic sizes as plain MLPs that take μ̃ as an extra input. When this notebook
 # was written (session 9) the hypernetwork policies stayed 0.002–0.006 short of `concat`; on the current `cpu`
@@ -36,12 +34,12 @@
 # Everything else is the same: the profile, seeds, training loop, symmetry and test episodes. If a
 # variant comes out level with `concat`, the part it swapped out carries the difference.
 #
-# Measured on the `cpu` profile (session 34, seeds 0 / 1, wide test; README "Actor or critics?"): the
-# generated *actor* carries the gain. With a plain actor every variant is worse than LQR beyond 2 SE at 4–5 μ
-# (the four inner μ and −0.15), close to `concat` (6), whatever encoder generates its critics; with plain
-# critics the generated actors keep most of the full hypernetwork's wide-test gain (MLP and KAN nowhere worse,
-# Fourier worse at one μ). This reverses the model-free profile of session 23, where the inner μ needed the
-# generated critics (and session 9, with one-layer critics, where the generated critics lost to `concat`).
+# Measured on the `cpu` profile (session 36, seeds 0 / 1, wide test; README "Actor or critics?"): both
+# generated parts count. The full hypernetworks are nowhere worse than LQR beyond 2 SE; with plain critics the
+# generated actors are worse at 2–3 inner μ, with a plain actor every variant at the four inner μ, whatever
+# encoder generates its critics (`concat`: 5). With the 5-step model return of sessions 29–34 the plain-critic
+# hybrids had kept the inner μ (the generated actor carried the gain), and with the model-free profile of
+# session 23 the generated critics had: the shorter the model return, the more the critics count.
 # The full hypernetwork and `concat` runs are the ones of notebook 03 (same configs), so the run store reuses
 # them.
 #
