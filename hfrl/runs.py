@@ -226,11 +226,13 @@ class RunStore:
                     return
                 except FileExistsError:
                     holder = self.lock_holder()
-                    host, _, pid = (holder or "").partition(" ")
+                    if holder is None:
+                        continue  # released between the link attempt and the read: try again
+                    host, _, pid = holder.partition(" ")
                     age = self._lock_age()
-                    if holder is None or (host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))) \
-                            or (host != socket.gethostname() and age > LOCK_STALE_S):
-                        self._remove_stale_lock(holder)  # its process is gone (or it was just released)
+                    if (host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid))) or (
+                            host != socket.gethostname() and age > LOCK_STALE_S):
+                        self._remove_stale_lock(holder)  # its process is gone
                         continue
                     raise RunLockedError(
                         f"run folder {self.path} is being trained by process {holder!r} (host pid; lock file "
@@ -240,13 +242,11 @@ class RunStore:
         finally:
             os.unlink(tmp)
 
-    def _remove_stale_lock(self, stale: Optional[str]) -> None:
+    def _remove_stale_lock(self, stale: str) -> None:
         """Remove ``.lock`` if it still is the stale lock that was read (holder ``stale``). Two processes may find
         the same stale lock; a plain unlink by the slower one would delete the lock the faster one has just
         created. So the file is first renamed away (atomic: of several renames of one file, one succeeds),
         then checked: a lock of another holder, created since it was read, is put back."""
-        if stale is None:
-            return
         fd, grave = tempfile.mkstemp(prefix=".lock.", suffix=".stale", dir=self.path)
         os.close(fd)
         try:
