@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 HFRL_RUNS_DIR ?= runs
 MAIN_NOTEBOOK ?= notebooks/03_arch_comparison.py
 
-.PHONY: setup test run bench clean
+.PHONY: setup test run bench readme-tables clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -29,6 +29,10 @@ run: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_throughput.py
+
+# after rerunning a notebook: copy README's marked results tables again from figures/ (prose stays by hand)
+readme-tables: $(STAMP)
+	$(BIN)/python -m hfrl.readme_tables --write
 
 clean:
 	rm -rf build .pytest_cache

@@ -1,0 +1,113 @@
+"""README's results tables, kept equal to the files the notebooks wrote.
+
+A block of README.md that is a verbatim copy of a notebook output sits right below a marker line
+
+    <!-- copied from figures/03_table3_case1_cpu.md -->
+
+and runs to the next blank line. Every other table in the results part (from ``## Results`` to
+``## Reproduction notes``) is made by hand from such files and says so with
+
+    <!-- derived from figures/X.csv, figures/Y.csv: what was done -->
+
+:func:`check` lists every copied block that differs from its file, every marker naming a missing file, and every
+results table without a marker; ``tests/test_readme.py`` asserts the list is empty. After rerunning a notebook,
+``python -m hfrl.readme_tables --write`` (``make readme-tables``) replaces each copied block by its file's
+current text; the prose around it still has to be rewritten by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+from typing import List, Tuple
+
+ROOT = Path(__file__).resolve().parents[1]
+COPIED = re.compile(r"^<!-- copied from (figures/[\w.\-]+) -->$")
+DERIVED = re.compile(r"^<!-- derived from (figures/[\w.\-{},]+(?:, figures/[\w.\-{},]+)*): .+ -->$")
+RESULTS_START, RESULTS_END = "## Results", "## Reproduction notes"
+
+
+def _block_end(lines: List[str], start: int) -> int:
+    """Index one past the block that starts at ``start`` (it ends before the next blank line)."""
+    end = start
+    while end < len(lines) and lines[end].strip():
+        end += 1
+    return end
+
+
+def copied_blocks(lines: List[str]) -> List[Tuple[int, str, int, int]]:
+    """(marker line, figure path, block start, block end) for every ``copied from`` marker."""
+    out = []
+    for i, line in enumerate(lines):
+        m = COPIED.match(line)
+        if m:
+            out.append((i, m.group(1), i + 1, _block_end(lines, i + 1)))
+    return out
+
+
+def _figure_text(root: Path, name: str) -> str:
+    return (root / name).read_text(encoding="utf-8").rstrip("\n")
+
+
+def check(readme: Path = ROOT / "README.md", root: Path = ROOT) -> List[str]:
+    """Problems found, one line each (empty when README agrees with ``figures/``)."""
+    lines = readme.read_text(encoding="utf-8").split("\n")
+    problems = []
+    for i, name, a, b in copied_blocks(lines):
+        if not (root / name).is_file():
+            problems.append(f"README line {i + 1}: {name} does not exist")
+        elif a == b:
+            problems.append(f"README line {i + 1}: the marker for {name} is not followed by a block")
+        elif "\n".join(lines[a:b]) != _figure_text(root, name):
+            problems.append(f"README line {i + 1}: the block below differs from {name} "
+                            f"(python -m hfrl.readme_tables --write copies it again)")
+    for i, line in enumerate(lines):
+        m = DERIVED.match(line)
+        if m:
+            for name in m.group(1).split(", "):
+                if "{" not in name and not (root / name).is_file():
+                    problems.append(f"README line {i + 1}: {name} does not exist")
+    start = next((i for i, s in enumerate(lines) if s.startswith(RESULTS_START)), None)
+    end = next((i for i, s in enumerate(lines) if s.startswith(RESULTS_END)), len(lines))
+    if start is None:
+        return problems + [f"README has no '{RESULTS_START}' section"]
+    for i in range(start, end):
+        if lines[i].startswith("|") and not lines[i - 1].startswith("|"):
+            above = lines[i - 1]
+            if not (COPIED.match(above) or DERIVED.match(above)):
+                problems.append(f"README line {i + 1}: a results table without a 'copied from' or "
+                                f"'derived from' marker on the line above")
+    return problems
+
+
+def write(readme: Path = ROOT / "README.md", root: Path = ROOT) -> int:
+    """Replace every copied block by its file's current text; returns how many blocks changed."""
+    lines = readme.read_text(encoding="utf-8").split("\n")
+    changed = 0
+    for _, name, a, b in reversed(copied_blocks(lines)):  # from the end, so earlier indices stay valid
+        new = _figure_text(root, name).split("\n")
+        if lines[a:b] != new:
+            lines[a:b] = new
+            changed += 1
+    tmp = readme.with_name(readme.name + ".tmp")
+    tmp.write_text("\n".join(lines), encoding="utf-8")
+    tmp.replace(readme)
+    return changed
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m hfrl.readme_tables", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--write", action="store_true", help="copy every marked block again from its figures/ file")
+    args = ap.parse_args(argv)
+    if args.write:
+        print(f"{write()} block(s) of README.md copied again from figures/")
+    problems = check()
+    for p in problems:
+        print(p)
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""README's results tables are the files the notebooks wrote (``hfrl.readme_tables``): copied blocks equal their
+``figures/`` file, every results table names its source, and the two tables made by hand from CSV files carry
+those files' numbers."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from hfrl import readme_tables
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+
+def _table_after(marker_prefix: str):
+    """The rows (lists of stripped cells) of the README table right below the marker line starting so."""
+    lines = README.read_text(encoding="utf-8").split("\n")
+    i = next(i for i, s in enumerate(lines) if s.startswith(marker_prefix))
+    rows = []
+    for s in lines[i + 1:]:
+        if not s.startswith("|"):
+            break
+        rows.append([c.strip() for c in s.strip().strip("|").split("|")])
+    return rows[0], rows[2:]  # header, body (without the |---| line)
+
+
+def _csv(name):
+    with open(ROOT / "figures" / name, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def test_readme_agrees_with_the_figure_files():
+    assert readme_tables.check() == []
+    # the README's results section has copied blocks at all (a check of nothing would pass too)
+    assert len(readme_tables.copied_blocks(README.read_text(encoding="utf-8").split("\n"))) >= 15
+
+
+def test_check_reports_a_changed_digit_an_unmarked_table_and_a_missing_file(tmp_path):
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "t.md").write_text("| a | b |\n|---|---|\n| x | 0.1234 |\n", encoding="utf-8")
+    good = ("# r\n\n## Results\n\n<!-- copied from figures/t.md -->\n| a | b |\n|---|---|\n| x | 0.1234 |\n\n"
+            "## Reproduction notes\n")
+    readme = tmp_path / "README.md"
+    readme.write_text(good, encoding="utf-8")
+    assert readme_tables.check(readme, tmp_path) == []
+    readme.write_text(good.replace("0.1234", "0.1235"), encoding="utf-8")
+    assert ["differs from figures/t.md" in p for p in readme_tables.check(readme, tmp_path)] == [True]
+    readme.write_text(good.replace("<!-- copied from figures/t.md -->\n", ""), encoding="utf-8")
+    assert ["without a 'copied from'" in p for p in readme_tables.check(readme, tmp_path)] == [True]
+    readme.write_text(good.replace("t.md", "gone.md"), encoding="utf-8")
+    assert ["gone.md does not exist" in p for p in readme_tables.check(readme, tmp_path)] == [True]
+    # a table outside the results part needs no marker
+    readme.write_text("# r\n\n| a |\n|---|\n| 1 |\n\n" + good, encoding="utf-8")
+    assert readme_tables.check(readme, tmp_path) == []
+
+
+def test_write_copies_the_files_text_again(tmp_path):
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "t.md").write_text("| a |\n|---|\n| 2 |\n| 3 |\n", encoding="utf-8")
+    readme = tmp_path / "README.md"
+    readme.write_text("## Results\n\n<!-- copied from figures/t.md -->\n| a |\n|---|\n| 1 |\n\nprose\n",
+                      encoding="utf-8")
+    assert readme_tables.write(readme, tmp_path) == 1
+    assert readme.read_text(encoding="utf-8") == ("## Results\n\n<!-- copied from figures/t.md -->\n"
+                                                  "| a |\n|---|\n| 2 |\n| 3 |\n\nprose\n")
+    assert readme_tables.write(readme, tmp_path) == 0 and readme_tables.check(readme, tmp_path) == []
+
+
+def test_handover_table_is_the_csv_column():
+    header, body = _table_after("<!-- derived from figures/03_handover_case1_cpu.csv")
+    ks = [int(h.split()[-1]) if h.startswith("k =") else int(h.split()[0]) for h in header[1:]]
+    value = {(r["policy"], int(r["k"])): float(r["minus_lqr_mean"]) for r in _csv("03_handover_case1_cpu.csv")}
+    assert [row[0] for row in body] == list(dict.fromkeys(p for p, _ in value))
+    for row in body:
+        assert row[1:] == [f"{value[(row[0], k)]:.4f}" for k in ks], row[0]
+
+
+def test_finetune_cases_2_3_table_is_the_csv_files():
+    header, body = _table_after("<!-- derived from figures/08_lqr_paired_counts_case2_cpu.csv")
+    assert header[1] == "case 2: worse / level / better" and header[4] == "case 3: worse / level / better"
+    counts = {c: {r["policy"]: r for r in _csv(f"08_lqr_paired_counts_case{c}_cpu.csv")} for c in (2, 3)}
+    tables = {c: {r["policy"]: r for r in _csv(f"08_table_case{c}_cpu.csv")} for c in (2, 3)}
+    rows = {row[0]: row[1:] for row in body}
+    assert set(rows) == set(counts[2]) | {"lqr", "uncontrolled"}
+    for policy, cells in rows.items():
+        for c, (cnt, gap, test) in zip((2, 3), (cells[0:3], cells[3:6])):
+            t = tables[c][policy.replace(" (RL)", "")]
+            assert test == f"{float(t['test_mean']):.4f}", (policy, c)
+            if policy in counts[c]:
+                r = counts[c][policy]
+                assert cnt == f"{r['worse']} / {r['level']} / {r['better']}", (policy, c)
+                assert gap == f"{float(r['mean_gap']):+.4f}", (policy, c)
+            else:
+                assert cnt == gap == "", (policy, c)
