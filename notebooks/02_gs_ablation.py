@@ -14,13 +14,10 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# *Session 35:* the profile's model return is now K = 2 steps (`model_actor_steps` 2; notebook 03). The
-# committed figures of this notebook are still the K = 5 profile's of sessions 29–34 (`git checkout 5ecda6e`
-# reproduces them); a rerun trains K = 2 runs and its computed output follows the profile.
-#
-# *Profile note (session 31):* the committed figures `figures/02_*_case1_cpu.*` were made with the `cpu`
-# profile of sessions 29–34, whose actor objective adds a 5-step model return (`model_actor_steps` 5, not in the paper; notebook 03).
-# The model-free profile's figures are `git show 8a7434b:figures/02_table2_case1_cpu.md` and siblings.
+# *Profile note (session 37):* the committed figures `figures/02_*_case1_cpu.*` are the current `cpu` profile's,
+# whose actor objective adds a 2-step model return (`model_actor_steps` 2, not in the paper; notebook 03), on two
+# seeds per GS (the K = 5 profile of sessions 29–34 had one: `git show 5f913db:figures/02_table2_case1_cpu.md` and
+# siblings; the model-free profile's are `git show 8a7434b:figures/02_table2_case1_cpu.md`).
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
 # paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but
@@ -50,7 +47,7 @@ from hfrl.config import resolve_profile
 from hfrl.paper import TABLE2
 
 profile = resolve_profile(profile)
-defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0]),
+defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0, 1]),
             "paper": dict(gs=[1, 2, 3, 4, 6, 8], seeds=[0])}[profile]
 gs_list = sweep.notebook_list(gs_list, "gs_list", defaults["gs"])
 seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
@@ -86,7 +83,8 @@ plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
 
 # %% [markdown]
 # ## Table 2 — ours beside the paper's
-# `time_s`: our training wall-clock (single seed as in the paper's Table 2); `paper_time`: H100.
+# `time_s`: our training wall-clock summed over the seeds (two on `cpu`; the paper's Table 2 is one run per GS);
+# `paper_time`: H100, one run.
 
 # %%
 summary = sweep.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE2)
@@ -109,7 +107,7 @@ if not paired.empty:
 # The final test's 4 states per μ (`cpu`) give a rough standard error, so "level" above often means "not
 # resolved". As in notebook 03, the wide test (`sweep.wide_test`, cached in each run folder; seed
 # `hfrl.evaluate.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and pairs
-# each GS with LQR on those. The GS = 1 run is notebook 03's seed 0, so its row equals that run's.
+# each GS with LQR on those. The GS = 1 runs are notebook 03's seeds 0 / 1, the same runs as there.
 
 # %%
 wide_E = sweep.wide_episodes(profile, wide_episodes)
