@@ -65,20 +65,23 @@ table[["gs", "seed", "status", "wall_s", "final_train", "final_eval", "test_mean
 
 # %% [markdown]
 # ## Training, evaluation and test rewards per GS (the paper's Figure 4 panels)
-# Far right (not in the paper): each GS's test return minus LQR's at the same μ (above 0 = better than LQR).
+# Middle (not in the paper): the evaluation curves zoomed to the policies, where a late drift shows. Far right
+# (not in the paper): each GS's test return minus LQR's at the same μ (above 0 = better than LQR).
 
 # %%
-fig, axes = plt.subplots(1, 4, figsize=(21, 4.2))
+fig, axes = plt.subplots(1, 5, figsize=(26, 4.2))
 frames = {f"GS={g}": [sweep.load_metrics(c) for c in configs if c.gs == g] for g in gs_list}
 tests = {f"GS={g}": [sweep.load_test(c) for c in configs if c.gs == g] for g in gs_list}
 plots.curves_by_group(axes[0], frames, y="train_return", ylabel="training return", title="training")
 plots.curves_by_group(axes[1], frames, y="eval_mean", ylabel="evaluation return", title="evaluation (mean of 10 episodes)")
 plots.hlines_baselines(axes[1], baselines)
-plots.test_profile(axes[2], tests, baselines, title="test over 9 μ")
-plots.test_profile(axes[3], tests, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"], title="test return − LQR's")
+# the same curves without the baselines' scale, where a late drift of 10⁻³ shows
+plots.curves_by_group(axes[2], frames, y="eval_mean", ylabel="evaluation return", title="evaluation, zoomed to the policies")
+plots.test_profile(axes[3], tests, baselines, title="test over 9 μ")
+plots.test_profile(axes[4], tests, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"], title="test return − LQR's")
 for ax in axes:
     ax.legend(fontsize=7)
-fig.suptitle(f"GS ablation, {encoder} encoder, case {case}, profile {profile}")
+fig.suptitle(f"GS ablation, {encoder} encoder, case {case}, profile {profile}", y=1.04)
 plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
 
 # %% [markdown]
