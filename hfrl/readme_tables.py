@@ -86,7 +86,13 @@ def write(readme: Path = ROOT / "README.md", root: Path = ROOT) -> int:
     """Replace every copied block by its file's current text; returns how many blocks changed."""
     lines = readme.read_text(encoding="utf-8").split("\n")
     changed = 0
-    for _, name, a, b in reversed(copied_blocks(lines)):  # from the end, so earlier indices stay valid
+    blocks = copied_blocks(lines)
+    for i, name, _, _ in blocks:  # refuse before anything is written
+        if not (root / name).is_file():
+            raise ValueError(f"README line {i + 1}: the marker names {name}, which does not exist")
+        if any(not s.strip() for s in _figure_text(root, name).split("\n")):
+            raise ValueError(f"README line {i + 1}: {name} has a blank line; a copied block must have none")
+    for _, name, a, b in reversed(blocks):  # from the end, so earlier indices stay valid
         new = _figure_text(root, name).split("\n")
         if lines[a:b] != new:
             lines[a:b] = new

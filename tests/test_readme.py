@@ -7,6 +7,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import pytest
+
 from hfrl import readme_tables
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,6 +67,15 @@ def test_write_copies_the_files_text_again(tmp_path):
     assert readme.read_text(encoding="utf-8") == ("## Results\n\n<!-- copied from figures/t.md -->\n"
                                                   "| a |\n|---|\n| 2 |\n| 3 |\n\nprose\n")
     assert readme_tables.write(readme, tmp_path) == 0 and readme_tables.check(readme, tmp_path) == []
+    # a file with a blank line would not read back as one block, and a missing file is named: nothing is written
+    before = readme.read_text(encoding="utf-8")
+    (tmp_path / "figures" / "t.md").write_text("| a |\n|---|\n\n| 2 |\n", encoding="utf-8")
+    with pytest.raises(ValueError, match="t.md has a blank line"):
+        readme_tables.write(readme, tmp_path)
+    readme.write_text(before.replace("t.md", "gone.md"), encoding="utf-8")
+    with pytest.raises(ValueError, match="gone.md, which does not exist"):
+        readme_tables.write(readme, tmp_path)
+    assert readme.read_text(encoding="utf-8") == before.replace("t.md", "gone.md")
 
 
 def test_handover_table_is_the_csv_column():
