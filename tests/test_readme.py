@@ -1,6 +1,6 @@
 """README's results tables are the files the notebooks wrote (``hfrl.readme_tables``): copied blocks equal their
-``figures/`` file, every results table names its source, and the two tables made by hand from CSV files carry
-those files' numbers."""
+``figures/`` file, every results table names its source, and the tables made by hand from CSV files carry those
+files' numbers (and the paper's, from ``hfrl.paper``)."""
 
 from __future__ import annotations
 
@@ -104,3 +104,36 @@ def test_finetune_cases_2_3_table_is_the_csv_files():
                 assert gap == f"{float(r['mean_gap']):+.4f}", (policy, c)
             else:
                 assert cnt == gap == "", (policy, c)
+
+
+def test_paper_vs_ours_table_carries_the_files_and_the_papers_numbers():
+    """The headline table is written by hand; its numbers must still be the files' and hfrl.paper's."""
+    from hfrl.paper import TABLE3
+
+    _, body = _table_after("<!-- derived from figures/03_table3_case1_cpu.md")
+    rows = {r[0]: (r[1], r[2]) for r in body}
+
+    def fmt(v, d):  # README's tables of prose use the minus sign, not the hyphen
+        return f"{v:.{d}f}".replace("-", "−")
+
+    t3 = {r["policy"]: r for r in _csv("03_table3_case1_cpu.csv")}
+    t8 = {r["policy"]: r for r in _csv("08_table_case1_cpu.csv")}
+    n8 = {r["policy"]: r for r in _csv("08_lqr_paired_counts_case1_cpu.csv")}
+    enc = ("mlp", "fourier", "kan")
+    paper, ours = next(v for k, v in rows.items() if k.startswith("final eval, MLP / Fourier / KAN"))
+    assert paper == " / ".join(fmt(TABLE3[(e, 2)][3], 2) for e in enc)
+    assert ours == " / ".join(fmt(float(t3[f"{e}-tqc"]["final_eval"]), 2) for e in enc)
+    for e, name in zip(enc, ("MLP", "Fourier", "KAN")):
+        paper, ours = rows[f"test range, {name}"]
+        assert paper == f"[{fmt(TABLE3[(e, 2)][5], 2)}, {fmt(TABLE3[(e, 2)][6], 2)}]", name
+        r = t3[f"{e}-tqc"]
+        assert ours == f"[{fmt(float(r['test_min']), 2)}, {fmt(float(r['test_max']), 2)}]", name
+    _, ours = rows["test mean, MLP / Fourier / KAN"]
+    assert ours.startswith(" / ".join(fmt(float(t3[f"{e}-tqc"]["test_mean"]), 4) for e in enc) + " ")
+    _, ours = rows["LQR / uncontrolled / concat"]
+    assert ours.startswith(f"{fmt(float(t3['lqr']['test_mean']), 4)} / {fmt(float(t3['uncontrolled']['test_mean']), 2)}"
+                           f" / {fmt(float(t3['concat-tqc']['test_mean']), 4)} ")
+    _, ours = next(v for k, v in rows.items() if k.startswith("beyond the paper: fine-tuned"))
+    names = ("mlp", "fourier", "kan", "concat")
+    assert " / ".join(fmt(float(t8[f"{p} + fine-tune"]["test_mean"]), 4) for p in names) in ours
+    assert f"{' / '.join(n8[f'{p} + fine-tune']['better'] for p in names)} μ" in ours
