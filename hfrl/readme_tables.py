@@ -21,7 +21,7 @@ import argparse
 import re
 import sys
 from pathlib import Path
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 ROOT = Path(__file__).resolve().parents[1]
 COPIED = re.compile(r"^<!-- copied from (figures/[\w.\-]+) -->$")
@@ -51,13 +51,23 @@ def _figure_text(root: Path, name: str) -> str:
     return (root / name).read_text(encoding="utf-8").rstrip("\n")
 
 
+def _source_problem(root: Path, marker_line: int, name: str) -> Optional[str]:
+    """Why the file a ``copied from`` marker names cannot be copied (missing, or a blank line in it), else None."""
+    if not (root / name).is_file():
+        return f"README line {marker_line + 1}: {name} does not exist"
+    if any(not s.strip() for s in _figure_text(root, name).split("\n")):
+        return f"README line {marker_line + 1}: {name} has a blank line; a copied block must have none"
+    return None
+
+
 def check(readme: Path = ROOT / "README.md", root: Path = ROOT) -> List[str]:
     """Problems found, one line each (empty when README agrees with ``figures/``)."""
     lines = readme.read_text(encoding="utf-8").split("\n")
     problems = []
     for i, name, a, b in copied_blocks(lines):
-        if not (root / name).is_file():
-            problems.append(f"README line {i + 1}: {name} does not exist")
+        source = _source_problem(root, i, name)
+        if source:
+            problems.append(source)
         elif a == b:
             problems.append(f"README line {i + 1}: the marker for {name} is not followed by a block")
         elif "\n".join(lines[a:b]) != _figure_text(root, name):
@@ -88,18 +98,17 @@ def write(readme: Path = ROOT / "README.md", root: Path = ROOT) -> int:
     changed = 0
     blocks = copied_blocks(lines)
     for i, name, _, _ in blocks:  # refuse before anything is written
-        if not (root / name).is_file():
-            raise ValueError(f"README line {i + 1}: the marker names {name}, which does not exist")
-        if any(not s.strip() for s in _figure_text(root, name).split("\n")):
-            raise ValueError(f"README line {i + 1}: {name} has a blank line; a copied block must have none")
+        source = _source_problem(root, i, name)
+        if source:
+            raise ValueError(source)
     for _, name, a, b in reversed(blocks):  # from the end, so earlier indices stay valid
         new = _figure_text(root, name).split("\n")
         if lines[a:b] != new:
             lines[a:b] = new
             changed += 1
-    tmp = readme.with_name(readme.name + ".tmp")
-    tmp.write_text("\n".join(lines), encoding="utf-8")
-    tmp.replace(readme)
+    from .runs import atomic_write  # lazily: the check alone needs no torch
+
+    atomic_write(readme, "\n".join(lines))
     return changed
 
 

@@ -73,7 +73,7 @@ def test_write_copies_the_files_text_again(tmp_path):
     with pytest.raises(ValueError, match="t.md has a blank line"):
         readme_tables.write(readme, tmp_path)
     readme.write_text(before.replace("t.md", "gone.md"), encoding="utf-8")
-    with pytest.raises(ValueError, match="gone.md, which does not exist"):
+    with pytest.raises(ValueError, match="gone.md does not exist"):
         readme_tables.write(readme, tmp_path)
     assert readme.read_text(encoding="utf-8") == before.replace("t.md", "gone.md")
 
