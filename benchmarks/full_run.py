@@ -9,12 +9,19 @@ synchronises, which costs a little but makes the split meaningful. With ``--set 
 functions inside the compiled losses cannot be timed one by one (a timer is a graph break): their time, the
 compiled forward passes, shows as "other" (the first warm-up updates pay the compile).
 
+With ``--set overlap_updates=true`` the critic step runs on a second thread at each actor step: its components
+are timed on that thread, so the split sums both threads' time and "other" (wall time minus that sum) can be
+negative. ``--alternate N`` instead times N pairs of blocks of ``--steps`` env steps on one trainer, the update
+serial and then overlapped (``overlap_updates`` trains bit for bit the same, so one trainer serves both and
+the machine's drift hits both alike), and prints each block and the median ratio.
+
 ``--torch-profile K`` then runs K more env steps under ``torch.profiler`` (CPU, and CUDA kernels on a GPU)
 and prints the operators with the largest self time — the op-level view behind the component split;
 ``--trace PATH`` also writes a Chrome trace (open it in chrome://tracing or Perfetto).
 
     .venv/bin/python benchmarks/full_run.py --profile cpu --encoder mlp --steps 50 [--set gs=4 ...]
     .venv/bin/python benchmarks/full_run.py --profile cpu --steps 20 --torch-profile 5 [--trace /tmp/t.json]
+    .venv/bin/python benchmarks/full_run.py --profile cpu --encoder kan --steps 30 --alternate 5
 """
 
 from __future__ import annotations
@@ -22,6 +29,8 @@ from __future__ import annotations
 import argparse
 import functools
 import platform
+import statistics
+import threading
 import time
 from collections import defaultdict
 
@@ -32,8 +41,15 @@ from hfrl.config import make_config
 from hfrl.env import KSControlEnv
 
 TIMES = defaultdict(float)
-_STACK = []
+_LOCAL = threading.local()  # per-thread timer stack: with overlap_updates the critic step times on its own thread
 _SYNC = [False]
+_TIMES_LOCK = threading.Lock()
+
+
+def _stack():
+    if not hasattr(_LOCAL, "stack"):
+        _LOCAL.stack = []
+    return _LOCAL.stack
 
 
 def _now():
@@ -46,15 +62,17 @@ def timed(category, fn):
     @functools.wraps(fn)
     def wrapper(*a, **k):
         t0 = _now()
-        _STACK.append(0.0)
+        stack = _stack()
+        stack.append(0.0)
         try:
             return fn(*a, **k)
         finally:
-            inner = _STACK.pop()
+            inner = stack.pop()
             dt = _now() - t0
-            TIMES[category] += dt - inner
-            if _STACK:
-                _STACK[-1] += dt
+            with _TIMES_LOCK:
+                TIMES[category] += dt - inner
+            if stack:
+                stack[-1] += dt
     return wrapper
 
 
@@ -90,7 +108,11 @@ def main():
                    help="afterwards, K env steps under torch.profiler: top operators by self time")
     p.add_argument("--rows", type=int, default=15, help="operators listed by --torch-profile")
     p.add_argument("--trace", default=None, metavar="PATH", help="with --torch-profile: write a Chrome trace")
+    p.add_argument("--alternate", type=int, default=0, metavar="N",
+                   help="N pairs of --steps blocks, overlap_updates off then on, on one trainer; prints the ratio")
     a = p.parse_args()
+    if a.alternate < 0:
+        p.error(f"--alternate must be >= 0, got {a.alternate}")
     if a.torch_profile < 0:
         p.error(f"--torch-profile must be >= 0, got {a.torch_profile}")
     if a.trace and not a.torch_profile:
@@ -110,6 +132,9 @@ def main():
     tr.step = max(tr.step, cfg.random_steps)
     for _ in range(3):
         tr.env_step()  # warm-up with updates
+    if a.alternate:
+        alternate(tr, a.alternate, a.steps)
+        return
     TIMES.clear()
     t0 = _now()
     for _ in range(a.steps):
@@ -127,6 +152,31 @@ def main():
         print(f"  {k:<12} {v:8.3f} s  {100 * v / total:5.1f} %")
     if a.torch_profile:
         torch_profile(tr, a.torch_profile, a.rows, a.trace)
+
+
+def alternate(tr, pairs: int, steps: int) -> None:
+    """``pairs`` × (``steps`` env steps serial, ``steps`` overlapped) on one trainer: ms per env step and ratio."""
+    from hfrl.trainer import overlap_blocker
+
+    why = overlap_blocker(tr.cfg, tr.agent, tr.device)
+    if why is not None:
+        raise SystemExit(f"--alternate: overlap_updates cannot apply to this run: {why}")
+    ms = {False: [], True: []}
+    for _ in range(pairs):
+        for on in (False, True):
+            tr._overlap = on
+            t0 = _now()
+            for _ in range(steps):
+                tr.env_step()
+            ms[on].append((_now() - t0) / steps * 1e3)
+    cfg = tr.cfg
+    for on in (False, True):
+        med = statistics.median(ms[on])
+        print(f"overlap_updates={on!s:<5}: ms per env step {' '.join(f'{v:.1f}' for v in ms[on])}; median {med:.1f} "
+              f"→ {cfg.total_env_steps / cfg.num_envs * med / 6e4:.1f} min for {cfg.total_env_steps:,} env steps")
+    ratios = [s / o for s, o in zip(ms[False], ms[True])]
+    print(f"serial / overlapped, pair by pair: {' '.join(f'{r:.2f}' for r in ratios)}; median "
+          f"{statistics.median(ratios):.2f}")
 
 
 def torch_profile(tr, k: int, rows: int, trace=None):

@@ -236,6 +236,13 @@ class TrainConfig:
     dtype: str = "float32"
     seed: int = 0
     num_threads: int = 0  # torch.set_num_threads for the run; 0 → leave torch's setting
+    # CPU: at each actor step run the critics' backward and AdamW step on a second thread while this thread does
+    # the actor's update (they touch disjoint state; the actor reads the critics' generated weights from before
+    # the critic step, as in the serial order), so one run uses two cores. Bit for bit the results of the serial
+    # order (tests/test_trainer.py), hence not part of the config's identity (compare=False, not hashed). It
+    # applies only where it is safe — generated critics without a μ̃-shared W (hypernet.SharedHead), no
+    # fresh_critic_weights, eager (compile_agent "none"), CPU — and the update stays serial otherwise.
+    overlap_updates: bool = field(default=False, compare=False)
     # ---- fast path (issue 6): all off by default, i.e. the plain float32 path
     autocast: str = "none"  # "none" | "bf16": bfloat16 autocast of the update's forward passes (losses in float32)
     tf32: bool = False  # allow TF32 matmuls on CUDA (no effect on CPU)
@@ -349,7 +356,7 @@ class TrainConfig:
             bad("norm_freeze_steps", "None or an int >= 0")
         if self.learning_starts is not None and (not is_int(self.learning_starts) or self.learning_starts < 0):
             bad("learning_starts", "None or an int >= 0")
-        for name in ("staggered", "obs_norm", "final_test", "fresh_critic_weights"):
+        for name in ("staggered", "obs_norm", "final_test", "fresh_critic_weights", "overlap_updates"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "True or False")
         for name in ("gamma", "tau", "random_fraction", "lr_final_fraction"):
@@ -570,8 +577,11 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   0/4/5 +0.0030, fourier 0/3/6 +0.0024 → 0/4/5 +0.0023; final-test means −0.4795 → −0.4791 (mlp), −0.4802 →
     #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34. Cases 2-3 keep K = 5
     #   (TRACKING_MODEL_ACTOR_STEPS).
+    # * overlap_updates (session 38): a run alone uses the second core for the critic step at each actor step —
+    #   bit for bit the same training, ≈ 1.13 × faster alone (benchmarks/full_run.py --alternate); the process
+    #   executor turns it off when it runs two or more trainings side by side (one core each).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
-                eval_episodes=10, test_episodes=4, num_threads=1,
+                eval_episodes=10, test_episodes=4, num_threads=1, overlap_updates=True,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,
                 tau=0.005, explore_noise=0.5, kappa=0.01, symmetry="equivariant", mu_flip=True, model_actor_steps=2,
                 agent_kwargs=dict(widths=(32, 64), blocks_per_stage=1, hidden=256, hidden_act="silu", actor_out="tanh",

@@ -69,6 +69,11 @@ HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env", "reward_gain", "sampli
                        "finetune_late_batch")
 
 
+#: Fields that never change a run's results (how it is executed, checked bit for bit by the tests): not hashed,
+#: and TrainConfig compares them as equal (``field(compare=False)``), so a run resumes or is reused whatever they are.
+HASH_EXCLUDE = ("overlap_updates",)
+
+
 #: Bumped when the same config would train differently (so cached runs are not silently reused): 2 = concat's
 #: μ̃ input scaled to unit std and fused AdamW; 3 = the equivariant actor's four images in one batched pass
 #: (hypernetwork GEMMs over 4× the rows round differently in the last bit).
@@ -84,6 +89,8 @@ def config_hash(cfg: TrainConfig, length: int = 10) -> str:
     for name in HASH_IF_NON_DEFAULT:
         if d.get(name) == getattr(defaults, name):
             d.pop(name, None)
+    for name in HASH_EXCLUDE:
+        d.pop(name, None)
     text = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 

@@ -113,6 +113,13 @@ def _submitit_executor(kind: str, slurm: Mapping[str, Any], n_jobs: int):
     return ex
 
 
+def _execution_dicts(todo: Sequence[TrainConfig], executor: str, workers: int) -> List[Dict[str, Any]]:
+    """The configs as the jobs get them: with two or more local processes side by side each training keeps to
+    one core (``overlap_updates`` off; it changes how a run executes, not its results or its folder)."""
+    side_by_side = executor == "process" and workers > 1 and len(todo) > 1
+    return [{**c.to_dict(), "overlap_updates": False} if side_by_side else c.to_dict() for c in todo]
+
+
 def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: int = 1,
               slurm: Optional[Mapping[str, Any]] = None, force: bool = False, progress: bool = True,
               profile: Optional[str] = None):
@@ -134,7 +141,7 @@ def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: 
     todo = [c for c in configs if force or not runs.RunStore(runs.run_dir_for(c)).is_complete_for(c)]
     records: Dict[str, Dict[str, Any]] = {}
     bar = _bar(len(configs), progress, initial=len(configs) - len(todo))
-    dicts = [c.to_dict() for c in todo]
+    dicts = _execution_dicts(todo, executor, workers)
     if executor == "local" or (executor == "process" and workers == 1):
         for d in dicts:
             r = _run_one(d, force=force, progress=progress and len(todo) == 1)
@@ -867,11 +874,12 @@ def _paired_counts(paired, name) -> str:
 def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:
     """The fields in which ``cfg`` differs from what ``make_config(profile)`` gives for the same encoder, critic,
     GS, case and seed — the ``--set`` overrides a run was trained with. ``agent_kwargs`` / ``env_kwargs``
-    entries appear as ``"agent_kwargs.key"``; ``device`` is left out (the same run on another device)."""
+    entries appear as ``"agent_kwargs.key"``; ``device`` and :data:`hfrl.runs.HASH_EXCLUDE` are left out (the
+    same run on another device, or executed otherwise)."""
     ref = make_config(profile, encoder=cfg.encoder, critic=cfg.critic, gs=cfg.gs, case=cfg.case, seed=cfg.seed).to_dict()
     out: Dict[str, Any] = {}
     for k, v in cfg.to_dict().items():
-        if k == "device" or ref.get(k) == v:
+        if k == "device" or k in runs.HASH_EXCLUDE or ref.get(k) == v:
             continue
         if k in ("agent_kwargs", "env_kwargs"):
             r = ref.get(k) or {}

@@ -48,8 +48,10 @@ resumed run reproduces an uninterrupted one bit for bit.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import copy
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,7 +63,7 @@ from . import critics as C
 from . import runs
 from .config import TrainConfig
 from .env import KSControlEnv
-from .hypernet import GroupedWeights, batch_groups, build_agent, optimiser_groups, polyak_update
+from .hypernet import GroupedWeights, HyperAgent, SharedHead, batch_groups, build_agent, optimiser_groups, polyak_update
 from .normalizers import RewardScaler, RunningMeanStd
 from .replay import NStepReplay
 from .symmetry import KSSymmetry
@@ -99,6 +101,38 @@ def _frozen(params):
     finally:
         for p in ps:
             p.requires_grad_(True)
+
+
+_SECOND_THREAD: Optional[concurrent.futures.ThreadPoolExecutor] = None
+_SECOND_THREAD_LOCK = threading.Lock()
+
+
+def _second_thread() -> concurrent.futures.ThreadPoolExecutor:
+    """The process's one worker thread for ``overlap_updates`` (made on first use; trainers share it, and each
+    waits for its own job within the update, so a second Trainer only queues behind the first)."""
+    global _SECOND_THREAD
+    with _SECOND_THREAD_LOCK:
+        if _SECOND_THREAD is None:
+            _SECOND_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="hfrl-critic-step")
+        return _SECOND_THREAD
+
+
+def overlap_blocker(cfg: TrainConfig, agent, device: torch.device) -> Optional[str]:
+    """Why ``overlap_updates`` cannot overlap the critic and actor steps of this run (None: it can). The actor
+    step may run beside the critic step only if it reads no critic parameter: generated critics reach it as
+    detached weights — unless a layer's W is a μ̃-shared parameter (:class:`SharedHead`, its weights a view of
+    the parameter that the critic step changes) or ``fresh_critic_weights`` regenerates them after the step."""
+    if device.type != "cpu":
+        return "a CUDA device queues kernels asynchronously already"
+    if cfg.compile_agent != "none":
+        return "compile_agent is not 'none'"
+    if not isinstance(agent, HyperAgent) or agent.config.plain_part == "critics":
+        return "the critics are plain networks, which the actor step reads"
+    if any(isinstance(m, SharedHead) for m in agent.critic_hypers.modules()):
+        return "a critic layer's W is shared by every μ̃ (a parameter the actor step reads)"
+    if cfg.fresh_critic_weights:
+        return "fresh_critic_weights regenerates the critic weights after the critic step"
+    return None
 
 
 def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional[KSSymmetry] = None):
@@ -223,6 +257,7 @@ class Trainer:
         # explore_noise_min set: per-env exploration std, redrawn at each env's episode start (FastTD3)
         self._noise_std = self._draw_noise_std() if cfg.explore_noise_min is not None else None
         self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
+        self._overlap = cfg.overlap_updates and overlap_blocker(cfg, self.agent, dev) is None
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
         self.grad_steps = 0
@@ -331,6 +366,13 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(list(params()), self.cfg.max_grad_norm)
         opt.step()
         sched.step()
+
+    def _critic_step(self, loss_c, num_threads: Optional[int] = None) -> None:
+        """The critics' backward, AdamW and LR step; ``num_threads``: the calling trainer's torch thread count, for
+        the second thread of ``overlap_updates`` (MKL's count is per thread)."""
+        if num_threads is not None and torch.get_num_threads() != num_threads:
+            torch.set_num_threads(num_threads)
+        self._optimise(loss_c, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
 
     def critic_rewards(self, reward_n: torch.Tensor, mu: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain`` (× the
@@ -495,12 +537,17 @@ class Trainer:
         mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run
         r = self.critic_rewards(b["reward_n"], mu)
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
-        self._optimise(loss_c, self.opt_critic, self.sched_critic, agent.critic_parameters)
+        actor_step = (self.grad_steps + 1) % cfg.policy_delay == 0  # delayed actor update + Polyak of all targets
+        critic_step = None  # overlap_updates: the critic step's job on the second thread
+        if actor_step and self._overlap:
+            critic_step = _second_thread().submit(self._critic_step, loss_c, torch.get_num_threads())
+        else:
+            self._critic_step(loss_c)
         self.grad_steps += 1
         self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
         self.acc["critic_n"] += 1
         self.acc["q_mean"] += self.q_of(q.detach()).mean().to(torch.float64)
-        if self.grad_steps % cfg.policy_delay == 0:  # delayed actor update + Polyak of all targets
+        if actor_step:
             # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
             # weights from before this step's critic update; `concat` has no generated weights and sees its
             # updated critic (a one-step difference, noted in README).
@@ -509,9 +556,17 @@ class Trainer:
             elif cfg.fresh_critic_weights and cw[0] is not None:  # the critics as the step left them
                 with torch.no_grad(), self._autocast():
                     cw = agent.critic_weights(self.mu_all, presorted=True)
-            with _frozen(agent.critic_parameters()):  # plain critics: dQ/du only, no gradients for their weights
-                loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw], b["obs"])
-            self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
+            # plain critics: dQ/du only, no gradients for their weights (not while the critic step runs beside:
+            # generated critics reach the actor detached, and a parameter's flag must not change under its backward)
+            frozen = contextlib.nullcontext() if critic_step is not None else _frozen(agent.critic_parameters())
+            try:
+                with frozen:
+                    loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw],
+                                            b["obs"])
+                self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
+            finally:  # the critic step has finished (or raised) before anything reads the critics again
+                if critic_step is not None:
+                    critic_step.result()
             polyak_update(target, agent, cfg.tau)
             self._target_cache = None
             self.actor_steps += 1

@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hfrl import sweep
-from hfrl.config import make_config
+from hfrl import runs, sweep
+from hfrl.config import TrainConfig, make_config
 
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
 
@@ -545,3 +545,17 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     assert wv["test_mean"] != wb["test_mean"]
     with pytest.raises(ValueError, match="run_dirs: .* not a finished run"):
         sweep.compare_runs([runs_dir], profile="smoke")
+
+
+def test_side_by_side_processes_train_on_one_core_each_in_the_same_run_folders():
+    from hfrl.sweep import _execution_dicts, config_delta
+
+    cfgs = [make_config("cpu", encoder="mlp", seed=s) for s in (0, 1)]
+    assert all(c.overlap_updates for c in cfgs)  # the cpu profile's run alone uses the second core
+    two = _execution_dicts(cfgs, "process", 2)
+    assert [d["overlap_updates"] for d in two] == [False, False]
+    assert [runs.run_dir_for(TrainConfig.from_dict(d)) for d in two] == [runs.run_dir_for(c) for c in cfgs]
+    assert [d["overlap_updates"] for d in _execution_dicts(cfgs, "process", 1)] == [True, True]
+    assert [d["overlap_updates"] for d in _execution_dicts(cfgs, "local", 2)] == [True, True]
+    assert [d["overlap_updates"] for d in _execution_dicts(cfgs[:1], "process", 2)] == [True]  # alone after all
+    assert config_delta(TrainConfig.from_dict(two[0]), "cpu") == {}  # not an override: the same run

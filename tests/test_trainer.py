@@ -456,7 +456,8 @@ def test_config_hash_ignores_later_fields_at_their_default():
     for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
               "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
               "actor_q", "reward_mu_weight", "early_share", "early_steps", "critic_log_floor", "model_actor_steps",
-              "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch", "finetune_late_batch"):
+              "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch", "finetune_late_batch",
+              "overlap_updates"):
         d.pop(k)
     d["results_version"] = runs.RESULTS_VERSION
     import hashlib
@@ -900,3 +901,90 @@ def test_the_lock_is_released_when_training_raises_and_a_process_cannot_lock_a_r
         train(cfg, run_dir=store.path, progress=False)
     store.unlock()
     assert train(cfg, run_dir=store.path, progress=False).completed  # resumes once the lock is gone
+
+
+# --------------------------------------------------------------------------------------------------------------
+# overlap_updates: the critic step on a second thread beside the actor step
+# --------------------------------------------------------------------------------------------------------------
+def _spy_critic_steps(monkeypatch):
+    """Record the thread of every critic step."""
+    import threading
+
+    names = []
+    orig = Trainer._critic_step
+
+    def spy(self, loss_c, num_threads=None):
+        names.append(threading.current_thread().name)
+        return orig(self, loss_c, num_threads)
+
+    monkeypatch.setattr(Trainer, "_critic_step", spy)
+    return names
+
+
+# the cpu profile's path (equivariant actor over D4, 2 model steps) on the smoke profile's sizes
+@pytest.mark.parametrize("encoder", ["mlp", "kan"])
+def test_overlap_updates_trains_bit_for_bit_like_the_serial_update(tmp_path, monkeypatch, encoder):
+    names = _spy_critic_steps(monkeypatch)
+    kw = dict(encoder=encoder, symmetry="equivariant", mu_flip=True, obs_norm=False, model_actor_steps=2,
+              agent_kwargs={**SMALLEST, "critic_hidden_layers": 2})
+    res = {}
+    for on in (False, True):
+        names.clear()
+        res[on] = train(_cfg(overlap_updates=on, **kw), run_dir=tmp_path / str(on), progress=False)
+        tr = res[on].trainer
+        on_second = sum(n.startswith("hfrl-critic-step") for n in names)
+        # overlapped: exactly the actor steps' critic steps ran on the second thread; serial: none did
+        assert len(names) == tr.grad_steps and on_second == (tr.actor_steps if on else 0) and tr.actor_steps > 0
+    a, b = res[False].trainer, res[True].trainer
+    for x, y in ((a.agent, b.agent), (a.target, b.target)):
+        sa, sb = x.state_dict(), y.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    for opt in ("opt_actor", "opt_critic"):
+        sa, sb = getattr(a, opt).state_dict()["state"], getattr(b, opt).state_dict()["state"]
+        assert all(torch.equal(sa[i][k], sb[i][k]) for i in sa for k in sa[i])
+    assert _metrics_without_wall(tmp_path / "False" / "metrics.csv") == \
+        _metrics_without_wall(tmp_path / "True" / "metrics.csv")
+    ta, tb = (json.loads((tmp_path / d / "test.json").read_text()) for d in ("False", "True"))
+    ta.pop("train_wall_s"), tb.pop("train_wall_s")
+    assert ta == tb
+
+
+def test_overlap_updates_is_not_part_of_a_runs_identity(tmp_path):
+    cfg = _cfg(encoder="mlp")
+    on = cfg.replace(overlap_updates=True)
+    assert on == cfg and runs.config_hash(on) == runs.config_hash(cfg)
+    first = train(cfg, run_dir=tmp_path / "r", progress=False)
+    again = train(on, run_dir=tmp_path / "r", progress=False)  # the serial run's results are this run's
+    assert first.completed and again.cached
+    with pytest.raises(ValueError, match=r"TrainConfig\.overlap_updates=.*True or False"):
+        cfg.replace(overlap_updates="yes")
+
+
+@pytest.mark.parametrize("kw,why", [
+    (dict(encoder="concat"), "plain networks"),
+    (dict(encoder="mlp", agent_kwargs={**SMALLEST, "plain_part": "critics"}), "plain networks"),
+    (dict(encoder="mlp", agent_kwargs={**SMALLEST, "critic_hidden_layers": 2, "critic_shared_hidden": True}),
+     "shared by every"),
+    (dict(encoder="mlp", fresh_critic_weights=True), "fresh_critic_weights"),
+])
+def test_overlap_updates_stays_serial_where_the_actor_step_reads_the_critic_step(monkeypatch, kw, why):
+    from hfrl.trainer import overlap_blocker
+
+    names = _spy_critic_steps(monkeypatch)
+    tr = train(_cfg(overlap_updates=True, final_test=False, **kw), run_dir=None, progress=False).trainer
+    assert why in overlap_blocker(tr.cfg, tr.agent, tr.device)
+    assert tr.actor_steps > 0 and names and not any(n.startswith("hfrl-critic-step") for n in names)
+    assert "CUDA" in overlap_blocker(tr.cfg, tr.agent, torch.device("cuda"))
+
+
+def test_an_error_in_the_overlapped_critic_step_reaches_the_caller(monkeypatch):
+    import threading
+
+    def broken(self, loss_c, num_threads=None):
+        if threading.current_thread().name.startswith("hfrl-critic-step"):
+            raise RuntimeError("critic step failed")
+        Trainer._optimise(self, loss_c, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
+
+    monkeypatch.setattr(Trainer, "_critic_step", broken)
+    with pytest.raises(RuntimeError, match="critic step failed"):
+        train(_cfg(encoder="mlp", overlap_updates=True, final_test=False), run_dir=None, progress=False)
