@@ -236,12 +236,13 @@ class TrainConfig:
     dtype: str = "float32"
     seed: int = 0
     num_threads: int = 0  # torch.set_num_threads for the run; 0 → leave torch's setting
-    # CPU: at each actor step run the critics' backward and AdamW step on a second thread while this thread does
-    # the actor's update (they touch disjoint state; the actor reads the critics' generated weights from before
-    # the critic step, as in the serial order), so one run uses two cores. Bit for bit the results of the serial
-    # order (tests/test_trainer.py), hence not part of the config's identity (compare=False, not hashed). It
-    # applies only where it is safe — generated critics without a μ̃-shared W (hypernet.SharedHead), no
-    # fresh_critic_weights, eager (compile_agent "none"), CPU — and the update stays serial otherwise.
+    # CPU: run each critic step (backward, AdamW, LR step) on a second thread, beside the actor's update at an
+    # actor step (they touch disjoint state: the actor reads the critics' generated weights from before the
+    # critic step, as in the serial order) and otherwise beside the next env step and the next update's target
+    # (which read only the actor and the target networks), so one run uses two cores. Bit for bit the results of
+    # the serial order (tests/test_trainer.py), hence not part of the config's identity (compare=False, not
+    # hashed). It applies only where that holds — generated critics without a μ̃-shared W (hypernet.SharedHead),
+    # no fresh_critic_weights, eager (compile_agent "none"), CPU — and the update stays serial otherwise.
     overlap_updates: bool = field(default=False, compare=False)
     # ---- fast path (issue 6): all off by default, i.e. the plain float32 path
     autocast: str = "none"  # "none" | "bf16": bfloat16 autocast of the update's forward passes (losses in float32)

@@ -27,7 +27,9 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    Polyak-average (τ) all target hypernetworks. With ``model_actor_steps`` K ≥ 1 (not in the paper; a
    short-horizon model-based actor gradient as in MVE / SHAC) the actor instead maximises the K-step return of
    the env's own solver rolled out under π from each sampled field plus γ^K Q there, differentiated through the
-   solver (:meth:`Trainer._model_rollout`);
+   solver (:meth:`Trainer._model_rollout`). With ``overlap_updates`` (CPU) each critic step runs on a second
+   thread beside the actor step, or beside the next env step and the next update's target, which read no
+   online critic: the same arithmetic in the same order on disjoint state, so the same bits (:meth:`Trainer.sync`);
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
    with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
@@ -258,6 +260,7 @@ class Trainer:
         self._noise_std = self._draw_noise_std() if cfg.explore_noise_min is not None else None
         self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
         self._overlap = cfg.overlap_updates and overlap_blocker(cfg, self.agent, dev) is None
+        self._pending: Optional[concurrent.futures.Future] = None  # a critic step still running (see sync)
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
         self.grad_steps = 0
@@ -367,6 +370,14 @@ class Trainer:
         opt.step()
         sched.step()
 
+    def sync(self) -> None:
+        """Wait for a critic step still running on the second thread (``overlap_updates``: after an update without
+        an actor step it finishes beside the next env step, which reads only the actor). Every method here that
+        reads the critics or their optimiser calls it; call it before reading ``agent``'s critics yourself."""
+        if self._pending is not None:
+            job, self._pending = self._pending, None
+            job.result()
+
     def _critic_step(self, loss_c, num_threads: Optional[int] = None) -> None:
         """The critics' backward, AdamW and LR step; ``num_threads``: the calling trainer's torch thread count, for
         the second thread of ``overlap_updates`` (MKL's count is per thread)."""
@@ -452,13 +463,21 @@ class Trainer:
         """Critic loss on one batch from plain tensors (compilable): ``noise`` the target smoothing's standard
         normal draws, ``tw_a``/``tw_c`` the target actor's / critics' weight layers. Returns (loss, online
         quantiles, online critic weight layers)."""
-        cfg, agent, target, g = self.cfg, self.agent, self.target, self._groups
+        return self._critic_online(o, act, mu, self._critic_target(o2, mu, r, discount, noise, tw_a, tw_c))
+
+    def _critic_target(self, o2, mu, r, discount, noise, tw_a, tw_c):
+        """The first half of :meth:`_critic_core`: the TQC (TD3) target from the target networks alone (no grad)."""
+        cfg, target, g = self.cfg, self.target, self._groups
         with torch.no_grad(), self._autocast():
             a2 = self._pi(lambda y, m, gr: target.act(y, m, self._weights(tw_a), groups=gr), o2, mu, g).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
         c0 = cfg.critic_log_floor
-        y = C.tqc_target(nq, r, discount, cfg.top_drop, c0) if cfg.critic == "tqc" else C.td3_target(nq, r, discount, c0)
+        return C.tqc_target(nq, r, discount, cfg.top_drop, c0) if cfg.critic == "tqc" else C.td3_target(nq, r, discount, c0)
+
+    def _critic_online(self, o, act, mu, y):
+        """The second half of :meth:`_critic_core`: the online critics' weights, quantiles and loss against ``y``."""
+        cfg, agent, g = self.cfg, self.agent, self._groups
         with self._autocast():
             cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
             q = agent.q_values(o, act, mu, cw, groups=g)
@@ -520,8 +539,13 @@ class Trainer:
         noise = torch.randn((o2.shape[0], self.env.n_actuators), generator=self.gen, device=self.device,
                             dtype=self.dtype)
         tw_a, tw_c = self.target_weights()
-        loss, q, cw = self._critic_fn(o, o2, act, mu, r, discount, noise, None if tw_a is None else tw_a.layers,
-                                      [None if w is None else w.layers for w in tw_c])
+        tw = (None if tw_a is None else tw_a.layers, [None if w is None else w.layers for w in tw_c])
+        if self._pending is None:
+            loss, q, cw = self._critic_fn(o, o2, act, mu, r, discount, noise, *tw)
+        else:  # the last critic step still runs (overlap_updates, eager): the target needs only the targets
+            y = self._critic_target(o2, mu, r, discount, noise, *tw)
+            self.sync()
+            loss, q, cw = self._critic_online(o, act, mu, y)
         if self.cfg.compile_agent == "reduce-overhead":  # CUDA-graph outputs are overwritten by the next replay
             cw = [None if w is None else [tuple(t.clone() for t in lay) for lay in w] for w in cw]
         return loss, q, [self._weights(w) for w in cw]
@@ -539,7 +563,7 @@ class Trainer:
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         actor_step = (self.grad_steps + 1) % cfg.policy_delay == 0  # delayed actor update + Polyak of all targets
         critic_step = None  # overlap_updates: the critic step's job on the second thread
-        if actor_step and self._overlap:
+        if self._overlap:
             critic_step = _second_thread().submit(self._critic_step, loss_c, torch.get_num_threads())
         else:
             self._critic_step(loss_c)
@@ -572,9 +596,12 @@ class Trainer:
             self.actor_steps += 1
             self.acc["actor_loss"] += loss_a.detach().to(torch.float64)
             self.acc["actor_n"] += 1
+        elif critic_step is not None:  # no actor step: the critic step finishes beside the next env step
+            self._pending = critic_step
 
     # ------------------------------------------------------------------ evaluation
     def periodic_eval(self) -> Dict[str, Any]:
+        self.sync()
         from . import evaluate
 
         cfg = self.cfg
@@ -598,6 +625,7 @@ class Trainer:
         return row
 
     def final_test(self) -> Dict[str, Any]:
+        self.sync()
         from . import evaluate
 
         cfg = self.cfg
@@ -609,6 +637,7 @@ class Trainer:
         critics' quantiles, in the critics' reward units, discount γ)."""
         from . import evaluate
 
+        self.sync()
         agent = self.agent
 
         def q_fn(obs, actions, mu_tilde):
@@ -621,6 +650,7 @@ class Trainer:
                                            env_kwargs=self.env_kwargs, **kw)
 
     def rollouts(self) -> Dict[str, Dict[str, Any]]:
+        self.sync()
         from . import evaluate
 
         cfg, out = self.cfg, {}
@@ -632,6 +662,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self, with_buffer: bool = True) -> Dict[str, Any]:
+        self.sync()
         rng = {"torch_cpu": torch.get_rng_state(), "trainer": self.gen.get_state()}
         if self.device.type == "cuda":
             rng["cuda"] = torch.cuda.get_rng_state(self.device)
@@ -648,6 +679,7 @@ class Trainer:
         return sd
 
     def load_state_dict(self, sd: Dict[str, Any], weights_only: bool = False) -> None:
+        self.sync()
         if sd.get("format") != 1:
             raise ValueError(f"unknown checkpoint format {sd.get('format')!r}; allowed: 1")
         if TrainConfig.from_dict(sd["config"]) != self.cfg:

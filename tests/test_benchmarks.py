@@ -55,6 +55,18 @@ def test_full_run_split_and_torch_profile(tmp_path):
     assert trace.stat().st_size > 0
 
 
+def test_full_run_alternate_times_the_serial_and_the_overlapped_update_on_one_trainer():
+    out = run_script("benchmarks/full_run.py", "--profile", "smoke", "--steps", "2", "--alternate", "2")
+    ms = {on: [float(v) for v in re.search(rf"overlap_updates={on}\s*: ms per env step ([\d. ]+);", out).group(1).split()]
+          for on in ("False", "True")}
+    ratios = [float(v) for v in re.search(r"pair by pair: ([\d. ]+);", out).group(1).split()]
+    assert len(ms["False"]) == len(ms["True"]) == len(ratios) == 2
+    assert all(abs(r - s / o) <= 0.01 + 0.01 * r for r, s, o in zip(ratios, ms["False"], ms["True"]))
+    refused = _run("benchmarks/full_run.py", "--profile", "smoke", "--encoder", "concat", "--steps", "1",
+                   "--alternate", "1", timeout=120)
+    assert refused.returncode != 0 and "plain networks" in refused.stderr
+
+
 def test_full_run_rejects_trace_without_profile():
     out = _run("benchmarks/full_run.py", "--profile", "smoke", "--trace", "x.json", timeout=120)
     assert out.returncode != 0 and "--trace needs --torch-profile" in out.stderr

@@ -933,8 +933,9 @@ def test_overlap_updates_trains_bit_for_bit_like_the_serial_update(tmp_path, mon
         res[on] = train(_cfg(overlap_updates=on, **kw), run_dir=tmp_path / str(on), progress=False)
         tr = res[on].trainer
         on_second = sum(n.startswith("hfrl-critic-step") for n in names)
-        # overlapped: exactly the actor steps' critic steps ran on the second thread; serial: none did
-        assert len(names) == tr.grad_steps and on_second == (tr.actor_steps if on else 0) and tr.actor_steps > 0
+        # overlapped: every critic step ran on the second thread (beside the actor step, or beside the next env
+        # step); serial: none did
+        assert len(names) == tr.grad_steps and on_second == (tr.grad_steps if on else 0) and tr.actor_steps > 0
     a, b = res[False].trainer, res[True].trainer
     for x, y in ((a.agent, b.agent), (a.target, b.target)):
         sa, sb = x.state_dict(), y.state_dict()
