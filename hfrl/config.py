@@ -578,9 +578,9 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   0/4/5 +0.0030, fourier 0/3/6 +0.0024 → 0/4/5 +0.0023; final-test means −0.4795 → −0.4791 (mlp), −0.4802 →
     #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34. Cases 2-3 keep K = 5
     #   (TRACKING_MODEL_ACTOR_STEPS).
-    # * overlap_updates (session 38): a run alone uses the second core for the critic step at each actor step —
-    #   bit for bit the same training, ≈ 1.13 × faster alone (benchmarks/full_run.py --alternate); the process
-    #   executor turns it off when it runs two or more trainings side by side (one core each).
+    # * overlap_updates (session 38): a run alone uses the second core for its critic steps — bit for bit the
+    #   same training, 1.09-1.20 × faster alone (benchmarks/full_run.py --alternate, KAN / MLP / Fourier); the
+    #   process executor turns it off when it runs two or more trainings side by side (one core each).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1, overlap_updates=True,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

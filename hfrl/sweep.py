@@ -442,8 +442,9 @@ def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tup
     (as ``papermill -p overrides '{"model_actor_steps": 5}'`` passes it). The suffix is "_" + the sorted
     ``field`` + value pairs with everything but letters, digits, ".", "-" and "_" dropped, e.g.
     ``{"model_actor_steps": 5}`` → ``"_model_actor_steps5"``, so a variant's figures never overwrite the
-    profile's. Fields in ``reserved`` (those the notebook sets itself: its grid and case) are refused by name;
-    unknown fields are refused later by :func:`hfrl.config.make_config`. Returns ``(dict, suffix)``."""
+    profile's; fields that do not change results (:data:`hfrl.runs.HASH_EXCLUDE`) add nothing. Fields in
+    ``reserved`` (those the notebook sets itself: its grid and case) are refused by name; unknown fields are
+    refused later by :func:`hfrl.config.make_config`. Returns ``(dict, suffix)``."""
     import re
 
     if overrides is None or overrides == "":
@@ -461,7 +462,7 @@ def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tup
         raise ValueError(f"overrides may not set {clash}: this notebook sets them through its own parameters "
                          f"({', '.join(reserved)})")
     parts = [re.sub(r"[^A-Za-z0-9._-]", "", f"{k}{json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v}")
-             for k, v in sorted(overrides.items())]
+             for k, v in sorted(overrides.items()) if k not in runs.HASH_EXCLUDE]
     return dict(overrides), "".join("_" + part for part in parts)
 
 

@@ -559,3 +559,4 @@ def test_side_by_side_processes_train_on_one_core_each_in_the_same_run_folders()
     assert [d["overlap_updates"] for d in _execution_dicts(cfgs, "local", 2)] == [True, True]
     assert [d["overlap_updates"] for d in _execution_dicts(cfgs[:1], "process", 2)] == [True]  # alone after all
     assert config_delta(TrainConfig.from_dict(two[0]), "cpu") == {}  # not an override: the same run
+    assert sweep.notebook_variant({"overlap_updates": False}) == ({"overlap_updates": False}, "")  # the same figures
