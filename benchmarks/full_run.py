@@ -9,11 +9,12 @@ synchronises, which costs a little but makes the split meaningful. With ``--set 
 functions inside the compiled losses cannot be timed one by one (a timer is a graph break): their time, the
 compiled forward passes, shows as "other" (the first warm-up updates pay the compile).
 
-With ``--set overlap_updates=true`` the critic step runs on a second thread at each actor step: its components
+With ``overlap_updates`` (on in the cpu profile) every critic step runs on a second thread: its components
 are timed on that thread, so the split sums both threads' time and "other" (wall time minus that sum) can be
-negative. ``--alternate N`` instead times N pairs of blocks of ``--steps`` env steps on one trainer, the update
-serial and then overlapped (``overlap_updates`` trains bit for bit the same, so one trainer serves both and
-the machine's drift hits both alike), and prints each block and the median ratio.
+negative (``--set overlap_updates=false`` gives the serial split). ``--alternate N`` instead times N pairs of
+blocks of ``--steps`` env steps on one trainer, the update serial and then overlapped (``overlap_updates``
+trains bit for bit the same, so one trainer serves both and the machine's drift hits both alike), and prints
+each block and the median ratio.
 
 ``--torch-profile K`` then runs K more env steps under ``torch.profiler`` (CPU, and CUDA kernels on a GPU)
 and prints the operators with the largest self time — the op-level view behind the component split;

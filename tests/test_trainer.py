@@ -904,7 +904,7 @@ def test_the_lock_is_released_when_training_raises_and_a_process_cannot_lock_a_r
 
 
 # --------------------------------------------------------------------------------------------------------------
-# overlap_updates: the critic step on a second thread beside the actor step
+# overlap_updates: every critic step on a second thread, beside the actor step or the next env step
 # --------------------------------------------------------------------------------------------------------------
 def _spy_critic_steps(monkeypatch):
     """Record the thread of every critic step."""
