@@ -92,6 +92,12 @@ def _metrics_without_wall(path):
     return rows
 
 
+def _test_without_wall(path):
+    test = json.loads(path.read_text())
+    test.pop("train_wall_s")
+    return test
+
+
 class _Kill(Exception):
     pass
 
@@ -116,9 +122,7 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path, extra):
         _metrics_without_wall(tmp_path / "killed" / "metrics.csv")
     a, b = full.trainer.agent.state_dict(), resumed.trainer.agent.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
-    ta, tb = json.loads((tmp_path / "full" / "test.json").read_text()), json.loads((tmp_path / "killed" / "test.json").read_text())
-    ta.pop("train_wall_s"), tb.pop("train_wall_s")
-    assert ta == tb
+    assert _test_without_wall(tmp_path / "full" / "test.json") == _test_without_wall(tmp_path / "killed" / "test.json")
 
 
 def test_stop_after_evals_then_resume(tmp_path):
@@ -945,9 +949,7 @@ def test_overlap_updates_trains_bit_for_bit_like_the_serial_update(tmp_path, mon
         assert all(torch.equal(sa[i][k], sb[i][k]) for i in sa for k in sa[i])
     assert _metrics_without_wall(tmp_path / "False" / "metrics.csv") == \
         _metrics_without_wall(tmp_path / "True" / "metrics.csv")
-    ta, tb = (json.loads((tmp_path / d / "test.json").read_text()) for d in ("False", "True"))
-    ta.pop("train_wall_s"), tb.pop("train_wall_s")
-    assert ta == tb
+    assert _test_without_wall(tmp_path / "False" / "test.json") == _test_without_wall(tmp_path / "True" / "test.json")
 
 
 def test_overlap_updates_is_not_part_of_a_runs_identity(tmp_path):
