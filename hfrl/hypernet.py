@@ -963,10 +963,18 @@ class HyperAgent(nn.Module):
     def q1(self, obs, actions, mu_tilde, weights: Optional[Sequence[GroupedWeights]] = None,
            groups=None) -> torch.Tensor:
         """Critic 1 only, (B, M): the actor objective needs no critic-2 evaluation."""
+        return self.critic_q(0, obs, actions, mu_tilde, None if weights is None else weights[0], groups)
+
+    def critic_q(self, index: int, obs, actions, mu_tilde, weights: Optional[GroupedWeights] = None,
+                 groups=None) -> torch.Tensor:
+        """Critic ``index`` (0 or 1) alone, (B, M) — row ``index`` of :meth:`q_values`, the same arithmetic
+        (``weights``: that critic's own :class:`GroupedWeights`, generated here if None)."""
+        if index not in (0, 1):
+            raise ValueError(f"index must be 0 or 1 (the twin critics), got {index!r}")
         if self._critics_are_plain:
-            return _plain_q(self.critic_hypers[:1], self.config, obs, actions, mu_tilde)[0]
+            return _plain_q(self.critic_hypers[index:index + 1], self.config, obs, actions, mu_tilde)[0]
         x, mu = self._critic_input(obs, actions, mu_tilde)
-        w = self.critic_hypers[0](_unique_sorted(mu)) if weights is None else weights[0]
+        w = self.critic_hypers[index](_unique_sorted(mu)) if weights is None else weights
         return apply_generated(x, mu, [w], [a for _, _, a in self.config.critic_layers], groups)[0]
 
     def _critic_input(self, obs, actions, mu_tilde):

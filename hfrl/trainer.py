@@ -134,6 +134,9 @@ def overlap_blocker(cfg: TrainConfig, agent, device: torch.device) -> Optional[s
         return "a critic layer's W is shared by every μ̃ (a parameter the actor step reads)"
     if cfg.fresh_critic_weights:
         return "fresh_critic_weights regenerates the critic weights after the critic step"
+    first, second = ({id(p) for p in h.parameters()} for h in agent.critic_hypers)
+    if first & second:
+        return "the twin critics share a parameter (their passes run side by side)"
     return None
 
 
@@ -261,6 +264,7 @@ class Trainer:
         self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
         self._overlap = cfg.overlap_updates and overlap_blocker(cfg, self.agent, dev) is None
         self._pending: Optional[concurrent.futures.Future] = None  # a critic step still running (see sync)
+        self._twin_q = None  # overlap_updates: this update's (q1, q2), kept for its critic step (update)
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
         self.grad_steps = 0
@@ -365,6 +369,10 @@ class Trainer:
         """zero_grad → backward → optional grad-norm clip → AdamW step → cosine LR step."""
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        self._step(opt, sched, params)
+
+    def _step(self, opt, sched, params) -> None:
+        """The gradients are in: optional grad-norm clip → AdamW step → cosine LR step."""
         if self.cfg.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(list(params()), self.cfg.max_grad_norm)
         opt.step()
@@ -378,12 +386,61 @@ class Trainer:
             job, self._pending = self._pending, None
             job.result()
 
-    def _critic_step(self, loss_c, num_threads: Optional[int] = None) -> None:
-        """The critics' backward, AdamW and LR step; ``num_threads``: the calling trainer's torch thread count, for
-        the second thread of ``overlap_updates`` (MKL's count is per thread)."""
-        if num_threads is not None and torch.get_num_threads() != num_threads:
-            torch.set_num_threads(num_threads)
+    def _critic_step(self, loss_c) -> None:
+        """The critics' backward, AdamW and LR step."""
         self._optimise(loss_c, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
+
+    def _critic_step_and_polyak(self, loss_c) -> None:
+        """``overlap_updates``, an update with an actor step: the critic step, then the Polyak step of the target
+        critics (the actor's is done by the caller: ``polyak_update`` is elementwise, so the two parts give the
+        bits of one call over the whole agent)."""
+        self._critic_step(loss_c)
+        polyak_update(self.target.critic_hypers, self.agent.critic_hypers, self.cfg.tau)
+
+    def _in_second(self, fn, *args) -> concurrent.futures.Future:
+        """``fn(*args)`` as a job of the second thread (``overlap_updates``), under this thread's torch thread count
+        (MKL's is per thread), grad mode and autocast (both thread-local)."""
+        n, grad = torch.get_num_threads(), torch.is_grad_enabled()
+
+        def job():
+            if torch.get_num_threads() != n:
+                torch.set_num_threads(n)
+            with torch.set_grad_enabled(grad), self._autocast():
+                return fn(*args)
+
+        return _second_thread().submit(job)
+
+    def _twin_forward(self, o, act, mu):
+        """``overlap_updates``: the online critics' weights and quantiles, critic 1's on the second thread beside
+        critic 2's here — the same arithmetic as ``critic_weights`` + ``q_values``, on two hypernetworks that share
+        no tensor. Returns ([weights 1, weights 2], (q1, q2)), each q (B, M)."""
+        agent = self.agent
+        g = self._groups if self._groups is not None else batch_groups(mu, self.mu_all)  # once, for both
+
+        def one(c):
+            w = agent.critic_hypers[c](self.mu_all)
+            return w, agent.critic_q(c, o, act, mu, w, groups=g)
+
+        first = self._in_second(one, 0)
+        try:
+            w2, q2 = one(1)
+        finally:  # the job has finished (or raised) before anything else runs
+            w1, q1 = first.result()
+        return [w1, w2], (q1, q2)
+
+    def _twin_critic_step(self, loss_c, q_parts) -> concurrent.futures.Future:
+        """``overlap_updates``, an update without an actor step (this thread would otherwise wait for the critic
+        step): the loss's gradient w.r.t. each critic's quantiles ``q_parts``, then the two critics' backward
+        passes side by side (critic 1's on the second thread) — the gradients ``loss_c.backward()`` gives, as the
+        critics' graphs share no tensor — then AdamW and the LR step as a second-thread job, returned (pending)."""
+        self.opt_critic.zero_grad(set_to_none=True)
+        grads = torch.autograd.grad(loss_c, q_parts)
+        first = self._in_second(torch.autograd.backward, q_parts[0], grads[0])
+        try:
+            torch.autograd.backward(q_parts[1], grads[1])
+        finally:
+            first.result()
+        return self._in_second(self._step, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
 
     def critic_rewards(self, reward_n: torch.Tensor, mu: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain`` (× the
@@ -428,6 +485,7 @@ class Trainer:
         per Polyak step and reused by the updates in between (identical values, half the target passes)."""
         key = self.cfg.autocast
         if self._target_cache is None or self._target_cache[0] != key:
+            self.sync()  # overlap_updates: the target critics' Polyak step may still run on the second thread
             with torch.no_grad(), self._autocast():
                 self._target_cache = (key, self.target.actor_weights(self.mu_all, presorted=True),
                                       self.target.critic_weights(self.mu_all, presorted=True))
@@ -479,8 +537,12 @@ class Trainer:
         """The second half of :meth:`_critic_core`: the online critics' weights, quantiles and loss against ``y``."""
         cfg, agent, g = self.cfg, self.agent, self._groups
         with self._autocast():
-            cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
-            q = agent.q_values(o, act, mu, cw, groups=g)
+            if self._overlap:  # the twin critics side by side; update() backpropagates each on its own thread
+                cw, self._twin_q = self._twin_forward(o, act, mu)
+                q = torch.stack(self._twin_q)
+            else:
+                cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
+                q = agent.q_values(o, act, mu, cw, groups=g)
         q = q.to(self.dtype)
         loss = C.quantile_huber_loss(q, y, cfg.kappa, target_sorted=True) if cfg.critic == "tqc" else C.td3_loss(q, y)
         return loss, q, [None if w is None else w.layers for w in cw]
@@ -562,11 +624,13 @@ class Trainer:
         r = self.critic_rewards(b["reward_n"], mu)
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         actor_step = (self.grad_steps + 1) % cfg.policy_delay == 0  # delayed actor update + Polyak of all targets
-        critic_step = None  # overlap_updates: the critic step's job on the second thread
-        if self._overlap:
-            critic_step = _second_thread().submit(self._critic_step, loss_c, torch.get_num_threads())
-        else:
+        q_parts, self._twin_q = self._twin_q, None
+        if not self._overlap:
             self._critic_step(loss_c)
+        elif actor_step:  # the critic step and the critics' Polyak step beside the actor step and the next env step
+            self._pending = self._in_second(self._critic_step_and_polyak, loss_c)
+        else:  # no actor step: the critics' backward passes side by side, AdamW beside the next env step
+            self._pending = self._twin_critic_step(loss_c, q_parts)
         self.grad_steps += 1
         self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
         self.acc["critic_n"] += 1
@@ -582,22 +646,23 @@ class Trainer:
                     cw = agent.critic_weights(self.mu_all, presorted=True)
             # plain critics: dQ/du only, no gradients for their weights (not while the critic step runs beside:
             # generated critics reach the actor detached, and a parameter's flag must not change under its backward)
-            frozen = contextlib.nullcontext() if critic_step is not None else _frozen(agent.critic_parameters())
+            frozen = contextlib.nullcontext() if self._overlap else _frozen(agent.critic_parameters())
             try:
                 with frozen:
                     loss_a = self._actor_fn(o, mu, [w.detach().layers if w is not None else None for w in cw],
                                             b["obs"])
                 self._optimise(loss_a, self.opt_actor, self.sched_actor, agent.actor_parameters)
-            finally:  # the critic step has finished (or raised) before anything reads the critics again
-                if critic_step is not None:
-                    critic_step.result()
-            polyak_update(target, agent, cfg.tau)
+            except BaseException:
+                self.sync()  # a failing critic step's error comes first; nothing is left running either way
+                raise
+            if self._overlap:  # the critics' targets are averaged on the second thread, after their step
+                polyak_update(target.actor_hyper, agent.actor_hyper, cfg.tau)
+            else:
+                polyak_update(target, agent, cfg.tau)
             self._target_cache = None
             self.actor_steps += 1
             self.acc["actor_loss"] += loss_a.detach().to(torch.float64)
             self.acc["actor_n"] += 1
-        elif critic_step is not None:  # no actor step: the critic step finishes beside the next env step
-            self._pending = critic_step
 
     # ------------------------------------------------------------------ evaluation
     def periodic_eval(self) -> Dict[str, Any]:

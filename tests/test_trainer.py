@@ -917,11 +917,26 @@ def _spy_critic_steps(monkeypatch):
     names = []
     orig = Trainer._critic_step
 
-    def spy(self, loss_c, num_threads=None):
+    def spy(self, loss_c):
         names.append(threading.current_thread().name)
-        return orig(self, loss_c, num_threads)
+        return orig(self, loss_c)
 
     monkeypatch.setattr(Trainer, "_critic_step", spy)
+    return names
+
+
+def _spy_backward_threads(monkeypatch):
+    """Record the thread of every backward pass (``Tensor.backward`` goes through ``torch.autograd.backward``)."""
+    import threading
+
+    names = []
+    orig = torch.autograd.backward
+
+    def spy(*a, **k):
+        names.append(threading.current_thread().name)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(torch.autograd, "backward", spy)
     return names
 
 
@@ -929,17 +944,25 @@ def _spy_critic_steps(monkeypatch):
 @pytest.mark.parametrize("encoder,gs", [("mlp", 1), ("kan", 1), ("fourier", 2)])
 def test_overlap_updates_trains_bit_for_bit_like_the_serial_update(tmp_path, monkeypatch, encoder, gs):
     names = _spy_critic_steps(monkeypatch)
+    passes = _spy_backward_threads(monkeypatch)
     kw = dict(encoder=encoder, gs=gs, symmetry="equivariant", mu_flip=True, obs_norm=False, model_actor_steps=2,
               agent_kwargs={**SMALLEST, "critic_hidden_layers": 2})
     res = {}
     for on in (False, True):
         names.clear()
+        passes.clear()
         res[on] = train(_cfg(overlap_updates=on, **kw), run_dir=tmp_path / str(on), progress=False)
         tr = res[on].trainer
-        on_second = sum(n.startswith("hfrl-critic-step") for n in names)
-        # overlapped: every critic step ran on the second thread (beside the actor step, or beside the next env
-        # step); serial: none did
-        assert len(names) == tr.grad_steps and on_second == (tr.grad_steps if on else 0) and tr.actor_steps > 0
+        n, n_actor = tr.grad_steps, tr.actor_steps
+        second = sum(p.startswith("hfrl-critic-step") for p in passes)
+        assert n_actor > 0 and n - n_actor > 0
+        if on:
+            # at an actor step the whole critic step ran on the second thread (beside the actor step); otherwise
+            # the two critics' backward passes ran side by side, critic 1's there and critic 2's here
+            assert len(names) == n_actor and all(x.startswith("hfrl-critic-step") for x in names)
+            assert second == n and len(passes) == n + n_actor + (n - n_actor)
+        else:  # serial: one critic and one actor backward per step, all on this thread
+            assert len(names) == n and second == 0 and len(passes) == n + n_actor
     a, b = res[False].trainer, res[True].trainer
     for x, y in ((a.agent, b.agent), (a.target, b.target)):
         sa, sb = x.state_dict(), y.state_dict()
@@ -983,7 +1006,7 @@ def test_overlap_updates_stays_serial_where_the_actor_step_reads_the_critic_step
 def test_an_error_in_the_overlapped_critic_step_reaches_the_caller(monkeypatch):
     import threading
 
-    def broken(self, loss_c, num_threads=None):
+    def broken(self, loss_c):
         if threading.current_thread().name.startswith("hfrl-critic-step"):
             raise RuntimeError("critic step failed")
         Trainer._optimise(self, loss_c, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
