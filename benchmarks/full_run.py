@@ -9,9 +9,9 @@ synchronises, which costs a little but makes the split meaningful. With ``--set 
 functions inside the compiled losses cannot be timed one by one (a timer is a graph break): their time, the
 compiled forward passes, shows as "other" (the first warm-up updates pay the compile).
 
-With ``overlap_updates`` (on in the cpu profile) every critic step runs on a second thread: its components
-are timed on that thread, so the split sums both threads' time and "other" (wall time minus that sum) can be
-negative (``--set overlap_updates=false`` gives the serial split). ``--alternate N`` instead times N pairs of
+With ``overlap_updates`` (on in the cpu profile) the critic step and half of the critics' passes run on a second
+thread: their components are timed on that thread, so the split sums both threads' time and "other" (wall time
+minus that sum) can be negative (``--set overlap_updates=false`` gives the serial split). ``--alternate N`` instead times N pairs of
 blocks of ``--steps`` env steps on one trainer, the update serial and then overlapped (``overlap_updates``
 trains bit for bit the same, so one trainer serves both and the machine's drift hits both alike), and prints
 each block and the median ratio.
@@ -165,6 +165,7 @@ def alternate(tr, pairs: int, steps: int) -> None:
     ms = {False: [], True: []}
     for _ in range(pairs):
         for on in (False, True):
+            tr.sync()  # nothing of the other mode's update is still running
             tr._overlap = on
             t0 = _now()
             for _ in range(steps):

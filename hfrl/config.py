@@ -236,13 +236,15 @@ class TrainConfig:
     dtype: str = "float32"
     seed: int = 0
     num_threads: int = 0  # torch.set_num_threads for the run; 0 → leave torch's setting
-    # CPU: run each critic step (backward, AdamW, LR step) on a second thread, beside the actor's update at an
-    # actor step (they touch disjoint state: the actor reads the critics' generated weights from before the
-    # critic step, as in the serial order) and otherwise beside the next env step and the next update's target
-    # (which read only the actor and the target networks), so one run uses two cores. Bit for bit the results of
-    # the serial order (tests/test_trainer.py), hence not part of the config's identity (compare=False, not
-    # hashed). It applies only where that holds — generated critics without a μ̃-shared W (hypernet.SharedHead),
-    # no fresh_critic_weights, eager (compile_agent "none"), CPU — and the update stays serial otherwise.
+    # CPU: one run uses two cores by giving a second thread the work that touches state disjoint from this
+    # thread's: critic 1's forward beside critic 2's (two hypernetworks sharing no tensor); at an actor step the
+    # critic step (backward, AdamW, LR step) and the target critics' Polyak step, beside the actor's update (which
+    # reads the critics' generated weights from before the critic step, as in the serial order) and the next env
+    # step; otherwise critic 1's backward beside critic 2's, then AdamW beside the next env step and the next
+    # update's target (which read only the actor and the target networks). Bit for bit the results of the serial
+    # order (tests/test_trainer.py), hence not part of the config's identity (compare=False, not hashed). It
+    # applies only where that holds — generated critics without a μ̃-shared W (hypernet.SharedHead), no
+    # fresh_critic_weights, eager (compile_agent "none"), CPU — and the update stays serial otherwise.
     overlap_updates: bool = field(default=False, compare=False)
     # ---- fast path (issue 6): all off by default, i.e. the plain float32 path
     autocast: str = "none"  # "none" | "bf16": bfloat16 autocast of the update's forward passes (losses in float32)

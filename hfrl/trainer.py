@@ -27,9 +27,11 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    Polyak-average (τ) all target hypernetworks. With ``model_actor_steps`` K ≥ 1 (not in the paper; a
    short-horizon model-based actor gradient as in MVE / SHAC) the actor instead maximises the K-step return of
    the env's own solver rolled out under π from each sampled field plus γ^K Q there, differentiated through the
-   solver (:meth:`Trainer._model_rollout`). With ``overlap_updates`` (CPU) each critic step runs on a second
-   thread beside the actor step, or beside the next env step and the next update's target, which read no
-   online critic: the same arithmetic in the same order on disjoint state, so the same bits (:meth:`Trainer.sync`);
+   solver (:meth:`Trainer._model_rollout`). With ``overlap_updates`` (CPU) a second thread takes what touches
+   state disjoint from this thread's work: critic 1's forward beside critic 2's; at an actor step the whole
+   critic step and the target critics' Polyak step, beside the actor step and the next env step; otherwise
+   critic 1's backward beside critic 2's, then AdamW beside the next env step and the next update's target. The
+   same arithmetic in the same order, so the same bits (:meth:`Trainer.sync`);
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
    with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
@@ -379,9 +381,10 @@ class Trainer:
         sched.step()
 
     def sync(self) -> None:
-        """Wait for a critic step still running on the second thread (``overlap_updates``: after an update without
-        an actor step it finishes beside the next env step, which reads only the actor). Every method here that
-        reads the critics or their optimiser calls it; call it before reading ``agent``'s critics yourself."""
+        """Wait for a critic job still running on the second thread (``overlap_updates``: the critics' AdamW step,
+        and after an actor step also the target critics' Polyak step, finish beside the next env step, which reads
+        only the actor). Every method here that reads the critics, their targets or their optimiser calls it; call
+        it before reading ``agent``'s or ``target``'s critics yourself."""
         if self._pending is not None:
             job, self._pending = self._pending, None
             job.result()
