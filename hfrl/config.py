@@ -580,9 +580,10 @@ PROFILE_OVERRIDES: Dict[str, Dict[str, Any]] = {
     #   0/4/5 +0.0030, fourier 0/3/6 +0.0024 → 0/4/5 +0.0023; final-test means −0.4795 → −0.4791 (mlp), −0.4802 →
     #   −0.4798 (fourier). `model_actor_steps=5` gives the profile of sessions 29-34. Cases 2-3 keep K = 5
     #   (TRACKING_MODEL_ACTOR_STEPS).
-    # * overlap_updates (session 38): a run alone uses the second core for its critic steps — bit for bit the
-    #   same training, 1.09-1.20 × faster alone (benchmarks/full_run.py --alternate, KAN / MLP / Fourier); the
-    #   process executor turns it off when it runs two or more trainings side by side (one core each).
+    # * overlap_updates (sessions 38-39): a run alone uses the second core for its critic step and half of the
+    #   twin critics' passes — bit for bit the same training, 1.25-1.33 × faster alone (benchmarks/full_run.py
+    #   --alternate; session 38's critic step alone there: 1.09-1.20); runs alone took 13.2-14.0 min (session 39).
+    #   The process executor turns it off when it runs two or more trainings side by side (one core each).
     "cpu": dict(num_envs=64, batch_size=256, gs=1, buffer_size=200_000, total_env_steps=288_000, eval_every=32_000,
                 eval_episodes=10, test_episodes=4, num_threads=1, overlap_updates=True,
                 reward_scale="none", reward_gain=10.0, top_drop=2, n_step=1, obs_norm=False, weight_decay=0.0,

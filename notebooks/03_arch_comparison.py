@@ -95,8 +95,9 @@
 # the 8-image group-averaged actor), which brings a run to ≈ 14–15 min on this VM (issue 4 asks ≤ 15). Over four
 # seeds MLP and Fourier kept most of their gaps (+0.0029, +0.0026) and KAN gave up part of its lead (+0.0038 →
 # +0.0029), none of them worse than LQR beyond 2 SE at any μ. `-p overrides '{"model_actor_steps": 5}'` reruns the K = 5 profile.
-# A run trained alone uses both cores (`overlap_updates`, session 38): each critic step runs on a second thread,
-# bit for bit the same training, 1.09–1.20 × faster. With `workers` ≥ 2 the runs go side by side, one core each.
+# A run trained alone uses both cores (`overlap_updates`, sessions 38–39): the critic step and half of the twin
+# critics' passes run on a second thread, bit for bit the same training, 1.25–1.33 × faster. With `workers` ≥ 2
+# the runs go side by side, one core each.
 # The paper columns of the table are its GS 2 runs where it has no run at our GS.
 #
 # `overrides` runs the whole comparison under a variant of the profile: extra `TrainConfig` fields for every

@@ -941,12 +941,13 @@ def _spy_backward_threads(monkeypatch):
 
 
 # the cpu profile's path (equivariant actor over D4, 2 model steps) on the smoke profile's sizes
-@pytest.mark.parametrize("encoder,gs", [("mlp", 1), ("kan", 1), ("fourier", 2)])
-def test_overlap_updates_trains_bit_for_bit_like_the_serial_update(tmp_path, monkeypatch, encoder, gs):
+@pytest.mark.parametrize("encoder,gs,critic", [("mlp", 1, "tqc"), ("kan", 1, "tqc"), ("fourier", 2, "tqc"),
+                                               ("mlp", 1, "td3")])
+def test_overlap_updates_trains_bit_for_bit_like_the_serial_update(tmp_path, monkeypatch, encoder, gs, critic):
     names = _spy_critic_steps(monkeypatch)
     passes = _spy_backward_threads(monkeypatch)
-    kw = dict(encoder=encoder, gs=gs, symmetry="equivariant", mu_flip=True, obs_norm=False, model_actor_steps=2,
-              agent_kwargs={**SMALLEST, "critic_hidden_layers": 2})
+    kw = dict(encoder=encoder, gs=gs, critic=critic, symmetry="equivariant", mu_flip=True, obs_norm=False,
+              model_actor_steps=2, agent_kwargs={**SMALLEST, "critic_hidden_layers": 2})
     res = {}
     for on in (False, True):
         names.clear()
