@@ -12,9 +12,9 @@ compiled forward passes, shows as "other" (the first warm-up updates pay the com
 With ``overlap_updates`` (on in the cpu profile) the critic step and half of the critics' passes run on a second
 thread: their components are timed on that thread, so the split sums both threads' time and "other" (wall time
 minus that sum) can be negative (``--set overlap_updates=false`` gives the serial split). ``--alternate N``
-instead times N pairs of blocks of ``--steps`` env steps on one trainer, the update serial and then overlapped (``overlap_updates``
-trains bit for bit the same, so one trainer serves both and the machine's drift hits both alike), and prints
-each block and the median ratio.
+instead times N pairs of blocks of ``--steps`` env steps on one trainer, the update serial and then overlapped
+(``overlap_updates`` trains bit for bit the same, so one trainer serves both and the machine's drift hits both
+alike), and prints each block and the median ratio.
 
 ``--torch-profile K`` then runs K more env steps under ``torch.profiler`` (CPU, and CUDA kernels on a GPU)
 and prints the operators with the largest self time — the op-level view behind the component split;
