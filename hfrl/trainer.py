@@ -413,6 +413,16 @@ class Trainer:
 
         return _second_thread().submit(job)
 
+    def _side_by_side(self, there, here):
+        """``there()`` on the second thread beside ``here()`` on this one; returns (``there()``, ``here()``) once
+        both have finished (an error of either is raised only after the second thread's job is done)."""
+        first = self._in_second(there)
+        try:
+            mine = here()
+        finally:
+            theirs = first.result()
+        return theirs, mine
+
     def _twin_forward(self, o, act, mu):
         """``overlap_updates``: the online critics' weights and quantiles, critic 1's on the second thread beside
         critic 2's here — the same arithmetic as ``critic_weights`` + ``q_values``, on two hypernetworks that share
@@ -424,11 +434,7 @@ class Trainer:
             w = agent.critic_hypers[c](self.mu_all)
             return w, agent.critic_q(c, o, act, mu, w, groups=g)
 
-        first = self._in_second(one, 0)
-        try:
-            w2, q2 = one(1)
-        finally:  # the job has finished (or raised) before anything else runs
-            w1, q1 = first.result()
+        (w1, q1), (w2, q2) = self._side_by_side(lambda: one(0), lambda: one(1))
         return [w1, w2], (q1, q2)
 
     def _twin_critic_step(self, loss_c, q_parts) -> concurrent.futures.Future:
@@ -438,11 +444,8 @@ class Trainer:
         critics' graphs share no tensor — then AdamW and the LR step as a second-thread job, returned (pending)."""
         self.opt_critic.zero_grad(set_to_none=True)
         grads = torch.autograd.grad(loss_c, q_parts)
-        first = self._in_second(torch.autograd.backward, q_parts[0], grads[0])
-        try:
-            torch.autograd.backward(q_parts[1], grads[1])
-        finally:
-            first.result()
+        self._side_by_side(lambda: torch.autograd.backward(q_parts[0], grads[0]),
+                           lambda: torch.autograd.backward(q_parts[1], grads[1]))
         return self._in_second(self._step, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
 
     def critic_rewards(self, reward_n: torch.Tensor, mu: Optional[torch.Tensor] = None) -> torch.Tensor:
