@@ -25,8 +25,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hfrl.config import make_config  # noqa: E402
-from hfrl.trainer import Trainer  # noqa: E402
+from hfrl.experiments.profiles import make_config  # noqa: E402
+from hfrl.training.trainer import Trainer  # noqa: E402
 
 
 def main():

@@ -26,8 +26,8 @@ import time
 
 import torch
 
-from hfrl.hypernet import build_agent
-from hfrl.trainer import load_trained
+from hfrl.agents.hypernet import build_agent
+from hfrl.experiments.runner import load_trained
 
 NEARLY_PLAIN = dict(critic_mu_dependent_init=0.01, critic_mu_input=True, critic_scale_heads=False)
 VARIANTS = {

@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from hfrl.env import KSControlEnv
+from hfrl.physics.env import KSControlEnv
 
 
 def main():

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from hfrl.env import MU_TRAIN, measure_throughput, periodic_gaussian_actuators
+from hfrl.physics.env import MU_TRAIN, measure_throughput, periodic_gaussian_actuators
 
 
 def numpy_loop_throughput(n_envs: int = 8, n_ctrl: int = 50, N: int = 64, L: float = 22.0, h: float = 0.05) -> float:
@@ -72,7 +72,7 @@ def solver_throughput(B: int, n_ctrl: int = 20, device="cpu"):
     """hfrl's bare solver on exponax's terms: ``KuramotoSivashinsky.step_spectral``, unforced, 4 steps of
     dt = 0.05 per control step, no env bookkeeping (no actuators, reward, resets or shadow states) — the
     like-for-like row beside the exponax peer."""
-    from hfrl.ks import KuramotoSivashinsky, random_spectral
+    from hfrl.physics.ks import KuramotoSivashinsky, random_spectral
 
     ks = KuramotoSivashinsky(22.0, 64, 0.05, device=device)
     v = random_spectral(ks, B, generator=torch.Generator(device=ks.device).manual_seed(0))

@@ -1,6 +1,6 @@
 """End-to-end wall clock of the real training loop, split by component.
 
-Runs ``hfrl.trainer.Trainer`` for N vectorised env steps of a profile (after its random phase, so every
+Runs ``hfrl.training.trainer.Trainer`` for N vectorised env steps of a profile (after its random phase, so every
 step includes GS updates) and attributes the time to: env (KS solver + resets), replay (add + sample),
 hypernet (weight generation, online and target), target nets (applying generated actor/critic weights),
 losses (TQC/TD3 targets and losses), backward, optimiser (AdamW + cosine LR + Polyak), other. Timers are
@@ -37,9 +37,10 @@ from collections import defaultdict
 
 import torch
 
-from hfrl import critics, hypernet, replay
-from hfrl.config import make_config
-from hfrl.env import KSControlEnv
+from hfrl.agents import critics, hypernet
+from hfrl.experiments.profiles import make_config
+from hfrl.physics.env import KSControlEnv
+from hfrl.training import replay
 
 TIMES = defaultdict(float)
 _LOCAL = threading.local()  # per-thread timer stack: with overlap_updates the critic step times on its own thread
@@ -92,7 +93,7 @@ def instrument(inside_losses: bool = True):
             setattr(critics, name, timed("losses", getattr(critics, name)))
     torch.Tensor.backward = timed("backward", torch.Tensor.backward)
     torch.optim.AdamW.step = timed("optimiser", torch.optim.AdamW.step)
-    import hfrl.trainer as T
+    import hfrl.training.trainer as T
 
     T.polyak_update = timed("optimiser", T.polyak_update)
 
@@ -122,7 +123,7 @@ def main():
     if a.device:
         over["device"] = a.device
     cfg = make_config(a.profile, encoder=a.encoder, critic=a.critic, **over)
-    from hfrl.trainer import Trainer
+    from hfrl.training.trainer import Trainer
 
     instrument(inside_losses=cfg.compile_agent == "none")
     tr = Trainer(cfg)
@@ -157,7 +158,7 @@ def main():
 
 def alternate(tr, pairs: int, steps: int) -> None:
     """``pairs`` × (``steps`` env steps serial, ``steps`` overlapped) on one trainer: ms per env step and ratio."""
-    from hfrl.trainer import overlap_blocker
+    from hfrl.training.trainer import overlap_blocker
 
     why = overlap_blocker(tr.cfg, tr.agent, tr.device)
     if why is not None:

@@ -30,8 +30,8 @@ import torch.nn as nn
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hfrl import evaluate  # noqa: E402
-from hfrl.env import KSControlEnv  # noqa: E402
+from hfrl.experiments import evaluation as evaluate  # noqa: E402
+from hfrl.physics.env import KSControlEnv  # noqa: E402
 
 DEFAULTS = dict(steps=6000, gs=1, batch=256, hidden=256, layers=2, out="tanh", rscale=1.0, muscale=0.1, expl=0.1,
                 pn=0.2, lr=3e-4, eps=1e-8, tau=0.005, gamma=0.99, cos=0, seed=0, save="", act="relu")

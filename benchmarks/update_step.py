@@ -38,8 +38,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hfrl.critics import actor_loss, quantile_huber_loss, smoothed_target_action, tqc_target  # noqa: E402
-from hfrl.hypernet import build_agent, count_parameters, polyak_update  # noqa: E402
+from hfrl.agents.critics import actor_loss, quantile_huber_loss, smoothed_target_action, tqc_target  # noqa: E402
+from hfrl.agents.hypernet import build_agent, count_parameters, polyak_update  # noqa: E402
 
 SCALES = {"paper": dict(), "cpu": dict(widths=(64, 128, 256))}
 N_UNIQUE = 19
@@ -205,13 +205,13 @@ def time_optimizers(scale, device, steps=3):
 
 
 def run_trainer(scale, batch, steps, device, sampling="uniform", compile_mode="none"):
-    """The real ``hfrl.trainer.Trainer.update`` (fused AdamW, target weights once per Polyak step, replay
+    """The real ``hfrl.training.trainer.Trainer.update`` (fused AdamW, target weights once per Polyak step, replay
     sampling and normalisation included) on a paper-profile trainer whose buffer was filled by its own random
     phase; reported per update as the mean over whole actor/critic pairs (the two kinds of update differ).
     ``sampling`` is the TrainConfig field: "stratified" batches arrive grouped by μ̃ (no per-batch grouping);
     ``compile_mode`` is ``compile_agent`` (the two warm-up updates pay the compile of both losses)."""
-    from hfrl.config import make_config
-    from hfrl.trainer import Trainer
+    from hfrl.experiments.profiles import make_config
+    from hfrl.training.trainer import Trainer
 
     envs = 1024
     per_env = -(-batch // envs) + 4  # just enough capacity for `batch` n-step windows when updates start

@@ -5,12 +5,12 @@
     python -m hfrl baselines --case 1
     python -m hfrl compare [RUN_DIR ...] [--profile cpu] [--wide [E] [--ensemble]]
 
-``train`` resolves a :class:`hfrl.config.TrainConfig` (profile + options), trains it with
-:func:`hfrl.trainer.train` (resuming a killed run, reusing a completed one) and prints the run folder.
-``evaluate`` re-runs the final test protocol (:func:`hfrl.evaluate.final_test`) on a run's checkpoint and
-rewrites its ``test.json``. ``baselines`` evaluates the classical baselines of :mod:`hfrl.baselines` on the same
+``train`` resolves a :class:`hfrl.training.config.TrainConfig` (profile + options), trains it with
+:func:`hfrl.experiments.runner.train` (resuming a killed run, reusing a completed one) and prints the run folder.
+``evaluate`` re-runs the final test protocol (:func:`hfrl.experiments.evaluation.final_test`) on a run's checkpoint and
+rewrites its ``test.json``. ``baselines`` evaluates the classical baselines of :mod:`hfrl.physics.baselines` on the same
 protocol and prints a table of per-μ mean returns. ``compare`` groups finished runs by the overrides they were
-trained with and compares each variant with LQR on the same test episodes (:func:`hfrl.sweep.compare_runs`).
+trained with and compares each variant with LQR on the same test episodes (:func:`hfrl.experiments.sweep.compare_runs`).
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ def _table(rows, mus):
 
 
 def cmd_train(args) -> int:
-    from .config import make_config
-    from .trainer import train
+    from hfrl.experiments.profiles import make_config
+    from hfrl.experiments.runner import train
 
     kw = _parse_sets(args.set)
     for name in ("encoder", "critic", "gs", "seed", "case", "device"):
@@ -65,7 +65,7 @@ def cmd_train(args) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from .runs import RunLockedError
+    from hfrl.experiments.runs import RunLockedError
 
     try:
         res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
@@ -79,7 +79,7 @@ def cmd_train(args) -> int:
         print(f"final periodic eval: mean {m['eval_mean']:.3f} [min {m['eval_min']:.3f}, max {m['eval_max']:.3f}]"
               f" after {m['env_steps']} env steps, {m['wall_s']:.0f} s", file=sys.stderr)
     if cfg.finetune_iters and res.completed:
-        from .finetune import read_rows
+        from hfrl.experiments.runner import read_finetune_rows as read_rows
 
         rows = read_rows(res.run_dir)
         print(f"then fine-tuned through the solver: validation return {rows[0]['val_return']:.4f} → "
@@ -92,15 +92,15 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from .runs import RunStore
-    from .trainer import load_trained
+    from hfrl.experiments.runner import final_test, load_trained
+    from hfrl.experiments.runs import RunStore
 
     store = RunStore(args.run_dir)
     if not store.is_complete():
         # test.json marks a run complete (train() would then never resume it): only re-test finished runs
         raise SystemExit(f"{args.run_dir} is not a finished run (no test.json); resume it with `python -m hfrl train`")
     tr = load_trained(args.run_dir, device=args.device)
-    test = tr.final_test()
+    test = final_test(tr)
     old = store.read_test() or {}
     if "train_wall_s" in old:
         test["train_wall_s"] = old["train_wall_s"]
@@ -111,7 +111,8 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_baselines(args) -> int:
-    from . import baselines, evaluate
+    from hfrl.experiments import evaluation as evaluate
+    from hfrl.physics import baselines
 
     names = args.only or list(baselines.BASELINES)
     rows, results, mus = [], {}, None
@@ -143,12 +144,12 @@ def _positive_int(text: str) -> int:
 
 
 def cmd_compare(args) -> int:
-    from .plots import table_markdown
-    from .sweep import compare_runs
+    from hfrl.experiments.sweep import compare_runs
+    from hfrl.plots import table_markdown
 
     try:
         if args.wide == 0:  # --wide without a number (E itself must be >= 1)
-            from .evaluate import WIDE_EPISODES
+            from hfrl.experiments.evaluation import WIDE_EPISODES
 
             args.wide = WIDE_EPISODES
         table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z, wide_episodes=args.wide,
@@ -161,7 +162,7 @@ def cmd_compare(args) -> int:
         return 1
     print(table_markdown(table, floatfmt="{:.4f}"))
     if args.csv:
-        from .runs import atomic_write
+        from hfrl.experiments.runs import atomic_write
 
         atomic_write(args.csv, table.to_csv(index=False))
     return 0
@@ -172,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "baselines (paper Algorithm 1; protocol of §2.5).")
     sub = p.add_subparsers(dest="command", required=True)
 
-    from .config import PROFILES, make_config
+    from hfrl.experiments.profiles import PROFILES, make_config
 
     gs_defaults = " / ".join(f"{name} {make_config(name).gs}" for name in PROFILES)
     t = sub.add_parser("train", help="train one configuration (resumes a killed run, reuses a completed one)",
@@ -201,13 +202,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="re-run the final test protocol on a run folder's checkpoint",
-                       description="Load RUN_DIR/checkpoint.pt, run hfrl.evaluate.final_test and rewrite test.json.")
+                       description="Load RUN_DIR/checkpoint.pt, run hfrl.experiments.evaluation.final_test and rewrite test.json.")
     e.add_argument("run_dir", metavar="RUN_DIR", help="a run folder written by `train`")
     e.add_argument("--device", default=None, help="evaluate on this device instead of the run's")
     e.set_defaults(func=cmd_evaluate)
 
     b = sub.add_parser("baselines", help="evaluate uncontrolled / random / LQR baselines on the test protocol",
-                       description="Evaluate the classical baselines of hfrl.baselines with hfrl.evaluate.final_test "
+                       description="Evaluate the classical baselines of hfrl.physics.baselines with hfrl.experiments.evaluation.final_test "
                                    "(the 9 test mu values, fixed seeds) and print per-mu mean returns.")
     b.add_argument("--case", type=int, choices=[1, 2, 3], default=1, help="control case (default: 1)")
     b.add_argument("--episodes", type=int, default=5, help="episodes per test mu (default: 5)")
@@ -220,18 +221,18 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Group finished runs (default: every one in the run store) by policy, critic, "
                                    "case, GS and the fields they override in PROFILE, and print per variant the "
                                    "seeds, test means, and at how many test mu it is worse / level / better than "
-                                   "LQR on the same test episodes (hfrl.sweep.compare_runs).")
+                                   "LQR on the same test episodes (hfrl.experiments.sweep.compare_runs).")
     c.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="finished run folders (default: all in the store)")
     c.add_argument("--profile", default="auto", choices=["auto", "smoke", "cpu", "paper"],
                    help="the profile the overrides are read against (default: auto, as train)")
     c.add_argument("--z", type=float, default=2.0, help="standard errors for worse / better (default: 2)")
     c.add_argument("--wide", nargs="?", type=_positive_int, const=0, default=None, metavar="E",
                    help="pair on the wide test instead of the runs' final test: E fresh initial states per test mu "
-                        "(default E: 64, hfrl.evaluate.WIDE_EPISODES; computed once per run and cached in its "
+                        "(default E: 64, hfrl.experiments.evaluation.WIDE_EPISODES; computed once per run and cached in its "
                         "folder, seconds per run)")
     c.add_argument("--ensemble", action="store_true",
                    help="with --wide: also pair the mean-action ensemble of each variant's seeds with LQR "
-                        "(hfrl.sweep.ensemble_wide_test; what the seeds share, without their scatter; cached "
+                        "(hfrl.experiments.sweep.ensemble_wide_test; what the seeds share, without their scatter; cached "
                         "under runs/ensembles/)")
     c.add_argument("--csv", metavar="FILE", help="also write the table as CSV to FILE")
     c.set_defaults(func=cmd_compare)

@@ -29,7 +29,7 @@ The notebooks in ``notebooks/`` are jupytext percent-format ``.py`` files (the s
    notebook to ``.ipynb`` in a build folder and runs it with ``python -m pytest --nbmake`` under
    ``HFRL_PROFILE=smoke``, in a subprocess with cwd = repo root. nbmake executes the notebook with cwd =
    the folder of the ``.ipynb`` (the build folder), so notebooks must not rely on their cwd: they locate
-   files through :func:`hfrl.config.repo_root` / :func:`hfrl.config.figures_dir`.
+   files through :func:`hfrl.experiments.paths.repo_root` / :func:`hfrl.experiments.paths.figures_dir`.
 """
 
 from __future__ import annotations
@@ -193,7 +193,8 @@ def execute_notebook_smoke(
     slightly lower); on expiry the process group is killed and the run reported as failed. A failing cell makes
     nbmake's pytest exit non-zero, i.e. ``SmokeRun.ok`` is False; the pytest output is in ``.output``.
     """
-    from hfrl.config import PROFILES, repo_root
+    from hfrl.experiments.paths import repo_root
+    from hfrl.experiments.profiles import PROFILES
 
     path = Path(path)
     build_dir = Path(build_dir)

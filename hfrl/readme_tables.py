@@ -106,7 +106,7 @@ def write(readme: Path = ROOT / "README.md", root: Path = ROOT) -> int:
         if lines[a:b] != new:
             lines[a:b] = new
             changed += 1
-    from .runs import atomic_write  # lazily: the check alone needs no torch
+    from hfrl.experiments.runs import atomic_write  # lazily: the check alone needs no torch
 
     atomic_write(readme, "\n".join(lines))
     return changed

@@ -19,9 +19,9 @@
 # $$ y_t + y\,y_x + y_{xx} + y_{xxxx} = \mu\cos(4\pi x/L) + \sum_{i=1}^{8} u_i(t)\,g_i(x), \qquad
 #    g_i(x) = \exp\!\big(-(\mathrm{dist}(x,c_i)/0.8)^2\big). $$
 #
-# `hfrl.ks` integrates it with ETDRK4 (Cox–Matthews; Kassam–Trefethen contour coefficients with 32 points,
+# `hfrl.physics.ks` integrates it with ETDRK4 (Cox–Matthews; Kassam–Trefethen contour coefficients with 32 points,
 # computed in float64 and cast), a Fourier–Galerkin discretisation with $N = 64$ and 3/2-rule de-aliasing,
-# and the forcing inside every ETDRK4 stage. `hfrl.env` wraps it as a batched control environment.
+# and the forcing inside every ETDRK4 stage. `hfrl.physics.env` wraps it as a batched control environment.
 #
 # **Choices where the paper is ambiguous** (all are config fields):
 # * the paper says "solver substep Δt = 0.1 … four substeps … Δt_ctrl = 0.2"; we keep 4 substeps and
@@ -46,9 +46,9 @@ import numpy as np
 import torch
 
 from hfrl import plots
-from hfrl.config import resolve_profile
-from hfrl.env import KSControlEnv, MU_TRAIN, measure_throughput
-from hfrl.ks import KuramotoSivashinsky, attractor_statistics, leading_lyapunov_exponent, random_fields, self_convergence
+from hfrl.experiments.profiles import resolve_profile
+from hfrl.physics.env import KSControlEnv, MU_TRAIN, measure_throughput
+from hfrl.physics.ks import KuramotoSivashinsky, attractor_statistics, leading_lyapunov_exponent, random_fields, self_convergence
 
 profile = resolve_profile(profile)
 size = {

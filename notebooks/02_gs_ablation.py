@@ -37,13 +37,14 @@ total_env_steps = None
 executor = "local"
 workers = 1
 force = False
-wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 
 # %%
 import matplotlib.pyplot as plt
 
-from hfrl import plots, sweep
-from hfrl.config import resolve_profile
+from hfrl import plots
+from hfrl.experiments import sweep
+from hfrl.experiments.profiles import resolve_profile
 from hfrl.paper import TABLE2
 
 profile = resolve_profile(profile)
@@ -109,7 +110,7 @@ if not paired.empty:
 # ### The same pairing on 64 fresh initial states per μ (the wide test)
 # The final test's 4 states per μ (`cpu`) give a rough standard error, so "level" above often means "not
 # resolved". As in notebook 03, the wide test (`sweep.wide_test`, cached in each run folder; seed
-# `hfrl.evaluate.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and pairs
+# `hfrl.experiments.evaluation.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and pairs
 # each GS with LQR on those. The GS = 1 runs are notebook 03's seeds 0 / 1, the same runs as there.
 
 # %%

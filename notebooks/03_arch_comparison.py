@@ -121,14 +121,15 @@ slurm_partition = None
 slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
-wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 0}; figures get a suffix
 
 # %%
 import matplotlib.pyplot as plt
 
-from hfrl import plots, sweep
-from hfrl.config import make_config, resolve_profile
+from hfrl import plots
+from hfrl.experiments import sweep
+from hfrl.experiments.profiles import make_config, resolve_profile
 from hfrl.paper import TABLE3
 
 profile = resolve_profile(profile)
@@ -233,7 +234,7 @@ if not paired.empty:
 # The final test has few initial states per μ (`cpu`: 4), and every policy and seed sees the same ones. Their
 # spread of d = return − LQR's sets the standard error, and with 4 states (3 degrees of freedom) that estimate
 # is itself rough, so "level" above often means "not resolved". The wide test (`sweep.wide_test`, cached in each
-# run folder) plays the same 9 μ from 64 other initial states each (seed `hfrl.evaluate.WIDE_SEED`, used
+# run folder) plays the same 9 μ from 64 other initial states each (seed `hfrl.experiments.evaluation.WIDE_SEED`, used
 # nowhere else) and pairs the policies with LQR on those. The verdict below counts its classes. Left: the
 # final test's pairing; right: the wide test's; whiskers ± 2 SE, so a whisker that stays below 0 is "worse".
 
@@ -250,8 +251,8 @@ if not paired_wide.empty:
 
 # %%
 text = sweep.verdict(table, baselines, paired=paired_wide)
-from hfrl.runs import atomic_write
-from hfrl.config import figures_dir
+from hfrl.experiments.paths import figures_dir
+from hfrl.experiments.runs import atomic_write
 atomic_write(figures_dir() / f"03_verdict_{tag}.md", text + "\n")
 print(text)
 
@@ -364,7 +365,7 @@ print(plots.save_table(sweep.action_value_table(first, **av_steps), f"03_action_
 # the output says how much closer it lies.
 
 # %%
-from hfrl.baselines import LQR
+from hfrl.physics.baselines import LQR
 
 fp_mus = (0.0, 0.075, 0.15, 0.225)
 fp_steps = dict(settle_steps=8, average_steps=4) if profile == "smoke" else {}

@@ -16,7 +16,7 @@
 #
 # *Profile note (session 36):* the `cpu` profile adds a model return to the actor's objective (notebook 03):
 # K = 2 steps in case 1 since session 35 (`model_actor_steps` 2), K = 5 in cases 2–3
-# (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every committed
+# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every committed
 # figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1 (session 35), cases
 # 2–3's were trained in sessions 31–33. The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`;
 # `-p overrides '{"model_actor_steps": 5}'` reruns that profile (every figure name then gets the suffix
@@ -53,15 +53,16 @@ control_from = 500
 executor = "local"
 workers = 1
 force = False
-wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
 overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
 
 # %%
 import matplotlib.pyplot as plt
 import numpy as np
 
-from hfrl import plots, sweep
-from hfrl.config import make_config, resolve_profile
+from hfrl import plots
+from hfrl.experiments import sweep
+from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = int(gs or make_config(profile).gs)

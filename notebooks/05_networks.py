@@ -15,7 +15,7 @@
 # # 05 — Networks: hypernetwork encoders, parameter counts and initialisation
 #
 # This notebook reproduces the network side of *hyperFastRL* (§2.3 "Hypernetwork and its Variants",
-# Appendix A and Appendix B) from the live models in `hfrl.hypernet`:
+# Appendix A and Appendix B) from the live models in `hfrl.agents.hypernet`:
 #
 # 1. **Table 5** — trainable / non-trainable parameters of the three hypernetwork agents (MLP, Fourier, KAN),
 #    ours beside the paper's;
@@ -43,8 +43,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from hfrl import critics, hypernet  # noqa: E402
-from hfrl.config import figures_dir, resolve_profile  # noqa: E402
+from hfrl.agents import critics
+from hfrl.agents import hypernet  # noqa: E402
+from hfrl.experiments.paths import figures_dir
+from hfrl.experiments.profiles import resolve_profile  # noqa: E402
 
 profile = resolve_profile(profile)
 FIG = figures_dir()

@@ -16,7 +16,7 @@
 #
 # *Profile note (session 36):* case 1's committed figures are the current profile's (notebook 03's runs,
 # `model_actor_steps` 2 since session 35; the K = 5 ones are `git show 5ecda6e:figures/07_…`); cases 2–3 keep
-# K = 5 (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current too. The measured numbers in
+# K = 5 (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current too. The measured numbers in
 # the prose below are older, as the next note says; README has the current ones.
 #
 # *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
@@ -27,7 +27,7 @@
 # Notebooks 03 and 06 hold every policy against LQR, the optimal controller of the *linearised* problem. On
 # the nonlinear, saturated problem LQR is not optimal, and the paper gives no optimum to compare with. This
 # notebook computes one from above, for the same initial states: a **planner** that knows the exact model and
-# the initial state (`hfrl.evaluate.planned_returns`, `hfrl.sweep.planned_test`). It is not a policy — it sees
+# the initial state (`hfrl.experiments.evaluation.planned_returns`, `hfrl.experiments.sweep.planned_test`). It is not a policy — it sees
 # the whole future of each episode — but it says how much better than LQR *any* controller could do, and so
 # how much of that room each policy takes.
 #
@@ -63,8 +63,9 @@ force = False
 # %%
 import matplotlib.pyplot as plt
 
-from hfrl import plots, sweep
-from hfrl.config import make_config, resolve_profile
+from hfrl import plots
+from hfrl.experiments import sweep
+from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = make_config(profile).gs

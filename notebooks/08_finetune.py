@@ -17,7 +17,7 @@
 # *Profile note (session 36):* the design measurements quoted in this notebook's prose (sessions 25–26) come
 # from the model-free `cpu` profile of session 28 (`model_actor_steps` 0). The profile now adds a model return
 # to the actor's objective (notebook 03): K = 2 steps in case 1 (since session 35), K = 5 in cases 2–3
-# (`hfrl.config.TRACKING_MODEL_ACTOR_STEPS`). README's tables for all three cases are this notebook's output on
+# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`). README's tables for all three cases are this notebook's output on
 # that profile's runs (case 1 session 36 on notebook 03's seeds 0 / 1, cases 2–3 session 34). The K = 5 case-1
 # figures are `git show 5ecda6e:figures/08_…`; `-p overrides '{"model_actor_steps": 5}'` reruns that profile
 # (every figure name then gets the suffix `_model_actor_steps5`).
@@ -28,7 +28,7 @@
 # asks what the same actor can do when it is handed the *model's* gradient instead — a step the paper does not
 # take, so its results are reported beside, never instead of, the RL results.
 #
-# **The stage** (`hfrl.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed RL run
+# **The stage** (`hfrl.analysis.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed RL run
 # (notebook 03's, from the same cache) and take `finetune_iters` Adam steps (lr `finetune_lr`, gradient norm
 # clipped to 1) on the actor's parameters — the actor hypernetwork, or `concat`'s plain actor — to maximise
 # the undiscounted return of the first `finetune_horizon` control steps, differentiated through the env's own
@@ -59,7 +59,7 @@ finetune_horizon = None  # None → 60 (smoke: 6)
 finetune_lr = 3e-4
 finetune_batch = None  # None → 64 (smoke: 6)
 finetune_late_batch = None  # None → 16 (smoke: 2); 0: the first finetune_horizon steps only
-wide_episodes = None  # None → hfrl.evaluate.WIDE_EPISODES (64; smoke: 2)
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64; smoke: 2)
 overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
 planner = True  # compare with notebook 07's planner (computed here if notebook 07 has not cached it)
 executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
@@ -70,8 +70,10 @@ force = False
 import matplotlib.pyplot as plt
 import pandas as pd
 
-from hfrl import finetune, plots, runs, sweep
-from hfrl.config import figures_dir, make_config, resolve_profile
+from hfrl import plots
+from hfrl.experiments import runner, runs, sweep
+from hfrl.experiments.paths import figures_dir
+from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
@@ -108,7 +110,7 @@ table[["policy", "seed", "status", "test_mean", "train_wall_s"]]
 
 # %%
 fig, ax = plt.subplots(figsize=(7, 4))
-plots.finetune_curves(ax, {e: [finetune.read_rows(runs.run_dir_for(c)) for c in ft_cfgs if c.encoder == e]
+plots.finetune_curves(ax, {e: [runner.read_finetune_rows(runs.run_dir_for(c)) for c in ft_cfgs if c.encoder == e]
                            for e in encoders}, title=f"fine-tuning through the solver, case {case}",
                       ylabel="validation return (" + ("whole episode" if ft["finetune_late_batch"] else
                                                       "first H control steps") + ")")

@@ -1,4 +1,4 @@
-"""Baselines (hfrl.baselines): LQR model vs the KS solver, DARE, closed-loop stability, feed-forward
+"""Baselines (hfrl.physics.baselines): LQR model vs the KS solver, DARE, closed-loop stability, feed-forward
 reachability, and the controllers on the real nonlinear env."""
 
 import math
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.baselines import LQR, RandomActions, Uncontrolled, linear_model, solve_dare, steady_feedforward
-from hfrl.env import MU_TRAIN, KSControlEnv
-from hfrl.evaluate import evaluate_policy
+from hfrl.experiments.evaluation import evaluate_policy
+from hfrl.physics.baselines import LQR, RandomActions, Uncontrolled, linear_model, solve_dare, steady_feedforward
+from hfrl.physics.env import MU_TRAIN, KSControlEnv
 
 
 def _env(case, dtype=torch.float64, n=1, **kw):

@@ -90,8 +90,8 @@ def test_env_soak_reports_no_nonfinite():
 
 
 def test_critic_fit_prints_a_row_per_student(tmp_path):
-    from hfrl.config import make_config
-    from hfrl.trainer import train
+    from hfrl.experiments.profiles import make_config
+    from hfrl.experiments.runner import train
 
     run = tmp_path / "teacher"
     train(make_config("smoke", encoder="mlp", final_test=False), run_dir=run, progress=False)

@@ -24,7 +24,7 @@ def test_help_explains_options(sub, tmp_path):
         for opt in ("--profile", "--encoder", "--gs", "--seed", "--case", "--set", "--force", "--critic"):
             assert opt in r.stdout
         assert "smoke" in r.stdout and "Table 4" in r.stdout
-        from hfrl.config import PROFILES, make_config
+        from hfrl.experiments.profiles import PROFILES, make_config
 
         text = " ".join(r.stdout.split())  # argparse wraps the help
         assert all(f"{name} {make_config(name).gs}" in text for name in PROFILES), text  # --gs's default per profile

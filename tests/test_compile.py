@@ -5,8 +5,9 @@ import pytest
 import torch
 from torch._dynamo.utils import counters
 
-from hfrl.config import ENCODERS, make_config
-from hfrl.trainer import Trainer
+from hfrl.experiments.profiles import make_config
+from hfrl.training.config import ENCODERS
+from hfrl.training.trainer import Trainer
 
 SMALLEST = dict(widths=(4, 8), hidden=8, fourier_features=4, kan_basis=2)
 

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from hfrl.config import PROFILES, TrainConfig, make_config, resolve_profile
+from hfrl.experiments.profiles import PROFILES, make_config, resolve_profile
+from hfrl.training.config import TrainConfig
 
 
 def test_paper_profile_is_table4():

@@ -1,10 +1,10 @@
-"""Tests for hfrl.critics against hand-worked examples (TQC truncation, asymmetric Huber, TD3, n-step)."""
+"""Tests for hfrl.agents.critics against hand-worked examples (TQC truncation, asymmetric Huber, TD3, n-step)."""
 
 import numpy as np
 import pytest
 import torch
 
-from hfrl.critics import (actor_loss, huber, log_cost_actor_loss, nstep_returns, q_from_log_cost, quantile_huber_loss,
+from hfrl.agents.critics import (actor_loss, huber, log_cost_actor_loss, nstep_returns, q_from_log_cost, quantile_huber_loss,
                           smoothed_target_action, td3_loss, td3_target, tqc_target)
 
 

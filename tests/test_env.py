@@ -1,11 +1,11 @@
-"""Control-environment checks (hfrl.env): reward by hand, actuators, termination/reset, soak, seeding."""
+"""Control-environment checks (hfrl.physics.env): reward by hand, actuators, termination/reset, soak, seeding."""
 
 import math
 
 import pytest
 import torch
 
-from hfrl.env import MU_TRAIN, KSControlEnv, periodic_gaussian_actuators
+from hfrl.physics.env import MU_TRAIN, KSControlEnv, periodic_gaussian_actuators
 
 
 def test_reward_matches_hand_computation():

@@ -1,4 +1,4 @@
-"""Evaluation protocol (hfrl.evaluate): fixed initial states, raw returns, termination, test dict, rollouts."""
+"""Evaluation protocol (hfrl.experiments.evaluation): fixed initial states, raw returns, termination, test dict, rollouts."""
 
 import json
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-import hfrl.evaluate as ev
-from hfrl.baselines import LQR, Uncontrolled
-from hfrl.env import MU_TEST, MU_TRAIN, KSControlEnv
-from hfrl.evaluate import evaluate_policy, final_test, periodic_eval, periodic_eval_mu, record_rollout
+import hfrl.experiments.evaluation as ev
+from hfrl.experiments.evaluation import evaluate_policy, final_test, periodic_eval, periodic_eval_mu, record_rollout
+from hfrl.physics.baselines import LQR, Uncontrolled
+from hfrl.physics.env import MU_TEST, MU_TRAIN, KSControlEnv
 
 
 def _capturing(store, action=0.0):

@@ -1,4 +1,4 @@
-"""Fine-tuning through the solver (hfrl.finetune): the objective is the env's own H-step return, a step climbs it,
+"""Fine-tuning through the solver (hfrl.analysis.finetune): the objective is the env's own H-step return, a step climbs it,
 the stage starts from (and reuses) the run without fine-tuning, and a killed fine-tune resumes exactly."""
 
 import math
@@ -6,10 +6,11 @@ import math
 import pytest
 import torch
 
-from hfrl import finetune, runs
-from hfrl.config import make_config
-from hfrl.env import KSControlEnv
-from hfrl.trainer import load_trained, train
+from hfrl.experiments import runs
+from hfrl.experiments.profiles import make_config
+from hfrl.experiments.runner import load_trained, read_finetune_rows, train
+from hfrl.physics.env import KSControlEnv
+from hfrl.training import finetune
 
 SMALLEST = dict(widths=(4, 8), hidden=8, fourier_features=4, kan_basis=2)
 
@@ -35,7 +36,7 @@ def test_objective_is_the_envs_own_return_and_a_step_climbs_it(encoder, case):
     cfg = _cfg(encoder=encoder, case=case, final_test=False)
     tr = load_trained(train(finetune.base_config(cfg), progress=False).run_dir)
     tr.cfg = cfg
-    stage = finetune._Stage(tr, cfg)
+    stage = finetune.FinetuneStage(tr, cfg)
     with torch.no_grad():
         got = stage.objective(123, 6)
     env = KSControlEnv(6, case, seed=0, mu_grid=cfg.mu_grid, episode_steps=cfg.episode_steps, staggered=False,
@@ -66,10 +67,10 @@ def test_late_batch_counts_each_step_after_the_horizon_once_in_expectation():
     H, E = cfg.finetune_horizon, cfg.episode_steps
     tr = load_trained(train(finetune.base_config(cfg), progress=False).run_dir)
     tr.cfg = cfg
-    stage = finetune._Stage(tr, cfg)
+    stage = finetune.FinetuneStage(tr, cfg)
     count = [0] * E
     for t0 in range(1, E):
-        a, b = finetune._window(t0, H, E)
+        a, b = finetune.window(t0, H, E)
         for s in range(a, b):
             count[s] += 1
     assert count == [0] * H + [H] * (E - H)
@@ -99,7 +100,7 @@ def test_late_batch_counts_each_step_after_the_horizon_once_in_expectation():
     assert not train(cfg.replace(final_test=True), run_dir=other, progress=False, stop_after_evals=1).completed
     done = train(cfg.replace(final_test=True), run_dir=other, progress=False)
     strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
-    assert strip(finetune.read_rows(other)) == strip(finetune.read_rows(full.run_dir))
+    assert strip(read_finetune_rows(other)) == strip(read_finetune_rows(full.run_dir))
     assert done.test["returns"] == full.test["returns"]
 
 
@@ -110,7 +111,7 @@ def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
     assert res.completed and not res.cached and res.run_dir != base.run_dir
     assert train(finetune.base_config(cfg), progress=False).cached  # the base was not retrained
     assert res.metrics == base.metrics  # the learning curve is the base run's
-    rows = finetune.read_rows(res.run_dir)
+    rows = read_finetune_rows(res.run_dir)
     assert [r["iteration"] for r in rows] == [0, 2, 4, 6] and all(r["val_return"] < 0 for r in rows)
     assert all(math.isfinite(v) for r in rows for v in r.values()) and rows[0]["grad_norm"] == 0
     assert rows[-1]["val_return"] > rows[0]["val_return"]  # 6 steps of lr 1e-3 on the smoke policy
@@ -123,11 +124,11 @@ def test_finetuned_run_reuses_its_base_and_resumes_exactly(tmp_path):
     # killed after its first row past the start (iteration 2), resumed: the same rows and test as uninterrupted
     other = tmp_path / "killed"
     part = train(cfg, run_dir=other, progress=False, stop_after_evals=1)
-    assert not part.completed and [r["iteration"] for r in finetune.read_rows(other)] == [0, 2]
+    assert not part.completed and [r["iteration"] for r in read_finetune_rows(other)] == [0, 2]
     done = train(cfg, run_dir=other, progress=False)
     assert done.completed
     strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
-    assert strip(finetune.read_rows(other)) == strip(rows)
+    assert strip(read_finetune_rows(other)) == strip(rows)
     assert done.test["returns"] == res.test["returns"]
 
 

@@ -1,4 +1,4 @@
-"""Tests for hfrl.hypernet: Table 5 counts, fan-in-correct init, grouped == naive, API contracts."""
+"""Tests for hfrl.agents.hypernet: Table 5 counts, fan-in-correct init, grouped == naive, API contracts."""
 
 import copy
 import math
@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from hfrl.hypernet import (HyperConfig, GroupedWeights, SNLinear, batch_groups, build_agent, count_parameters, naive_per_sample,
+from hfrl.agents.hypernet import (HyperConfig, GroupedWeights, SNLinear, batch_groups, build_agent, count_parameters, naive_per_sample,
                            polyak_update)
 
 SMALL = dict(widths=(16, 32), blocks_per_stage=1, hidden=32, fourier_features=16, kan_basis=4)
@@ -315,7 +315,7 @@ def _per_sample_reference(hyper, spec, x, mu):
 @pytest.mark.parametrize("critic", ["tqc", "td3"])
 @pytest.mark.parametrize("order", ["shuffled", "grouped"])
 def test_grouped_equals_per_sample_float64(enc, critic, order):
-    from hfrl.hypernet import _groups_for
+    from hfrl.agents.hypernet import _groups_for
 
     torch.manual_seed(2)
     # eval(): a training-mode forward with grad takes one SN power step, which would change later calls
@@ -520,7 +520,7 @@ def test_critic_shared_hidden_shares_w_and_generates_scale_and_shift(enc, rank):
     whole-batch application equals the per-sample reference (which materialises C + U diag(a) Vᵀ per sample),
     on a batch in any order. C is a full-lr (μ̃-shared) parameter for optimiser_groups; the option needs
     generated critics with ≥ 2 hidden layers, and a rank needs it."""
-    from hfrl.hypernet import naive_per_sample, optimiser_groups
+    from hfrl.agents.hypernet import naive_per_sample, optimiser_groups
     kw = dict(hidden=16, widths=(8,), hidden_act="silu", kan_basis=3, critic_hidden_layers=3)
     full, shared = build_agent(enc, **kw), build_agent(enc, critic_shared_hidden=True, critic_hidden_rank=rank, **kw)
     assert shared.config.critic_shared_layers == (1, 2) and full.config.critic_shared_layers == ()
@@ -627,7 +627,7 @@ def test_mu_dependent_lr_groups(enc):
     """optimiser_groups: the head biases (shared by every μ̃) at lr, all other hypernetwork parameters at k·lr;
     Adam's first step moves every entry with a gradient by its group's lr (m̂/√v̂ = sign g), so the μ-dependent
     parameters move k × as far."""
-    from hfrl.hypernet import optimiser_groups
+    from hfrl.agents.hypernet import optimiser_groups
     torch.manual_seed(9)
     agent = build_agent(enc, mu_dependent_lr=0.1, hidden=16, widths=(8, 16))
     groups = optimiser_groups(agent, "actor", 1e-3)

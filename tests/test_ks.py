@@ -1,4 +1,4 @@
-"""Physics checks of the KS solver (hfrl.ks) against independent computations and known facts.
+"""Physics checks of the KS solver (hfrl.physics.ks) against independent computations and known facts.
 
 Reference values: ../shared/reference-facts.md (L = 22 attractor statistics, Lyapunov exponent,
 linear growth rates, fourth-order ETDRK4 with forcing inside the stages).
@@ -11,9 +11,9 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from hfrl.env import periodic_gaussian_actuators
-from hfrl.etdrk4 import etdrk4_coefficients
-from hfrl.ks import KuramotoSivashinsky, leading_lyapunov_exponent, random_fields
+from hfrl.physics.env import periodic_gaussian_actuators
+from hfrl.physics.etdrk4 import etdrk4_coefficients
+from hfrl.physics.ks import KuramotoSivashinsky, leading_lyapunov_exponent, random_fields
 
 L, N = 22.0, 64
 

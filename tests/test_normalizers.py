@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.normalizers import RewardScaler, RunningMeanStd
+from hfrl.training.normalizers import RewardScaler, RunningMeanStd
 
 
 def test_welford_matches_numpy_over_random_batches():

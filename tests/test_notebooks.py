@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from hfrl.config import PROFILES, figures_dir, repo_root, resolve_profile
+from hfrl.experiments.paths import figures_dir, repo_root
+from hfrl.experiments.profiles import PROFILES, resolve_profile
 from hfrl.nbio import execute_notebook_smoke
 
 REPO = repo_root()
@@ -42,7 +43,8 @@ profile = "auto"
 import os
 from pathlib import Path
 
-from hfrl.config import figures_dir, repo_root, resolve_profile
+from hfrl.experiments.paths import figures_dir, repo_root
+from hfrl.experiments.profiles import resolve_profile
 
 assert os.environ["HFRL_PROFILE"] == "smoke"
 assert resolve_profile(profile) == "smoke"
@@ -100,7 +102,7 @@ def test_harness_rejects_unknown_profile(tmp_path: Path):
         execute_notebook_smoke(tmp_path / "x.py", tmp_path / "build", profile="fast")
 
 
-# --- hfrl.config: what every notebook's parameters cell (profile = "auto") relies on -----------------
+# --- hfrl.training.config: what every notebook's parameters cell (profile = "auto") relies on -----------------
 
 
 @pytest.mark.parametrize("profile", ["smoke", "cpu", "paper"])

@@ -8,7 +8,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
-from hfrl import plots, sweep  # noqa: E402
+from hfrl import plots
+from hfrl.experiments import sweep  # noqa: E402
 
 
 def _test(mu, vals):

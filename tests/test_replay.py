@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from hfrl.replay import NStepReplay
+from hfrl.training.replay import NStepReplay
 
 G = 0.9
 

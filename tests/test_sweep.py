@@ -1,4 +1,4 @@
-"""Sweeps (hfrl.sweep): grid expansion, cached execution, failure isolation, submitit's local executor."""
+"""Sweeps (hfrl.experiments.sweep): grid expansion, cached execution, failure isolation, submitit's local executor."""
 
 import os
 
@@ -6,8 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hfrl import runs, sweep
-from hfrl.config import TrainConfig, make_config
+from hfrl.experiments import runs, sweep
+from hfrl.experiments.profiles import make_config
+from hfrl.training.config import TrainConfig
 
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
 
@@ -70,8 +71,8 @@ def test_submitit_local_executor_runs_the_same_code_path(runs_dir):
 
 
 def test_a_requeued_slurm_job_releases_its_run_locks_before_it_is_killed(runs_dir):
-    from hfrl import runs
-    from hfrl.finetune import base_config
+    from hfrl.analysis.finetune import base_config
+    from hfrl.experiments import runs
 
     cfg = make_config("smoke", encoder="concat", finetune_iters=2, finetune_horizon=2, finetune_batch=2, **TINY)
     ft, base = runs.RunStore(runs.run_dir_for(cfg)), runs.RunStore(runs.run_dir_for(base_config(cfg)))
@@ -161,8 +162,8 @@ def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     assert list(av.eps) == chk["eps"] and list(av.true_dQ) == chk["true_dq"] and list(av.critic_dQ) == chk["critic_dq"]
     assert av.state_rms.iloc[0] != sweep.action_value_check(cfg, 0.0, settle_steps=4, horizon=3)["state_rms"]
     # the fixed-point table: each policy's own fixed point, against LQR's (which is 0 apart from itself)
-    from hfrl.baselines import LQR
-    from hfrl.evaluate import fixed_point
+    from hfrl.experiments.evaluation import fixed_point
+    from hfrl.physics.baselines import LQR
     fpt = sweep.fixed_point_table({"concat": cfg}, mus=(0.0, 0.1), baselines={"lqr": LQR().policy_for},
                                   settle_steps=6, average_steps=3)
     assert list(fpt.policy) == ["concat", "lqr"] * 2 and list(fpt.mu) == [0.0, 0.0, 0.1, 0.1]
@@ -204,7 +205,7 @@ def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_
     """``wide_test`` with the run's own episodes and seed reproduces its test.json and LQR's cached test
     exactly (the same protocol); by default it draws WIDE_EPISODES other states per μ; it is cached in the run
     folder (a second call computes nothing), cleared with the run, and pairs with LQR's wide test."""
-    from hfrl import evaluate, runs
+    from hfrl.experiments import evaluation as evaluate, runs
 
     cfg = make_config("smoke", encoder="concat", **TINY)
     with pytest.raises(FileNotFoundError, match="not complete"):
@@ -249,7 +250,7 @@ def test_wide_test_is_the_final_test_protocol_on_more_states_and_is_cached(runs_
 def test_wide_episodes_is_the_notebooks_rule():
     """Notebooks 03 / 06 / 08 size their wide test with it: 2 states per μ on smoke, WIDE_EPISODES otherwise,
     a given number as it is; a bad number is refused by name."""
-    from hfrl import evaluate
+    from hfrl.experiments import evaluation as evaluate
 
     assert sweep.wide_episodes("smoke") == 2
     assert sweep.wide_episodes("cpu") == sweep.wide_episodes("paper") == evaluate.WIDE_EPISODES == 64
@@ -306,7 +307,7 @@ def test_ensemble_wide_test_pairs_with_its_members_and_is_cached(runs_dir, monke
     computes nothing), a changed member result is a new entry; mismatched protocols, incomplete runs and an
     empty list are refused. ``paired_wide_test`` pairs the members' wide tests with LQR's, leaving untrained runs
     out."""
-    from hfrl import evaluate, runs
+    from hfrl.experiments import evaluation as evaluate, runs
 
     cfgs = [make_config("smoke", encoder="concat", seed=s, **TINY) for s in (0, 1)]
     with pytest.raises(FileNotFoundError, match="not complete"):
@@ -363,7 +364,7 @@ def test_planned_test_is_cached_on_the_final_test_states_and_headroom_table_by_h
     """``planned_test`` runs the planner on the run's final-test protocol (its start replays LQR's cached
     test exactly, up to the float64 model), caches under runs/baselines/ (a second call plans nothing), and
     ``headroom_table`` gives gains above LQR and shares of the planner's gain, checked by hand."""
-    from hfrl import evaluate
+    from hfrl.experiments import evaluation as evaluate
 
     cfg = make_config("smoke", encoder="concat", **TINY)
     res = sweep.planned_test(cfg, plan_steps=3, iters=2)
@@ -548,7 +549,7 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
 
 
 def test_side_by_side_processes_train_on_one_core_each_in_the_same_run_folders():
-    from hfrl.sweep import _execution_dicts, config_delta
+    from hfrl.experiments.sweep import _execution_dicts, config_delta
 
     cfgs = [make_config("cpu", encoder="mlp", seed=s) for s in (0, 1)]
     assert all(c.overlap_updates for c in cfgs)  # the cpu profile's run alone uses the second core

@@ -1,12 +1,12 @@
-"""Symmetries of case 1 (hfrl.symmetry): checked against the solver itself, the group structure, the
+"""Symmetries of case 1 (hfrl.training.symmetry): checked against the solver itself, the group structure, the
 equivariant group average, replay augmentation, config validation and the trainer's equivariant policy."""
 
 import pytest
 import torch
 
-from hfrl.config import make_config
-from hfrl.env import KSControlEnv
-from hfrl.symmetry import KSSymmetry
+from hfrl.experiments.profiles import make_config
+from hfrl.physics.env import KSControlEnv
+from hfrl.training.symmetry import KSSymmetry
 
 
 def _one_control_step(env, y, u, mu):
@@ -176,7 +176,7 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
     with pytest.raises(ValueError, match="mu_flip"):
         make_config("cpu", sampling="stratified", mu_flip=True)
     # the profile's shared start (ρ 0.1) is case 1's too; cases 2-3 get the paper's ρ = 1 unless it is given
-    from hfrl.hypernet import make_config as hyper_config
+    from hfrl.agents.hypernet import make_config as hyper_config
     assert make_config("cpu").agent_kwargs["mu_dependent_init"] == 0.1
     for case in (2, 3):
         cfg = make_config("cpu", case=case)
@@ -188,8 +188,8 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
 
 @pytest.mark.parametrize("encoder,mu_flip", [("mlp", False), ("concat", False), ("mlp", True), ("concat", True)])
 def test_equivariant_training_gives_an_equivariant_policy(tmp_path, monkeypatch, encoder, mu_flip):
-    from hfrl import runs
-    from hfrl.trainer import train
+    from hfrl.experiments import runs
+    from hfrl.experiments.runner import train
 
     monkeypatch.setenv(runs.RUNS_ENV_VAR, str(tmp_path))
     torch.set_num_threads(1)

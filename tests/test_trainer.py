@@ -10,9 +10,10 @@ import time
 import pytest
 import torch
 
-from hfrl import runs
-from hfrl.config import make_config
-from hfrl.trainer import Trainer, load_trained, train
+from hfrl.experiments import runs
+from hfrl.experiments.profiles import make_config
+from hfrl.experiments.runner import final_test, load_trained, train
+from hfrl.training.trainer import Trainer
 
 SMALLEST = dict(widths=(4, 8), hidden=8, fourier_features=4, kan_basis=2)
 
@@ -212,8 +213,8 @@ def test_load_trained_reproduces_final_policy(tmp_path):
     res = train(cfg, run_dir=tmp_path / "k", progress=False)
     tr = load_trained(tmp_path / "k")
     assert isinstance(tr, Trainer)
-    t1 = res.trainer.final_test()
-    t2 = tr.final_test()
+    t1 = final_test(res.trainer)
+    t2 = final_test(tr)
     assert t1["per_mu_mean"] == t2["per_mu_mean"]
     assert tr.rb is None  # evaluation only: no replay buffer allocated
     with pytest.raises(RuntimeError, match="replay buffer"):
@@ -379,7 +380,7 @@ def test_fast_path_bf16_autocast_matches_plain_losses_on_a_fixed_batch():
 
 
 def test_compiled_env_step_matches_eager():
-    from hfrl.ks import KuramotoSivashinsky, random_fields
+    from hfrl.physics.ks import KuramotoSivashinsky, random_fields
 
     eager, comp = KuramotoSivashinsky(), KuramotoSivashinsky(compile=True)
     v = eager.to_spectral(random_fields(eager, 16, generator=torch.Generator().manual_seed(0)))
@@ -393,9 +394,9 @@ def test_reward_mu_weight_lqr_divides_each_mus_rewards_by_lqrs_return_there(flip
     """reward_mu_weight="lqr": the critics' rewards at μ are × w(μ) ∝ 1 / |LQR's mean return at μ| (LQR's own
     evaluation below, on the run's env), normalised to mean 1 over the run's μ̃; with mu_flip, μ and −μ share the
     mean of their costs. An unknown value is refused by name."""
-    from hfrl.baselines import LQR
-    from hfrl.evaluate import evaluate_policy
-    from hfrl.trainer import LQR_WEIGHT_SEED
+    from hfrl.experiments.evaluation import evaluate_policy
+    from hfrl.physics.baselines import LQR
+    from hfrl.training.trainer import LQR_WEIGHT_SEED
 
     grid = (-0.2, -0.1, 0.0, 0.1, 0.2) if flip else (0.0, 0.1, 0.2)  # mu_flip needs a symmetric grid
     extra = dict(symmetry="augment", mu_flip=True) if flip else {}
@@ -453,7 +454,7 @@ def test_early_share_ages_follow_each_envs_episodes_and_reach_the_batch():
 
 
 def test_config_hash_ignores_later_fields_at_their_default():
-    from hfrl.runs import config_hash
+    from hfrl.experiments.runs import config_hash
 
     cfg = make_config("smoke")
     d = cfg.to_dict()
@@ -558,7 +559,7 @@ def test_kappa_reaches_the_critic_loss():
     called directly on the same quantiles and targets)."""
     import dataclasses
 
-    from hfrl import critics as C
+    from hfrl.agents import critics as C
 
     cfg = make_config("smoke", encoder="concat")
     tr = Trainer(cfg)
@@ -591,7 +592,7 @@ def test_log_cost_critics_fit_mapped_targets_and_the_actor_minimises_the_log_cos
     from the target networks, the actor loss is the mean over states of log(mean of e^θ over critic 1's atoms)
     at π(s), and a whole run through
     ``train`` stays finite with Q (metrics' q_mean) ≤ c₀."""
-    from hfrl import critics as C
+    from hfrl.agents import critics as C
 
     c0 = 0.05
     res = train(_cfg(encoder="mlp", critic=critic, critic_log_floor=c0, final_test=False), progress=False)
@@ -707,7 +708,7 @@ def _model_return_by_env(tr, y0, mu, K, cw):
     """The K-step model objective rebuilt through the public env: a fresh KSControlEnv holding the sampled
     fields, stepped with the evaluation policy (``Trainer.policy_for``); raw rewards × the critics' factor,
     then critic 1's mean quantile at π(y_K). Returns (per-sample values, the fields after K steps)."""
-    from hfrl.env import KSControlEnv
+    from hfrl.physics.env import KSControlEnv
 
     cfg = tr.cfg
     env = KSControlEnv(y0.shape[0], cfg.case, mu=(mu / tr.env.mu_scale).double(), seed=5, episode_steps=cfg.episode_steps,
@@ -995,7 +996,7 @@ def test_overlap_updates_is_not_part_of_a_runs_identity(tmp_path):
     (dict(encoder="mlp", fresh_critic_weights=True), "fresh_critic_weights"),
 ])
 def test_overlap_updates_stays_serial_where_the_actor_step_reads_the_critic_step(monkeypatch, kw, why):
-    from hfrl.trainer import overlap_blocker
+    from hfrl.training.trainer import overlap_blocker
 
     names = _spy_critic_steps(monkeypatch)
     tr = train(_cfg(overlap_updates=True, final_test=False, **kw), run_dir=None, progress=False).trainer

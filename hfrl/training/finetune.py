@@ -8,7 +8,7 @@ LQR's return at the inner μ that no policy took. This stage hands the actor the
     maximise  J(φ) = E_{μ ∈ grid, y₀} [ Σ_{t < H} r(y_{t+1}, u_t) ],   u_t = π(y_t; θ_π(μ̃; φ)),
 
 the undiscounted return of the first H = ``finetune_horizon`` control steps (the evaluation's own reward,
-unscaled), differentiated through the env's ETDRK4 steps (:meth:`hfrl.env.KSControlEnv.model_rollout`) — the
+unscaled), differentiated through the env's ETDRK4 steps (:meth:`hfrl.physics.env.KSControlEnv.model_rollout`) — the
 analytic policy gradient of differentiable-physics control. Each iteration draws ``finetune_batch`` fresh
 initial states (the env's reset: random field, burn-in) on the training μ grid, every one of them new, so the
 stage sees the test protocol's kind of states and never its states; one Adam step (lr ``finetune_lr``,
@@ -35,18 +35,14 @@ CPU, exactly).
 
 from __future__ import annotations
 
-import csv
-import io
 import random
-import time
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import torch
 
-from . import runs
-from .config import TrainConfig
-from .env import KSControlEnv
-from .hypernet import batch_groups
+from hfrl.agents.hypernet import batch_groups
+from hfrl.physics.env import KSControlEnv
+from hfrl.training.config import TrainConfig
 
 #: Iterations between ``finetune.csv`` rows and checkpoints.
 EVAL_EVERY = 25
@@ -58,7 +54,8 @@ TRAIN_SEED, LATE_SEED, VAL_SEED = 1_000_000, 2_000_000, 999_999
 VAL_EPISODES = 64
 FIELDS = ("iteration", "wall_s", "objective", "grad_norm", "val_return")
 
-__all__ = ["finetune_run", "base_config", "read_rows", "FIELDS", "EVAL_EVERY"]
+__all__ = ["FinetuneStage", "window", "FIELDS", "EVAL_EVERY", "CLIP_NORM", "TRAIN_SEED", "LATE_SEED", "VAL_SEED",
+           "VAL_EPISODES"]
 
 
 def base_config(cfg: TrainConfig) -> TrainConfig:
@@ -68,13 +65,13 @@ def base_config(cfg: TrainConfig) -> TrainConfig:
     return cfg.replace(**d)
 
 
-def _window(t0: int, H: int, E: int) -> Tuple[int, int]:
+def window(t0: int, H: int, E: int) -> Tuple[int, int]:
     """[t₀, t₀ + H) ∩ [H, E): over t₀ = 1 … E − 1 every step s ∈ [H, E) lies in exactly H of these windows."""
     return max(t0, H), min(t0 + H, E)
 
 
-class _Stage:
-    """The fine-tuning state around a loaded :class:`hfrl.trainer.Trainer` (its agent is changed in place)."""
+class FinetuneStage:
+    """The fine-tuning state around a loaded :class:`hfrl.training.trainer.Trainer` (its agent is changed in place)."""
 
     def __init__(self, tr, cfg: TrainConfig):
         self.tr, self.cfg = tr, cfg
@@ -117,10 +114,10 @@ class _Stage:
         return ret * ok * ok0
 
     def late_window(self, iteration: int) -> Tuple[int, int]:
-        """The control steps [a, b) iteration ``iteration``'s late batch counts: :func:`_window` of a t₀ drawn
+        """The control steps [a, b) iteration ``iteration``'s late batch counts: :func:`window` of a t₀ drawn
         uniformly from [1, E − 1] (reproducibly, from LATE_SEED + iteration)."""
         H, E = self.cfg.finetune_horizon, self.cfg.episode_steps
-        return _window(random.Random(LATE_SEED + iteration).randint(1, E - 1), H, E)
+        return window(random.Random(LATE_SEED + iteration).randint(1, E - 1), H, E)
 
     def loss(self) -> torch.Tensor:
         """Minus the iteration's objective: the first H steps' mean return, plus with ``finetune_late_batch`` the
@@ -159,88 +156,3 @@ class _Stage:
     def load_state_dict(self, sd: Dict[str, Any]) -> None:
         self.iteration, self.wall_s = int(sd["iteration"]), float(sd["wall_s"])
         self.opt.load_state_dict(sd["opt"])
-
-
-def _write_rows(store: runs.RunStore, rows: List[Dict[str, float]]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=FIELDS)
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (f"{r[k]:.8g}" if isinstance(r[k], float) else r[k]) for k in FIELDS})
-    runs.atomic_write(store.path / "finetune.csv", buf.getvalue())
-
-
-def read_rows(run_dir) -> List[Dict[str, float]]:
-    """``finetune.csv`` of a fine-tuned run folder as dicts of numbers ([] if there is none)."""
-    path = runs.RunStore(run_dir).path / "finetune.csv"
-    if not path.is_file():
-        return []
-    with path.open() as f:
-        return [{k: (int(v) if k == "iteration" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
-
-
-def finetune_run(cfg: TrainConfig, run_dir=None, progress: bool = True, force: bool = False,
-                 stop_after_rows: Optional[int] = None):
-    """Train (or load) ``base_config(cfg)``, fine-tune its actor ``cfg.finetune_iters`` iterations, run the final
-    test and write the run folder of ``cfg`` (see module docstring). Called by :func:`hfrl.trainer.train` for a
-    config with ``finetune_iters`` > 0, with the same arguments; ``stop_after_rows=k`` returns after k
-    ``finetune.csv`` rows in this call (``completed=False``; tests use it as a kill)."""
-    from .trainer import in_store
-
-    cfg = cfg.validate()
-    return in_store(cfg, run_dir, force, lambda store: _finetune_locked(store, cfg, progress, stop_after_rows))
-
-
-def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_after_rows: Optional[int]):
-    """The body of :func:`finetune_run` once ``in_store`` has locked ``store`` for this process."""
-    from .trainer import RunResult, load_trained, train, write_results
-
-    base = train(base_config(cfg), progress=progress)
-    store.init(cfg)
-    tr = load_trained(base.run_dir)
-    tr.cfg = cfg  # the fine-tuned run's config: checkpoints and the final test carry it
-    stage = _Stage(tr, cfg)
-    ck = store.load_checkpoint(map_location=tr.device)
-    rows: List[Dict[str, float]] = []
-    if ck is not None:
-        tr.load_state_dict(ck, weights_only=True)
-        stage.load_state_dict(ck["finetune"])
-        rows = [r for r in read_rows(store.path) if r["iteration"] <= stage.iteration]  # rows after it: redone
-    tr.agent.train()  # as in training: one spectral-norm power iteration per generating forward
-    if not rows:
-        with torch.no_grad():  # the start row: iteration 0's batch before any step (no steps: grad_norm 0)
-            start = -float(stage.loss())
-        rows = [{"iteration": 0, "wall_s": 0.0, "objective": start, "grad_norm": 0.0, "val_return": stage.validate()}]
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.finetune_iters, initial=stage.iteration, unit="it", dynamic_ncols=True,
-                   desc=f"fine-tune {cfg.encoder} s{cfg.seed} c{cfg.case}")
-    acc, written, t0, wall0 = [], 0, time.perf_counter(), stage.wall_s
-    try:
-        while stage.iteration < cfg.finetune_iters:
-            acc.append(stage.step())
-            stage.wall_s = wall0 + time.perf_counter() - t0
-            if bar is not None:
-                bar.update(1)
-            if stage.iteration % EVAL_EVERY == 0 or stage.iteration == cfg.finetune_iters:
-                rows.append({"iteration": stage.iteration, "wall_s": stage.wall_s,
-                             "objective": sum(a["objective"] for a in acc) / len(acc),
-                             "grad_norm": sum(a["grad_norm"] for a in acc) / len(acc), "val_return": stage.validate()})
-                acc = []
-                if bar is not None:
-                    bar.set_postfix_str(f"val={rows[-1]['val_return']:.4f}", refresh=False)
-                _write_rows(store, rows)
-                store.save_checkpoint({**tr.state_dict(with_buffer=False), "finetune": stage.state_dict()})
-                store.refresh_lock()
-                written += 1
-                if stop_after_rows is not None and written >= stop_after_rows and stage.iteration < cfg.finetune_iters:
-                    return RunResult(store.path, cfg, list(base.metrics), None, completed=False, trainer=tr)
-    finally:
-        if bar is not None:
-            bar.close()
-    store.write_metrics(base.metrics)
-    test = write_results(tr, store, train_wall_s=(base.test or {}).get("train_wall_s", 0.0) + stage.wall_s,
-                         finetune_wall_s=stage.wall_s)
-    return RunResult(store.path, cfg, list(base.metrics), test, completed=True, trainer=tr)

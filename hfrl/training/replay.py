@@ -29,7 +29,7 @@ from typing import Dict, Optional
 
 import torch
 
-from .critics import nstep_returns
+from hfrl.agents.critics import nstep_returns
 
 __all__ = ["NStepReplay"]
 

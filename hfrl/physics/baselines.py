@@ -3,7 +3,7 @@ PDE, the admissible set |u_i| ≤ 1 and the reward r_k; §2.5 evaluation protoco
 
 Every baseline has the same interface as a trained policy::
 
-    policy = controller.policy_for(env)   # env: hfrl.env.KSControlEnv (reads env.mu, env.reference, env.case …)
+    policy = controller.policy_for(env)   # env: hfrl.physics.env.KSControlEnv (reads env.mu, env.reference, env.case …)
     actions = policy(obs)                 # obs (B, N) physical fields → actions (B, 8) on env.device
 
 * :class:`Uncontrolled` — u = 0.
@@ -13,7 +13,7 @@ Every baseline has the same interface as a trained policy::
 LQR derivation
 ==============
 State. The solver state is the real spectral layout v = [a_0 … a_{N/2−1}, b_0 … b_{N/2−1}]
-(:mod:`hfrl.ks`). a_0 (the mean) is pinned by the env (0 in cases 1–2, ``ref_mean`` in case 3) and b_0 ≡ 0, so
+(:mod:`hfrl.physics.ks`). a_0 (the mean) is pinned by the env (0 in cases 1–2, ``ref_mean`` in case 3) and b_0 ≡ 0, so
 the regulated state is the n = N − 2 "active" coordinates x = v_act − v_ref,act (e = y − y_ref in spectral form).
 
 Continuous model. In the layout the controlled PDE (paper §2.1) reads
@@ -82,7 +82,7 @@ measure that on the real nonlinear env. In case 3 at |μ| ≳ 0.2 the optimal ta
 (≈ 1.23 at μ = 0.225) and is saturated; the least-squares feed-forward stays below 1 (max ≈ 0.96 over
 |μ| ≤ 0.25).
 
-Measured (hfrl.evaluate.final_test, seed TEST_SEED, 5 episodes per μ, 250 steps; case 1): uncontrolled −15.3
+Measured (hfrl.experiments.evaluation.final_test, seed TEST_SEED, 5 episodes per μ, 250 steps; case 1): uncontrolled −15.3
 (μ = 0) … −25.5 (μ = −0.25); LQR −0.22 … −0.62 — far better than the paper's trained policies' test returns
 ([−2.8, −0.9], reference-facts). Cases 2 / 3 at μ = 0: uncontrolled −15.8 / −17.2, LQR −0.28 / −0.35.
 """
@@ -96,7 +96,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .ks import KuramotoSivashinsky
+from hfrl.physics.ks import KuramotoSivashinsky
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
 

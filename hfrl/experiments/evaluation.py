@@ -1,12 +1,12 @@
 """Evaluation protocol (issue 4 §2; paper §2.4 "time horizons", §2.5 "Experimental Setup", Figs. 2–4).
 
 A *policy factory* ``policy_for(env) -> policy`` is evaluated, where ``policy(obs (B, N)) -> actions (B, 8)``
-on env.device — the same interface as :mod:`hfrl.baselines`, so every RL result and every baseline go through
+on env.device — the same interface as :mod:`hfrl.physics.baselines`, so every RL result and every baseline go through
 exactly the same code. ``policy_for`` is called once per evaluation, after the reset, so it may read env.mu,
 env.mu_tilde, env.reference, env.case. It must be deterministic for the paper's protocol (trainers pass
 their actor without exploration noise).
 
-* :func:`evaluate_policy` — the core: all episodes in ONE batched :class:`~hfrl.env.KSControlEnv`
+* :func:`evaluate_policy` — the core: all episodes in ONE batched :class:`~hfrl.physics.env.KSControlEnv`
   (num_envs = len(μ) × episodes, μ-major: env i·E + j is episode j of μ_i), ``staggered=False`` and a fixed
   ``seed``, so every policy and baseline sees the same initial states (random 8-mode fields + 100-step
   uncontrolled burn-in, §2.1). Exactly ``episode_steps`` control steps; the episodic return is the sum of the
@@ -23,7 +23,7 @@ their actor without exploration noise).
   :data:`TEST_SEED` / :data:`DENSE_SEED`. Returns a JSON-serialisable dict of plain floats and lists;
   a non-finite return raises ``RuntimeError`` (it never goes into a results file). With
   ``episodes_per_mu=WIDE_EPISODES``, ``seed=WIDE_SEED`` and no dense sweep it is the *wide* test
-  (:func:`hfrl.sweep.wide_test`): the same 9 μ on many fresh initial states, for paired comparisons that can
+  (:func:`hfrl.experiments.sweep.wide_test`): the same 9 μ on many fresh initial states, for paired comparisons that can
   resolve gaps of 10⁻³ (a profile's few test states are shared by every policy and seed).
 * :func:`phase_returns` — the return of each phase of an episode (transient, decay, steady state) per μ, to
   see where one policy gains or loses against another (e.g. against LQR).
@@ -49,8 +49,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .baselines import LQR
-from .env import MU_TEST, MU_TRAIN, KSControlEnv
+from hfrl.physics.baselines import LQR
+from hfrl.physics.env import MU_TEST, MU_TRAIN, KSControlEnv
 
 PolicyFor = Callable[[KSControlEnv], Callable[[torch.Tensor], torch.Tensor]]
 
@@ -62,7 +62,7 @@ TEST_SEED: int = 20250
 DENSE_SEED: int = 20251
 #: seed of the heatmap rollouts
 ROLLOUT_SEED: int = 777
-#: seed and initial states per μ of the wide test (hfrl.sweep.wide_test), apart from every other seed here
+#: seed and initial states per μ of the wide test (hfrl.experiments.sweep.wide_test), apart from every other seed here
 WIDE_SEED: int = 20252
 WIDE_EPISODES: int = 64
 #: dense sweep of the generalisation curve
@@ -121,7 +121,7 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
     "terminated": number of episodes ended by blow-up, "mean", "min", "max", "std": floats over all episodes}``,
     and with ``keep_rewards=True`` also ``"rewards"``: (episode_steps, len(mu), episodes) float64 CPU tensor of
     the per-step rewards (0 after a termination), whose sum over steps is ``returns``.
-    ``env_kwargs`` go to :class:`~hfrl.env.KSControlEnv` (not num_envs, case, mu, device, seed, staggered,
+    ``env_kwargs`` go to :class:`~hfrl.physics.env.KSControlEnv` (not num_envs, case, mu, device, seed, staggered,
     episode_steps).
     """
     _check_policy_for(policy_for)
@@ -212,7 +212,7 @@ def mean_policy(policy_fors: Sequence[PolicyFor]) -> PolicyFor:
     """The equal-weight ensemble of ``policy_fors``: its action is the mean of their actions on the same
     observation (each is in [−1, 1], so the mean is too). Averaging several seeds' policies keeps what they
     share and averages out each seed's own scatter around it, so on the same test states it tells a bias that
-    every seed has from per-seed noise (:func:`hfrl.sweep.ensemble_wide_test`)."""
+    every seed has from per-seed noise (:func:`hfrl.experiments.sweep.ensemble_wide_test`)."""
     fors = list(policy_fors)
     if not fors:
         raise ValueError("policy_fors must hold at least one policy_for, got none")
@@ -260,9 +260,9 @@ def planned_returns(init_for: PolicyFor, *, case: int = 1, mu_values: Sequence[f
     reference for the headroom above LQR. From each initial state of :func:`evaluate_policy` with these
     arguments (the same env, seed and μ-major layout, so the states :func:`final_test` uses by default), the
     first ``plan_steps`` actions are optimised by projected Adam (``lr``, ``iters`` steps, each action clipped
-    back to [−1, 1] after a step) to maximise the episode's return, with :class:`~hfrl.baselines.LQR` acting from
+    back to [−1, 1] after a step) to maximise the episode's return, with :class:`~hfrl.physics.baselines.LQR` acting from
     step ``plan_steps`` on. The gradient is back-propagated through the solver's own ETDRK4 steps in float64
-    (:class:`~hfrl.ks.KuramotoSivashinsky`, FFT backend) over the first ``grad_steps`` control steps (default
+    (:class:`~hfrl.physics.ks.KuramotoSivashinsky`, FFT backend) over the first ``grad_steps`` control steps (default
     ``plan_steps`` + 60: by then LQR holds the flow near its fixed point and the later rewards hardly depend on
     the plan); every iteration scores the whole episode. The plan starts from the actions ``init_for``'s
     controller takes, so the optimum found is local and its gain a lower bound. Each episode keeps its best plan
@@ -550,7 +550,7 @@ def action_value_check(policy_for: PolicyFor, q_fn: Callable[[torch.Tensor, torc
     ``true_dq`` = Q^π(s, a₀ + εd) − Q^π(s, a₀). ``critic_dq`` is the same difference from ``q_fn(obs, actions,
     mu_tilde) -> (n,)`` (the critic's estimate). Both are in the critic's units: raw rewards (per-step scale
     of an ``episode_steps`` episode) × ``reward_factor``. ``direction`` d (unit-normalised): by default from
-    the policy's action towards LQR's (:class:`hfrl.baselines.LQR`) at s, so ε > 0 moves towards LQR.
+    the policy's action towards LQR's (:class:`hfrl.physics.baselines.LQR`) at s, so ε > 0 moves towards LQR.
 
     Returns plain floats and lists: ``mu``, ``eps``, ``true_dq``, ``critic_dq`` (None without ``q_fn``),
     ``q_true`` / ``q_critic`` at a₀, ``offset`` ‖u_LQR(s) − π(s)‖, ``state_rms`` (rms of s − y_ref).

@@ -1,6 +1,6 @@
 """FastTD3/TQC training loop of *hyperFastRL* — paper Algorithm 1 (§2.4), setup §2.5, Table 4.
 
-Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven by :func:`train`):
+Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven by :func:`hfrl.experiments.runner.train`):
 
 1. act: for the first ``random_fraction`` of the budget uniform random actions in [−1, 1]^8; afterwards the
    actor's weights are generated once from the envs' μ̃ (θ_π ← H_φ(μ̃)), u = softsign(π(ŷ; θ_π)) +
@@ -9,8 +9,8 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    ``explore_noise_final`` the std falls linearly to that value over the policy phase), clipped to [−1, 1], where
    ŷ is the Welford z-scored observation;
 2. step all N_env envs (same-step auto-reset, staggered clocks); store the raw transition — with the terminal
-   observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.replay`);
-3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.normalizers`) —
+   observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.training.replay`);
+3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.training.normalizers`) —
    until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
    keeps the actor's effective feedback gain from drifting as the controlled states shrink);
 4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows (with ``early_share`` that share of
@@ -19,7 +19,7 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
    sort, drop the top ``top_drop``) or the TD3 min-target (with ``critic_log_floor`` both on log-costs,
-   :mod:`hfrl.critics`, not in the paper); generate the online critic weights once,
+   :mod:`hfrl.agents.critics`, not in the paper); generate the online critic weights once,
    quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
    (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC; ``"target"``: both
@@ -32,14 +32,14 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
    critic step and the target critics' Polyak step, beside the actor step and the next env step; otherwise
    critic 1's backward beside critic 2's, then AdamW beside the next env step and the next update's target. The
    same arithmetic in the same order, so the same bits (:meth:`Trainer.sync`);
-   With ``symmetry`` other than "none" (case 1, :mod:`hfrl.symmetry`) every sampled transition is first moved by
+   With ``symmetry`` other than "none" (case 1, :mod:`hfrl.training.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
    with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
    is exactly equivariant;
-5. every ``eval_every`` env steps: periodic evaluation (:func:`hfrl.evaluate.periodic_eval`, deterministic
-   actor, the same obs normaliser), a ``metrics.csv`` row and a checkpoint (:mod:`hfrl.runs`).
+5. every ``eval_every`` env steps (:mod:`hfrl.experiments.runner`): periodic evaluation (deterministic
+   actor, the same obs normaliser), a ``metrics.csv`` row and a checkpoint (:mod:`hfrl.experiments.runs`).
 
-After the budget: the final test (:func:`hfrl.evaluate.final_test`) → ``test.json`` and heatmap rollouts.
+After the budget: the final test (:func:`hfrl.experiments.evaluation.final_test`) → ``test.json`` and heatmap rollouts.
 
 Reported returns are always raw env returns; the reward scale only enters the critic target
 (R⁽ⁿ⁾·scale). No host synchronisation in the hot loop except what the env/agent do internally (the env's
@@ -56,23 +56,19 @@ import concurrent.futures
 import contextlib
 import copy
 import threading
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
 import torch
 
-from . import critics as C
-from . import runs
-from .config import TrainConfig
-from .env import KSControlEnv
-from .hypernet import GroupedWeights, HyperAgent, SharedHead, batch_groups, build_agent, optimiser_groups, polyak_update
-from .normalizers import RewardScaler, RunningMeanStd
-from .replay import NStepReplay
-from .symmetry import KSSymmetry
+from hfrl.agents import critics as C
+from hfrl.agents.hypernet import GroupedWeights, HyperAgent, SharedHead, batch_groups, build_agent, optimiser_groups, polyak_update
+from hfrl.physics.env import KSControlEnv
+from hfrl.training.config import TrainConfig
+from hfrl.training.normalizers import RewardScaler, RunningMeanStd
+from hfrl.training.replay import NStepReplay
+from hfrl.training.symmetry import KSSymmetry
 
-__all__ = ["Trainer", "RunResult", "train", "make_policy_for"]
+__all__ = ["Trainer", "make_policy_for"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: initial states of the LQR episodes behind ``reward_mu_weight="lqr"`` (apart from the eval and test seeds)
@@ -143,9 +139,9 @@ def overlap_blocker(cfg: TrainConfig, agent, device: torch.device) -> Optional[s
 
 
 def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional[KSSymmetry] = None):
-    """Deterministic ``policy_for(env)`` of :mod:`hfrl.evaluate`: actor weights generated once for the env's μ̃
+    """Deterministic ``policy_for(env)`` of :mod:`hfrl.experiments.evaluation`: actor weights generated once for the env's μ̃
     (regenerated if the env was reset with other μ), applied to the z-scored observation; averaged over
-    ``symmetry``'s group if given (the equivariant policy of :mod:`hfrl.symmetry`)."""
+    ``symmetry``'s group if given (the equivariant policy of :mod:`hfrl.training.symmetry`)."""
 
     flip = symmetry is not None and symmetry.mu_flip
 
@@ -172,23 +168,6 @@ def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional
     return policy_for
 
 
-@dataclass
-class RunResult:
-    """What :func:`train` returns."""
-
-    run_dir: Path
-    config: TrainConfig
-    metrics: List[Dict[str, Any]]
-    test: Optional[Dict[str, Any]]
-    completed: bool
-    cached: bool = False
-    trainer: Optional["Trainer"] = field(default=None, repr=False)
-
-    @property
-    def final_eval(self) -> Optional[float]:
-        return self.metrics[-1]["eval_mean"] if self.metrics else None
-
-
 class Trainer:
     """All state of one training run (see module docstring)."""
 
@@ -212,7 +191,7 @@ class Trainer:
         if env_hook is not None:
             env_hook(self.env)
         self.obs, _ = self.env.reset(seed=cfg.seed)
-        # the envs' μ̃ never change (hfrl.env keeps μ per env); mu_flip also moves transitions to −μ̃
+        # the envs' μ̃ never change (hfrl.physics.env keeps μ per env); mu_flip also moves transitions to −μ̃
         env_mu = self.env.mu_tilde
         self.mu_all = torch.unique(torch.cat([env_mu, -env_mu]) if cfg.mu_flip else env_mu)
         # sampling="stratified": every env batch_size/num_envs times, envs ordered by μ̃, so the batch arrives
@@ -462,8 +441,8 @@ class Trainer:
     def _mu_weights(self) -> torch.Tensor:
         """``reward_mu_weight="lqr"``: per μ̃ of :attr:`mu_all`, 1 / LQR's mean |return| at that μ over 8 episodes
         (seed :data:`LQR_WEIGHT_SEED`), averaged over ±μ where both are in the run, normalised to mean 1."""
-        from .baselines import LQR
-        from .evaluate import evaluate_policy
+        from hfrl.experiments.evaluation import evaluate_policy
+        from hfrl.physics.baselines import LQR
 
         grid = [float(m) for m in self.cfg.mu_grid]
         res = evaluate_policy(LQR().policy_for, case=self.cfg.case, mu_values=grid, episodes_per_mu=8,
@@ -670,14 +649,12 @@ class Trainer:
             self.acc["actor_loss"] += loss_a.detach().to(torch.float64)
             self.acc["actor_n"] += 1
 
-    # ------------------------------------------------------------------ evaluation
-    def periodic_eval(self) -> Dict[str, Any]:
+    # ------------------------------------------------------------------ evaluation rows
+    def eval_row(self, res: Dict[str, Any]) -> Dict[str, Any]:
+        """The ``metrics.csv`` row of a periodic evaluation ``res`` (:func:`hfrl.experiments.evaluation.periodic_eval`
+        of :meth:`policy_for`) with the training statistics accumulated since the last one; appends it to
+        :attr:`metrics` and resets the accumulators."""
         self.sync()
-        from . import evaluate
-
-        cfg = self.cfg
-        res = evaluate.periodic_eval(self.policy_for(), cfg.case, n_episodes=cfg.eval_episodes, device=self.device,
-                                     episode_steps=cfg.episode_steps, env_kwargs=self.env_kwargs, mu_grid=cfg.mu_grid)
         a = {k: float(v) for k, v in self.acc.items()}  # the once-per-eval host read
         nan = float("nan")
         row = {"n_eval": self.n_evals + 1, "env_steps": self.env_steps, "vector_steps": self.step,
@@ -695,41 +672,12 @@ class Trainer:
         self._reset_accumulators()
         return row
 
-    def final_test(self) -> Dict[str, Any]:
-        self.sync()
-        from . import evaluate
-
-        cfg = self.cfg
-        return evaluate.final_test(self.policy_for(), cfg.case, episodes_per_mu=cfg.test_episodes, device=self.device,
-                                   episode_steps=cfg.episode_steps, env_kwargs=self.env_kwargs)
-
-    def action_value_check(self, mu: float = 0.0, **kw) -> Dict[str, Any]:
-        """:func:`hfrl.evaluate.action_value_check` of this run's policy against its own critics (mean over both
-        critics' quantiles, in the critics' reward units, discount γ)."""
-        from . import evaluate
-
-        self.sync()
+    def q_fn(self, obs, actions, mu_tilde):
+        """Q of (raw obs, actions) at μ̃: the mean over both critics' quantiles, in the critics' reward units."""
         agent = self.agent
+        dt = next(agent.parameters()).dtype
+        return self.q_of(agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt))).mean((0, 2))
 
-        def q_fn(obs, actions, mu_tilde):
-            dt = next(agent.parameters()).dtype
-            return self.q_of(agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt))).mean((0, 2))
-
-        factor = float(self.critic_rewards(torch.ones((), dtype=self.dtype, device=self.device)))
-        return evaluate.action_value_check(self.policy_for(), q_fn, case=self.cfg.case, mu=mu, gamma=self.cfg.gamma,
-                                           reward_factor=factor, device=self.device, episode_steps=self.cfg.episode_steps,
-                                           env_kwargs=self.env_kwargs, **kw)
-
-    def rollouts(self) -> Dict[str, Dict[str, Any]]:
-        self.sync()
-        from . import evaluate
-
-        cfg, out = self.cfg, {}
-        for m in cfg.rollout_mu:
-            out[f"mu_{m:+.4f}"] = evaluate.record_rollout(
-                self.policy_for(), cfg.case, mu=m, T_heat=cfg.rollout_steps, control_from=cfg.rollout_control_from,
-                device=self.device, reward_steps=cfg.episode_steps, env_kwargs=self.env_kwargs)
-        return out
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self, with_buffer: bool = True) -> Dict[str, Any]:
@@ -785,136 +733,3 @@ class Trainer:
         c = sd["counters"]
         self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
         self.n_evals, self.wall_s = int(c["n_evals"]), float(c["wall_s"])
-
-
-def _progress_bar(cfg: TrainConfig, enabled: bool, initial: int):
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=cfg.vector_steps * cfg.num_envs, initial=initial, unit="env-step", unit_scale=True,
-                dynamic_ncols=True, desc=f"{cfg.encoder}/{cfg.critic} gs{cfg.gs} s{cfg.seed} c{cfg.case}")
-
-
-def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_evals: Optional[int] = None,
-          force: bool = False, callback: Optional[Callable[["Trainer", Dict[str, Any]], None]] = None,
-          env_hook: Optional[Callable[[KSControlEnv], None]] = None) -> RunResult:
-    """Train ``cfg`` (Algorithm 1) with results in ``run_dir`` (default :func:`hfrl.runs.run_dir_for`).
-
-    * A completed run (``test.json`` present, same config) is returned from disk (``cached=True``) unless
-      ``force=True``, which deletes the folder's results and retrains.
-    * A folder with a checkpoint resumes from it (the metrics rows after the checkpoint are dropped).
-    * ``stop_after_evals=k`` returns after k periodic evaluations in this call (``completed=False``) — the
-      checkpoint lets a later call resume. ``callback(trainer, row)`` runs after every evaluation's checkpoint
-      (tests raise from it to simulate a kill). ``env_hook(env)`` may modify the training env (tests).
-    * ``cfg.finetune_iters`` > 0: the run of the same config without fine-tuning (trained here if not stored),
-      then :func:`hfrl.finetune.finetune_run` (``stop_after_evals`` then counts its ``finetune.csv`` rows).
-    """
-    cfg = cfg.validate()
-    if cfg.finetune_iters:  # the run of the same config without fine-tuning, then hfrl.finetune
-        from .finetune import finetune_run
-
-        if callback is not None or env_hook is not None:
-            raise ValueError("callback and env_hook apply to RL training; pass them for finetune_iters=0")
-        return finetune_run(cfg, run_dir=run_dir, progress=progress, force=force, stop_after_rows=stop_after_evals)
-    return in_store(cfg, run_dir, force,
-                    lambda store: _train_locked(store, cfg, progress, stop_after_evals, callback, env_hook))
-
-
-def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_after_evals: Optional[int],
-                  callback, env_hook) -> RunResult:
-    """The body of :func:`train` once :func:`in_store` has locked ``store`` for this process."""
-    store.init(cfg)
-    tr = Trainer(cfg, env_hook=env_hook)
-    ck = store.load_checkpoint(map_location=tr.device)
-    if ck is not None and ck.get("buffer") is None:
-        # (retraining would overwrite its metrics.csv; resuming is impossible without the buffer)
-        raise ValueError(f"{store.path} holds a final checkpoint (no replay buffer) but no test.json: training "
-                         f"finished but writing its results was interrupted; pass force=True (--force) to retrain")
-    if ck is not None:
-        tr.load_state_dict(ck)
-        tr.metrics = store.read_metrics()[: tr.n_evals]
-    bar = _progress_bar(cfg, progress, tr.env_steps)
-    evals_here, t0, wall0 = 0, time.perf_counter(), tr.wall_s
-    last_eval = f"{tr.metrics[-1]['eval_mean']:.3f}" if tr.metrics else "n/a"  # a resumed run shows its last eval
-    try:
-        while tr.step < cfg.vector_steps:
-            tr.env_step()
-            tr.wall_s = wall0 + time.perf_counter() - t0
-            if bar is not None:
-                bar.update(cfg.num_envs)
-                if tr.step % 25 == 0 or tr.step == cfg.vector_steps:
-                    bar.set_postfix_str(f"env/s={tr.env_steps / max(tr.wall_s, 1e-9):.0f} "
-                                        f"grad/s={tr.grad_steps / max(tr.wall_s, 1e-9):.1f} eval={last_eval}",
-                                        refresh=False)
-            if tr.step % cfg.eval_every_steps == 0 or tr.step == cfg.vector_steps:
-                row = tr.periodic_eval()
-                last_eval = f"{row['eval_mean']:.3f}"
-                store.write_metrics(tr.metrics)
-                store.save_checkpoint(tr.state_dict())
-                store.refresh_lock()
-                evals_here += 1
-                if callback is not None:
-                    callback(tr, row)
-                if stop_after_evals is not None and evals_here >= stop_after_evals and tr.step < cfg.vector_steps:
-                    return RunResult(store.path, cfg, list(tr.metrics), None, completed=False, trainer=tr)
-    finally:
-        if bar is not None:
-            bar.close()
-    test = write_results(tr, store, train_wall_s=tr.wall_s)
-    store.save_checkpoint(tr.state_dict(with_buffer=False))  # the run is complete: drop the buffer (disk space)
-    return RunResult(store.path, cfg, list(tr.metrics), test, completed=True, trainer=tr)
-
-
-def in_store(cfg: TrainConfig, run_dir, force: bool, body: Callable[[runs.RunStore], RunResult]) -> RunResult:
-    """``body(store)`` on the run's store (``run_dir``, default :func:`hfrl.runs.run_dir_for`), or the stored
-    :class:`RunResult` (``cached=True``) if the run is already complete for ``cfg`` (never with ``force``).
-
-    ``body`` runs with the folder locked for this process (:meth:`hfrl.runs.RunStore.lock`;
-    :class:`hfrl.runs.RunLockedError` if another process is training it) and, with ``force``, cleared first;
-    the lock is released when it returns or raises."""
-    store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
-
-    def stored():
-        return RunResult(store.path, cfg, store.read_metrics(), store.read_test(), completed=True, cached=True)
-
-    if not force and store.is_complete_for(cfg):
-        return stored()
-    store.lock()
-    try:
-        if force:
-            store.clear()
-        elif store.is_complete_for(cfg):  # finished by another process between the check and the lock
-            return stored()
-        return body(store)
-    finally:
-        store.unlock()
-
-
-def write_results(tr: Trainer, store: runs.RunStore, **extra) -> Dict[str, Any]:
-    """The final test of ``tr``'s policy (if ``tr.cfg.final_test``) with the ``extra`` entries, and its heatmap
-    rollouts, written to ``store``; ``test.json`` last, as it marks the run complete. Returns the test dict."""
-    test = tr.final_test() if tr.cfg.final_test else {"final_test": False}
-    test.update(extra)
-    for name, arrays in (tr.rollouts().items() if tr.cfg.final_test else ()):
-        store.write_rollout(name, arrays)
-    store.write_test(test)
-    return test
-
-
-def load_trained(run_dir, device: Optional[str] = None) -> Trainer:
-    """A Trainer holding a run's final (or latest) agent and obs normaliser, for re-evaluation (no replay
-    buffer is allocated: it cannot continue training)."""
-    store = runs.RunStore(run_dir)
-    cfg = store.read_config()
-    if cfg is None:
-        raise FileNotFoundError(f"{run_dir} has no config.json (not a run folder)")
-    if device is not None:
-        cfg = cfg.replace(device=device)
-    tr = Trainer(cfg, replay=False)
-    ck = store.load_checkpoint(map_location=tr.device)
-    if ck is None:
-        raise FileNotFoundError(f"{run_dir} has no checkpoint.pt")
-    ck["config"] = cfg.to_dict()
-    tr.load_state_dict(ck, weights_only=True)
-    return tr

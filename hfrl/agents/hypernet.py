@@ -62,7 +62,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .paper import TABLE5
+from hfrl.paper import TABLE5
 
 ENCODERS = ("mlp", "fourier", "kan", "concat")
 PLAIN_PARTS = ("none", "actor", "critics")
@@ -725,7 +725,7 @@ class _Groups:
 
     def apply(self, x: torch.Tensor, fns: List[Callable[[torch.Tensor, int], torch.Tensor]]):
         """Each ``fn(rows, g)`` on group g's rows of x: (B, in), or (k, B, in) for k images of one batch (the
-        symmetry group's, :meth:`hfrl.symmetry.KSSymmetry.average`), whose k·n rows of a group go through one
+        symmetry group's, :meth:`hfrl.training.symmetry.KSSymmetry.average`), whose k·n rows of a group go through one
         call — one GEMM per layer and group instead of k. A ``fn`` marked ``layerwise`` instead takes the whole
         (k, B, in) batch in group order and this grouping, and returns (k, B, out) (:func:`_layerwise_fn`)."""
         xk = x if x.dim() == 3 else x[None]
@@ -935,7 +935,7 @@ class HyperAgent(nn.Module):
 
     # generated-network evaluation
     # ``groups`` (all three): the batch's grouping from :func:`batch_groups` (see :func:`apply_generated`);
-    # ``act`` also takes obs (k, B, obs_dim), k images of one batch (hfrl.symmetry), and returns (k, B, act_dim)
+    # ``act`` also takes obs (k, B, obs_dim), k images of one batch (hfrl.training.symmetry), and returns (k, B, act_dim)
     def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None, groups=None) -> torch.Tensor:
         cfg = self.config
         _check_batch("obs", obs, cfg.obs_dim, images=True)

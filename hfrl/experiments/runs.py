@@ -5,8 +5,8 @@ Layout of ``<runs root>/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/``:
 * ``config.json`` — ``{"config": TrainConfig.to_dict(), "hash", "hfrl_version", "git_commit", "torch_version",
   "device_name", "created"}``. The hash covers the config only, so the same config maps to the same folder.
 * ``metrics.csv`` — one row per periodic evaluation (:data:`METRIC_FIELDS`).
-* ``checkpoint.pt`` — everything for an exact resume (see :mod:`hfrl.trainer`), written after every eval.
-* ``test.json`` — the final test (:func:`hfrl.evaluate.final_test`); its presence marks a completed run.
+* ``checkpoint.pt`` — everything for an exact resume (see :mod:`hfrl.training.trainer`), written after every eval.
+* ``test.json`` — the final test (:func:`hfrl.experiments.evaluation.final_test`); its presence marks a completed run.
 * ``rollouts/`` — heatmap rollouts (``mu_<μ>.npz``).
 * ``.lock`` — only while a process trains the run: its host and pid (:meth:`RunStore.lock`). A second process
   asked to train the same config (another notebook, sweep worker or shell) is refused with
@@ -36,7 +36,8 @@ from typing import Any, Dict, List, Optional
 
 import torch
 
-from .config import TrainConfig, repo_root
+from hfrl.experiments.paths import repo_root
+from hfrl.training.config import TrainConfig
 
 __all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "config_hash", "run_name", "run_dir_for", "atomic_write",
            "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError", "LOCK_STALE_S"]
@@ -308,7 +309,7 @@ class RunStore:
             return f"belongs to a different config (hash {config_hash(old)} != {config_hash(cfg)})"
         if meta.get("hash") != config_hash(cfg):
             return (f"was written by an hfrl whose results differ for the same config (stored hash "
-                    f"{meta.get('hash')}, now {config_hash(cfg)}; see hfrl.runs.RESULTS_VERSION)")
+                    f"{meta.get('hash')}, now {config_hash(cfg)}; see hfrl.experiments.runs.RESULTS_VERSION)")
         return None
 
     def init(self, cfg: TrainConfig) -> None:
@@ -326,7 +327,7 @@ class RunStore:
             atomic_write(self.config_path, json.dumps(meta, indent=2, sort_keys=True))
 
     def wide_test_path(self, episodes_per_mu: int, seed: int) -> Path:
-        """Where :func:`hfrl.sweep.wide_test` caches the run's test on ``episodes_per_mu`` states per μ."""
+        """Where :func:`hfrl.experiments.sweep.wide_test` caches the run's test on ``episodes_per_mu`` states per μ."""
         return self.path / f"wide_test_E{int(episodes_per_mu)}_s{int(seed)}.json"
 
     def clear(self) -> None:
@@ -398,6 +399,6 @@ class RunStore:
 
 
 def _version() -> str:
-    from . import __version__
+    from hfrl import __version__
 
     return __version__

@@ -5,7 +5,7 @@ the three cases of §3.3) — locally or on SLURM through submitit.
     table = run_sweep(configs, executor="local")          # trains what is not complete yet, then tabulates
     table = run_sweep(configs, executor="slurm", slurm=dict(partition="gpu", gpus_per_node=1, timeout_min=240))
 
-* Every config maps to one run folder (:func:`hfrl.runs.run_dir_for`, a hash of the full config); a run whose
+* Every config maps to one run folder (:func:`hfrl.experiments.runs.run_dir_for`, a hash of the full config); a run whose
   ``test.json`` exists with an identical config is reused, a run with a checkpoint resumes from it. So
   re-running a notebook is free, and a preempted/timed-out SLURM job that is requeued continues where it was.
 * Executors: ``"local"`` (in this process, sequential), ``"process"`` (a process pool of ``workers``),
@@ -30,9 +30,11 @@ from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import numpy as np
+import torch
 
-from . import runs
-from .config import TrainConfig, make_config
+from hfrl.experiments import runs
+from hfrl.experiments.profiles import make_config
+from hfrl.training.config import TrainConfig
 
 EXECUTORS = ("local", "process", "submitit-local", "slurm")
 _SLURM_KEYS = {"partition", "gpus_per_node", "timeout_min", "array_parallelism", "cpus_per_task", "mem_gb",
@@ -55,7 +57,7 @@ def expand_grid(profile: str = "auto", grid: Optional[Mapping[str, Sequence[Any]
 # ---------------------------------------------------------------------------------------------- one run
 def _run_one(cfg_dict: Dict[str, Any], force: bool = False, progress: bool = False) -> Dict[str, Any]:
     """Train one config (resuming / reusing its folder). Never raises: failures come back as a record."""
-    from .trainer import train
+    from hfrl.experiments.runner import train
 
     cfg = TrainConfig.from_dict(cfg_dict)
     run_dir = runs.run_dir_for(cfg)
@@ -79,7 +81,7 @@ class _CheckpointableRun:
     def checkpoint(self, cfg_dict, force=False):
         import submitit
 
-        from .finetune import base_config
+        from hfrl.analysis.finetune import base_config
 
         # this job is about to be killed, and the requeued one may start on another node: release its run
         # locks (the fine-tune's and its base run's) so that the requeued job can take them at once
@@ -194,7 +196,7 @@ def _tick(bar, record):
 def policy_label(cfg: TrainConfig) -> str:
     """Table/legend name of a run's policy: the encoder ("mlp", …, "concat"), or for the ``plain_part``
     ablation which part is concat's plain MLP ("mlp actor + plain critics", "plain actor + mlp critics"); a run
-    fine-tuned through the solver (``finetune_iters`` > 0, :mod:`hfrl.finetune`) gets " + fine-tune"."""
+    fine-tuned through the solver (``finetune_iters`` > 0, :mod:`hfrl.analysis.finetune`) gets " + fine-tune"."""
     part = cfg.agent_kwargs.get("plain_part", "none")
     name = {"critics": f"{cfg.encoder} actor + plain critics", "actor": f"plain actor + {cfg.encoder} critics"}.get(
         part, cfg.encoder)
@@ -268,8 +270,8 @@ def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "
     """``final_test`` results of the classical baselines on exactly the protocol a run of ``cfg`` is tested
     with (case, episodes per μ, episode length, env settings, seeds, dense sweep), cached as JSON under
     ``runs/baselines/``."""
-    from .baselines import BASELINES
-    from .evaluate import final_test
+    from hfrl.experiments.evaluation import final_test
+    from hfrl.physics.baselines import BASELINES
 
     key = _protocol_key(cfg)
     out = {}
@@ -286,17 +288,17 @@ def baseline_results(cfg: TrainConfig, names: Sequence[str] = ("uncontrolled", "
 def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Optional[int] = None,
               seed: Optional[int] = None, force: bool = False, run_dir: Optional[Any] = None) -> Dict[str, Any]:
     """The final test's 9 μ on many more initial states than the run's ``test_episodes``: ``episodes_per_mu``
-    fresh states per μ (default :data:`hfrl.evaluate.WIDE_EPISODES`, 64) from ``seed`` (default
-    :data:`hfrl.evaluate.WIDE_SEED`, apart from the training, evaluation and test seeds), no dense sweep. For
+    fresh states per μ (default :data:`hfrl.experiments.evaluation.WIDE_EPISODES`, 64) from ``seed`` (default
+    :data:`hfrl.experiments.evaluation.WIDE_SEED`, apart from the training, evaluation and test seeds), no dense sweep. For
     the run's final policy (``"trained"``, the run must be complete) or a baseline (``"lqr"`` …), on the run's
-    env settings and episode length; a :func:`hfrl.evaluate.final_test` dict, cached as JSON in the run folder
+    env settings and episode length; a :func:`hfrl.experiments.evaluation.final_test` dict, cached as JSON in the run folder
     (``run_dir``, default the store's folder of ``cfg``; baselines: under ``runs/baselines/``).
     :func:`paired_lqr_gaps` takes it like a ``test.json``.
 
     Why: a profile's few test states per μ (``cpu``: 4) are the same for every policy and seed, so pairing on
     them cannot resolve the 10⁻³ gaps left between the policies and LQR. On 4 states `concat` at exploration
     0.5 looked level with LQR at 8 of 9 μ; on 64 it is worse beyond 2 SE at 5 (README, session 17)."""
-    from .baselines import BASELINES
+    from hfrl.physics.baselines import BASELINES
 
     E, s = _wide_size(episodes_per_mu, seed)
     if policy == "trained":
@@ -313,9 +315,9 @@ def wide_test(cfg: TrainConfig, policy: str = "trained", episodes_per_mu: Option
 
 
 def _wide_size(episodes_per_mu: Optional[int], seed: Optional[int]) -> tuple:
-    """``(E, s)`` of a wide test: ``episodes_per_mu`` (default :data:`hfrl.evaluate.WIDE_EPISODES`) and ``seed``
-    (default :data:`hfrl.evaluate.WIDE_SEED`), each checked by name."""
-    from .evaluate import WIDE_EPISODES, WIDE_SEED, _check_int
+    """``(E, s)`` of a wide test: ``episodes_per_mu`` (default :data:`hfrl.experiments.evaluation.WIDE_EPISODES`) and ``seed``
+    (default :data:`hfrl.experiments.evaluation.WIDE_SEED`), each checked by name."""
+    from hfrl.experiments.evaluation import WIDE_EPISODES, WIDE_SEED, _check_int
 
     return (_check_int("episodes_per_mu", WIDE_EPISODES if episodes_per_mu is None else episodes_per_mu),
             _check_int("seed", WIDE_SEED if seed is None else seed, lo=0))
@@ -324,7 +326,7 @@ def _wide_size(episodes_per_mu: Optional[int], seed: Optional[int]) -> tuple:
 def _wide_final_test(policy_for, cfg: TrainConfig, E: int, s: int) -> Dict[str, Any]:
     """The wide test's protocol: ``final_test`` on ``cfg``'s case, episode length and env settings, ``E`` states
     per μ from seed ``s``, no dense sweep, on CPU."""
-    from .evaluate import final_test
+    from hfrl.experiments.evaluation import final_test
 
     return final_test(policy_for, cfg.case, episodes_per_mu=E, dense_mu=None, seed=s, episode_steps=cfg.episode_steps,
                       env_kwargs=cfg.env_settings, device="cpu")
@@ -332,14 +334,14 @@ def _wide_final_test(policy_for, cfg: TrainConfig, E: int, s: int) -> Dict[str, 
 
 def ensemble_wide_test(cfgs: Sequence[TrainConfig], episodes_per_mu: Optional[int] = None, seed: Optional[int] = None,
                        force: bool = False, run_dirs: Optional[Sequence[Any]] = None) -> Dict[str, Any]:
-    """:func:`wide_test` of the mean-action ensemble (:func:`hfrl.evaluate.mean_policy`) of the completed runs
+    """:func:`wide_test` of the mean-action ensemble (:func:`hfrl.experiments.evaluation.mean_policy`) of the completed runs
     of ``cfgs`` — typically one encoder's seeds — on the same states, so it pairs with LQR's and each member's
     wide test. Against the members' own gaps it splits a policy's loss to LQR into what every seed shares (the
     ensemble keeps it) and each seed's scatter (averaged out). The runs must share case, episode length and env
     settings. ``run_dirs`` (one per config) gives the members' folders, default the store's folder of each.
     Cached under ``runs/ensembles/``, keyed by the members' folders and test results, so a retrained member is a
     new ensemble; the result lists its ``members``."""
-    from .evaluate import mean_policy
+    from hfrl.experiments.evaluation import mean_policy
 
     cfgs = _one_protocol(cfgs, "cfgs")
     E, s = _wide_size(episodes_per_mu, seed)
@@ -394,8 +396,8 @@ def paired_wide_test(groups: Mapping[str, Sequence[TrainConfig]], episodes_per_m
 
 def wide_episodes(profile: str, episodes_per_mu: Optional[int] = None) -> int:
     """Initial states per μ of a notebook's wide test: ``episodes_per_mu`` when given (an int ≥ 1), else 2 on the
-    ``smoke`` profile (it checks mechanics, not gaps) and :data:`hfrl.evaluate.WIDE_EPISODES` (64) otherwise."""
-    from .evaluate import WIDE_EPISODES, _check_int
+    ``smoke`` profile (it checks mechanics, not gaps) and :data:`hfrl.experiments.evaluation.WIDE_EPISODES` (64) otherwise."""
+    from hfrl.experiments.evaluation import WIDE_EPISODES, _check_int
 
     if episodes_per_mu is not None:
         return _check_int("episodes_per_mu", episodes_per_mu)
@@ -442,9 +444,9 @@ def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tup
     (as ``papermill -p overrides '{"model_actor_steps": 5}'`` passes it). The suffix is "_" + the sorted
     ``field`` + value pairs with everything but letters, digits, ".", "-" and "_" dropped, e.g.
     ``{"model_actor_steps": 5}`` → ``"_model_actor_steps5"``, so a variant's figures never overwrite the
-    profile's; fields that do not change results (:data:`hfrl.runs.HASH_EXCLUDE`) add nothing. Fields in
+    profile's; fields that do not change results (:data:`hfrl.experiments.runs.HASH_EXCLUDE`) add nothing. Fields in
     ``reserved`` (those the notebook sets itself: its grid and case) are refused by name; unknown fields are
-    refused later by :func:`hfrl.config.make_config`. Returns ``(dict, suffix)``."""
+    refused later by :func:`hfrl.experiments.profiles.make_config`. Returns ``(dict, suffix)``."""
     import re
 
     if overrides is None or overrides == "":
@@ -468,13 +470,13 @@ def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tup
 
 def planned_test(cfg: TrainConfig, init: str = "lqr", plan_steps: int = 40, iters: int = 300, lr: float = 0.02,
                  force: bool = False, progress: bool = False, run_dir: Optional[Any] = None) -> Dict[str, Any]:
-    """:func:`hfrl.evaluate.planned_returns` on the run's final-test states (``test_episodes`` per μ from
+    """:func:`hfrl.experiments.evaluation.planned_returns` on the run's final-test states (``test_episodes`` per μ from
     ``TEST_SEED``, so it pairs with ``test.json`` and :func:`baseline_results`): the first ``plan_steps``
     actions optimised through the differentiable solver, LQR after them, starting from LQR's actions
     (``init="lqr"``, cached under ``runs/baselines/``) or the run's final policy's (``"trained"``, cached in
     the run folder). A planner, not a policy: the headroom above LQR that any controller could reach. Minutes
     on a CPU for the ``cpu`` profile's 36 episodes, so cached."""
-    from .evaluate import planned_returns
+    from hfrl.experiments.evaluation import planned_returns
 
     tag = f"P{int(plan_steps)}_I{int(iters)}_lr{float(lr):g}"
     if init == "trained":
@@ -531,8 +533,8 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
     """Heatmap rollout (paper §2.4: T_heat control steps, control switched on at ``control_from``) of the run's
     final policy — or of a baseline (``policy="lqr"``/``"uncontrolled"``) on the same env settings — cached as
     ``rollouts/heat_<policy>_mu<μ>_T<T>_c<c>.npz`` in the run folder (baselines: under runs/baselines/)."""
-    from .baselines import BASELINES
-    from .evaluate import record_rollout
+    from hfrl.experiments.evaluation import record_rollout
+    from hfrl.physics.baselines import BASELINES
 
     T = int(T_heat if T_heat is not None else cfg.rollout_steps)
     c0 = int(control_from if control_from is not None else cfg.rollout_control_from)
@@ -561,7 +563,7 @@ def rollout(cfg: TrainConfig, mu: float, T_heat: Optional[int] = None, control_f
 def _load_completed(cfg: TrainConfig, run_dir=None):
     """The Trainer of a completed run's final state, on CPU (FileNotFoundError if the run is not complete), from
     ``run_dir`` (default: the store's folder of ``cfg``)."""
-    from .trainer import load_trained
+    from hfrl.experiments.runner import load_trained
 
     store = runs.RunStore(runs.run_dir_for(cfg) if run_dir is None else run_dir)
     if not store.is_complete():
@@ -572,7 +574,7 @@ def _load_completed(cfg: TrainConfig, run_dir=None):
 def _policy_for(cfg: TrainConfig, policy: str, run_dir=None):
     """``policy_for`` of a completed run's final policy (``"trained"``, from ``run_dir`` if given) or of a
     baseline, on CPU."""
-    from .baselines import BASELINES
+    from hfrl.physics.baselines import BASELINES
 
     if policy == "trained":
         return _load_completed(cfg, run_dir).policy_for()
@@ -585,7 +587,7 @@ def _diagnostic_states(cfg: TrainConfig, states: str, episodes_per_mu: Optional[
     """Episodes per μ and seed of a diagnostic: the run's final test (``states="test"``: ``test_episodes`` from
     ``TEST_SEED``) or the wide test's states (``"wide"``: ``episodes_per_mu``, default ``WIDE_EPISODES``, from
     ``WIDE_SEED``, the initial states of :func:`wide_test`)."""
-    from .evaluate import TEST_SEED, WIDE_EPISODES, WIDE_SEED, _check_int
+    from hfrl.experiments.evaluation import TEST_SEED, WIDE_EPISODES, WIDE_SEED, _check_int
 
     if states == "test":
         if episodes_per_mu is not None:
@@ -600,11 +602,11 @@ def _diagnostic_states(cfg: TrainConfig, states: str, episodes_per_mu: Optional[
 
 def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None, states: str = "test",
                     episodes_per_mu: Optional[int] = None) -> Dict[str, Any]:
-    """:func:`hfrl.evaluate.phase_returns` of the run's final policy or of a baseline (``policy="lqr"`` …) on the
+    """:func:`hfrl.experiments.evaluation.phase_returns` of the run's final policy or of a baseline (``policy="lqr"`` …) on the
     run's test μ, episode length and env settings, from the final test's initial states (``states="test"``) or the
     wide test's (``"wide"``, ``episodes_per_mu`` of them per μ, default 64): the return of the transient, decay and
     steady-state phases per μ — where a policy gains or loses against LQR. Seconds per policy, so not cached."""
-    from .evaluate import phase_returns
+    from hfrl.experiments.evaluation import phase_returns
 
     return phase_returns(_policy_for(cfg, policy), case=cfg.case, windows=windows, episode_steps=cfg.episode_steps,
                          env_kwargs=cfg.env_settings, **_diagnostic_states(cfg, states, episodes_per_mu))
@@ -612,10 +614,10 @@ def phase_breakdown(cfg: TrainConfig, policy: str = "trained", windows=None, sta
 
 def handover_breakdown(cfg: TrainConfig, switch_steps=(0, 5, 25, 250), first: str = "trained", then: str = "lqr",
                        states: str = "test", episodes_per_mu: Optional[int] = None) -> Dict[str, Any]:
-    """:func:`hfrl.evaluate.handover_returns` on the run's test μ and env settings, from the states
+    """:func:`hfrl.experiments.evaluation.handover_returns` on the run's test μ and env settings, from the states
     :func:`phase_breakdown` names: ``first`` (the run's final policy or a baseline name) acts for the first k
     control steps, ``then`` for the rest, for each k in ``switch_steps``. Seconds per switch step, so not cached."""
-    from .evaluate import handover_returns
+    from hfrl.experiments.evaluation import handover_returns
 
     return handover_returns(_policy_for(cfg, first), _policy_for(cfg, then), switch_steps, case=cfg.case,
                             episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings,
@@ -669,10 +671,17 @@ def handover_table(handovers: Mapping[str, Mapping[str, Any]], reference: str = 
 
 
 def action_value_check(cfg: TrainConfig, mu: float = 0.0, **kw) -> Dict[str, Any]:
-    """:meth:`hfrl.trainer.Trainer.action_value_check` of a completed run (CPU): at the policy's steady state
+    """:func:`hfrl.experiments.evaluation.action_value_check` of a completed run's policy against its own critics (CPU): at the policy's steady state
     for μ, the true change of Q^π (by simulation) when the first action moves towards LQR's, against the run's
     critics. Seconds per call, so not cached."""
-    return _load_completed(cfg).action_value_check(mu, **kw)
+    from hfrl.experiments import evaluation as evaluate
+
+    tr = _load_completed(cfg)
+    c = tr.cfg
+    factor = float(tr.critic_rewards(torch.ones((), dtype=tr.dtype, device=tr.device)))
+    return evaluate.action_value_check(tr.policy_for(), tr.q_fn, case=c.case, mu=mu, gamma=c.gamma,
+                                       reward_factor=factor, device=tr.device, episode_steps=c.episode_steps,
+                                       env_kwargs=tr.env_kwargs, **kw)
 
 
 def action_value_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[float] = (0.0, 0.225), **kw):
@@ -693,18 +702,18 @@ def action_value_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[
 
 def fixed_point_table(runs_by_policy: Mapping[str, TrainConfig], mus: Sequence[float] = (0.0, 0.075, 0.15, 0.225),
                       baselines: Optional[Mapping[str, Any]] = None, n_modes: int = 5, **kw):
-    """:func:`hfrl.evaluate.fixed_point` of one run's final policy per entry of ``runs_by_policy`` and of each
+    """:func:`hfrl.experiments.evaluation.fixed_point` of one run's final policy per entry of ``runs_by_policy`` and of each
     controller in ``baselines`` (name → ``policy_for``, e.g. ``{"lqr γ 0.99": LQR(gamma=0.99).policy_for}``),
     against LQR's at each μ of ``mus`` — where each settles and what holding that state costs. One row per
     (policy, μ): ``cost_per_step``, ``minus_lqr_150`` (LQR's steady cost minus the policy's, × 150 steps: the
     return a 100–250 steady phase loses to it; < 0 = worse), ``state_rms``, ``drift``, ``du`` = ‖u − u_LQR‖
     between the two fixed points' actions and ``du_m0`` … the actuator-ring mode amplitudes of u − u_LQR
-    (:func:`hfrl.evaluate.ring_modes`; m = 2 carries the feed-forward against μ cos(4πx/L), m = 4 is the
+    (:func:`hfrl.experiments.evaluation.ring_modes`; m = 2 carries the feed-forward against μ cos(4πx/L), m = 4 is the
     alternating pattern). The runs' protocol (case, env settings, episode length) comes from the first run.
     Seconds per policy and μ, so not cached."""
     import pandas as pd
-    from .baselines import LQR
-    from .evaluate import fixed_point, ring_modes
+    from hfrl.experiments.evaluation import fixed_point, ring_modes
+    from hfrl.physics.baselines import LQR
 
     if not runs_by_policy:
         raise ValueError("runs_by_policy must name at least one completed run")
@@ -875,7 +884,7 @@ def _paired_counts(paired, name) -> str:
 def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:
     """The fields in which ``cfg`` differs from what ``make_config(profile)`` gives for the same encoder, critic,
     GS, case and seed — the ``--set`` overrides a run was trained with. ``agent_kwargs`` / ``env_kwargs``
-    entries appear as ``"agent_kwargs.key"``; ``device`` and :data:`hfrl.runs.HASH_EXCLUDE` are left out (the
+    entries appear as ``"agent_kwargs.key"``; ``device`` and :data:`hfrl.experiments.runs.HASH_EXCLUDE` are left out (the
     same run on another device, or executed otherwise)."""
     ref = make_config(profile, encoder=cfg.encoder, critic=cfg.critic, gs=cfg.gs, case=cfg.case, seed=cfg.seed).to_dict()
     out: Dict[str, Any] = {}

@@ -41,7 +41,7 @@ from typing import Callable, Optional
 
 import torch
 
-from .config import SYMMETRIES  # the TrainConfig.symmetry values
+from hfrl.training.config import SYMMETRIES  # the TrainConfig.symmetry values
 
 __all__ = ["SYMMETRIES", "KSSymmetry"]
 

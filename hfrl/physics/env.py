@@ -52,7 +52,7 @@ from typing import Sequence
 
 import torch
 
-from .ks import KuramotoSivashinsky, random_spectral
+from hfrl.physics.ks import KuramotoSivashinsky, random_spectral
 
 MU_TRAIN: tuple[float, ...] = tuple(round(-0.225 + 0.025 * k, 4) for k in range(19))
 MU_TEST: tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.1125, -0.25)
@@ -208,7 +208,7 @@ class KSControlEnv:
         return f if u is None else f + u @ self._G_hat
 
     def _random_spectral(self, batch: int) -> torch.Tensor:
-        """Random 8-mode fields (:func:`hfrl.ks.random_spectral`) with the case's mean, from the env's generator."""
+        """Random 8-mode fields (:func:`hfrl.physics.ks.random_spectral`) with the case's mean, from the env's generator."""
         v = random_spectral(self.ks, batch, 8, self.init_mean_square, self.generator)
         v[:, 0] = self.mean
         return v
@@ -317,7 +317,7 @@ class KSControlEnv:
         """This env's dynamics as a differentiable model: ``steps`` control steps from the fields ``y`` (B, N) at
         the physical μ ``mu`` (B,) (default: the env's own, B = num_envs), each with the actions ``policy(y)``
         (clipped to [−1, 1] as :meth:`step` does), without touching the env's state (no shadows, resets or
-        time limit). Used by the trainer's model-based actor objective and :mod:`hfrl.finetune`.
+        time limit). Used by the trainer's model-based actor objective and :mod:`hfrl.analysis.finetune`.
         Returns (Σ_t γ^t r_t (B,), 1 for the rows that stayed within ``max_abs_y`` and 0 for the others (B,),
         the final fields (B, N), sanitised as :meth:`step` sanitises them)."""
         mu = self.mu if mu is None else mu.to(self.ks.dtype)

@@ -13,7 +13,7 @@ Discretisation
   k⁴ ≈ 6.9e3 at L = 22, N = 64, is below float64 resolution anyway, and its derivative is ambiguous).
   b_0 is identically zero.
 * Linear part L_k = k² − k⁴, treated exactly by ETDRK4 (Cox–Matthews) with Kassam–Trefethen
-  contour coefficients (:mod:`hfrl.etdrk4`), 32 points, float64 → working dtype.
+  contour coefficients (:mod:`hfrl.physics.etdrk4`), 32 points, float64 → working dtype.
 * Nonlinear part −½ ∂_x(y²) + f, with y² de-aliased by the 3/2 rule: the coefficients are synthesised
   on a 3N/2 grid (zero padding), squared there, analysed and truncated back to |n| < N/2. The forcing
   is part of the nonlinear term of every ETDRK4 stage, which keeps the scheme fourth order (adding
@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .etdrk4 import etdrk4_coefficients
+from hfrl.physics.etdrk4 import etdrk4_coefficients
 
 _DTYPES = (torch.float32, torch.float64)
 
