@@ -1,6 +1,6 @@
-"""README's results tables are the files the notebooks wrote (``hfrl.readme_tables``): copied blocks equal their
-``figures/`` file, every results table names its source, and the tables made by hand from CSV files carry those
-files' numbers (and the paper's, from ``hfrl.paper``)."""
+"""The documents' results tables are the files the notebooks wrote (``hfrl.readme_tables``): README.md and every
+``docs/results/*.md`` page. Copied blocks equal their ``figures/`` file, every results table names its source, and
+the tables made by hand from CSV files carry those files' numbers (and the paper's, from ``hfrl.paper``)."""
 
 from __future__ import annotations
 
@@ -13,11 +13,13 @@ from hfrl import readme_tables
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+RESULTS = ROOT / "docs" / "results"
+NOTEBOOKS = sorted(p.stem for p in (ROOT / "notebooks").glob("0*.py"))
 
 
-def _table_after(marker_prefix: str):
-    """The rows (lists of stripped cells) of the README table right below the marker line starting so."""
-    lines = README.read_text(encoding="utf-8").split("\n")
+def _table_after(marker_prefix: str, doc: Path = README):
+    """The rows (lists of stripped cells) of the table in ``doc`` right below the marker line starting so."""
+    lines = doc.read_text(encoding="utf-8").split("\n")
     i = next(i for i, s in enumerate(lines) if s.startswith(marker_prefix))
     rows = []
     for s in lines[i + 1:]:
@@ -32,10 +34,23 @@ def _csv(name):
         return list(csv.DictReader(f))
 
 
-def test_readme_agrees_with_the_figure_files():
-    assert readme_tables.check() == []
-    # the README's results section has copied blocks at all (a check of nothing would pass too)
-    assert len(readme_tables.copied_blocks(README.read_text(encoding="utf-8").split("\n"))) >= 15
+def _blocks(doc: Path):
+    return readme_tables.copied_blocks(doc.read_text(encoding="utf-8").split("\n"))
+
+
+def test_every_notebook_has_a_results_page_and_every_page_is_checked():
+    assert NOTEBOOKS and [p.stem for p in sorted(RESULTS.glob("*.md"))] == NOTEBOOKS
+    assert readme_tables.documents() == [README, *sorted(RESULTS.glob("*.md"))]
+
+
+def test_documents_agree_with_the_figure_files():
+    assert readme_tables.check_all() == []
+    # copied blocks at all (a check of nothing would pass too): the README's headline and the notebooks' pages
+    assert len(_blocks(README)) >= 1
+    assert sum(len(_blocks(p)) for p in RESULTS.glob("*.md")) >= 20
+    for name in ("02_gs_ablation", "03_arch_comparison", "04_heatmaps", "06_critic_ablation", "07_headroom",
+                 "08_finetune"):
+        assert _blocks(RESULTS / f"{name}.md"), name
 
 
 def test_check_reports_a_changed_digit_an_unmarked_table_and_a_missing_file(tmp_path):
@@ -52,9 +67,31 @@ def test_check_reports_a_changed_digit_an_unmarked_table_and_a_missing_file(tmp_
     assert ["without a 'copied from'" in p for p in readme_tables.check(readme, tmp_path)] == [True]
     readme.write_text(good.replace("t.md", "gone.md"), encoding="utf-8")
     assert ["gone.md does not exist" in p for p in readme_tables.check(readme, tmp_path)] == [True]
-    # a table outside the results part needs no marker
-    readme.write_text("# r\n\n| a |\n|---|\n| 1 |\n\n" + good, encoding="utf-8")
+    # a table outside the results part needs no marker: before it, and after the next '## ' heading
+    readme.write_text("# r\n\n| a |\n|---|\n| 1 |\n\n" + good + "\n| b |\n|---|\n| 2 |\n", encoding="utf-8")
     assert readme_tables.check(readme, tmp_path) == []
+    readme.write_text("# r\n\n| a |\n|---|\n| 1 |\n", encoding="utf-8")
+    assert ["no '## Results' section" in p for p in readme_tables.check(readme, tmp_path)] == [True]
+
+
+def test_a_results_page_is_checked_as_a_whole_and_by_check_all(tmp_path):
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "t.md").write_text("| a |\n|---|\n| 1 |\n", encoding="utf-8")
+    (tmp_path / "README.md").write_text("## Results\n\n<!-- copied from figures/t.md -->\n| a |\n|---|\n| 1 |\n",
+                                        encoding="utf-8")
+    pages = tmp_path / "docs" / "results"
+    pages.mkdir(parents=True)
+    page = pages / "01_x.md"
+    page.write_text("# page\n\n<!-- copied from figures/t.md -->\n| a |\n|---|\n| 1 |\n\n| b |\n|---|\n| 2 |\n",
+                    encoding="utf-8")
+    assert readme_tables.documents(tmp_path) == [tmp_path / "README.md", page]
+    problems = readme_tables.check_all(tmp_path)
+    assert problems == ["docs/results/01_x.md line 8: a results table without a 'copied from' or 'derived from' "
+                        "marker on the line above"]
+    page.write_text("# page\n\n<!-- copied from figures/t.md -->\n| a |\n|---|\n| 2 |\n", encoding="utf-8")
+    assert ["docs/results/01_x.md line 3: the block below differs from figures/t.md" in p
+            for p in readme_tables.check_all(tmp_path)] == [True]
+    assert readme_tables.write_all(tmp_path) == 1 and readme_tables.check_all(tmp_path) == []
 
 
 def test_write_copies_the_files_text_again(tmp_path):
@@ -75,11 +112,23 @@ def test_write_copies_the_files_text_again(tmp_path):
     readme.write_text(before.replace("t.md", "gone.md"), encoding="utf-8")
     with pytest.raises(ValueError, match="gone.md does not exist"):
         readme_tables.write(readme, tmp_path)
+    with pytest.raises(ValueError, match="gone.md does not exist"):
+        readme_tables.write_all(tmp_path)
     assert readme.read_text(encoding="utf-8") == before.replace("t.md", "gone.md")
 
 
+def test_readme_tables_imports_no_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, hfrl.readme_tables; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_handover_table_is_the_csv_column():
-    header, body = _table_after("<!-- derived from figures/03_handover_case1_cpu.csv")
+    header, body = _table_after("<!-- derived from figures/03_handover_case1_cpu.csv",
+                                RESULTS / "03_arch_comparison.md")
     ks = [int(h.split()[-1]) if h.startswith("k =") else int(h.split()[0]) for h in header[1:]]
     value = {(r["policy"], int(r["k"])): float(r["minus_lqr_mean"]) for r in _csv("03_handover_case1_cpu.csv")}
     assert [row[0] for row in body] == list(dict.fromkeys(p for p, _ in value))
@@ -87,8 +136,21 @@ def test_handover_table_is_the_csv_column():
         assert row[1:] == [f"{value[(row[0], k)]:.4f}" for k in ks], row[0]
 
 
+def test_param_counts_table_is_the_csv_file():
+    _, body = _table_after("<!-- derived from figures/05_param_counts.csv", RESULTS / "05_networks.md")
+    rows = {r["encoder"].split()[0]: r for r in _csv("05_param_counts.csv")}
+    assert [row[0].split()[0].lower() for row in body] == list(rows)
+    for row in body:
+        r = rows[row[0].split()[0].lower()]
+        assert row[1:4] == [f"{int(r[k]):,}" for k in ("trainable", "non_trainable", "total")], row[0]
+        if r["paper_total"]:
+            assert row[4] == f"{int(r['paper_total']):,}", row[0]
+            assert row[5].replace("−", "-").split()[0] == f"{int(r['difference']):,}", row[0]
+
+
 def test_finetune_cases_2_3_table_is_the_csv_files():
-    header, body = _table_after("<!-- derived from figures/08_lqr_paired_counts_case2_cpu.csv")
+    header, body = _table_after("<!-- derived from figures/08_lqr_paired_counts_case2_cpu.csv",
+                                RESULTS / "08_finetune.md")
     assert header[1] == "case 2: worse / level / better" and header[4] == "case 3: worse / level / better"
     counts = {c: {r["policy"]: r for r in _csv(f"08_lqr_paired_counts_case{c}_cpu.csv")} for c in (2, 3)}
     tables = {c: {r["policy"]: r for r in _csv(f"08_table_case{c}_cpu.csv")} for c in (2, 3)}
