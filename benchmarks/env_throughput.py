@@ -4,7 +4,7 @@ Prints hfrl's batched env for B = 1, 64, 1024, 16384 on the chosen device and, m
 a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline; with
 ``--peers`` also exponax (jax.vmap) and controlgym (one numpy env) where installed, with hfrl's bare solver
 (no env bookkeeping) beside exponax as the like-for-like row. exponax is not a dependency: for the row in
-RESULTS.md it was installed aside, ``pip install --target /tmp/exg exponax`` and ``PYTHONPATH=/tmp/exg``.
+docs/performance.md it was installed aside, ``pip install --target /tmp/exg exponax`` and ``PYTHONPATH=/tmp/exg``.
 
     .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384] [--compile] [--peers]
 """

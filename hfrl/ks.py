@@ -57,7 +57,7 @@ class KuramotoSivashinsky:
     device : any torch device.
     backend : "auto" | "fft" | "matmul" (see module docstring).
     n_contour : contour points for the ETDRK4 coefficients (paper: 32).
-    compile : torch.compile the matmul back-end's step loop (see benchmarks/RESULTS.md for when it pays).
+    compile : torch.compile the matmul back-end's step loop (see docs/performance.md for when it pays).
     """
 
     def __init__(
