@@ -1,4 +1,4 @@
-"""TrainConfig (issue 4 §4): validation names the field, profiles (paper = Table 4), JSON round trip."""
+"""TrainConfig and the profiles: validation names the field, paper = Table 4, case tables, JSON round trip."""
 
 import json
 
@@ -39,9 +39,7 @@ def test_overrides_and_string_parsing():
     ("gs", 0), ("encoder", "transformer"), ("critic", "sac"), ("case", 4), ("mu_grid", ()),
     ("batch_size", 10_000), ("gamma", 1.5), ("dtype", "float16"), ("reward_scale", "centred"),
     ("top_drop", 50), ("buffer_size", 8), ("actor_lr", 0.0), ("num_envs", 0), ("tau", -0.1),
-    ("norm_freeze_steps", -1), ("rollout_control_from", 10_000), ("explore_noise_min", 0.06),
-    ("explore_noise_min", -0.01), ("explore_noise_final", -0.1), ("explore_noise_final", float("nan")),
-    ("mu_flip", True), ("actor_q", "min"), ("time_limit", 0), ("time_limit", 17), ("time_limit", 4.5),
+    ("rollout_control_from", 10_000), ("explore_noise", float("nan")), ("mu_flip", True), ("symmetry", "mirror"),
     ("env_kwargs", {"time_limit": 8}), ("env_kwargs", {"episode_steps": 8}),
 ])
 def test_validation_errors_name_the_field(field, value):
@@ -60,11 +58,43 @@ def test_resolve_profile_still_works(monkeypatch):
     assert make_config("auto").num_envs == make_config("smoke").num_envs
 
 
-def test_lower_mu_dependent_lr_needs_a_cosine_schedule_to_zero():
-    """A second lr group (agent_kwargs.mu_dependent_lr or critic_mu_dependent_lr < 1) is refused with
-    lr_final_fraction > 0, whose single eta_min would not keep the groups' lr ratio; allowed with 0."""
-    for key in ("mu_dependent_lr", "critic_mu_dependent_lr"):
-        make_config("smoke", agent_kwargs={key: 0.1}, lr_final_fraction=0.0)
-        with pytest.raises(ValueError, match="lr_final_fraction"):
-            make_config("smoke", agent_kwargs={key: 0.1}, lr_final_fraction=0.1)
-    make_config("smoke", agent_kwargs={"critic_mu_dependent_lr": 1.0}, lr_final_fraction=0.1)
+def test_cpu_cases_2_3_read_their_case_table():
+    """The tracking cases take CASE_OVERRIDES' values (no symmetry group, ρ = 1, K = 5) over the profile's case-1
+    values, and an explicit override still wins over both."""
+    from hfrl.experiments.profiles import CASE_OVERRIDES, CPU_AGENT
+
+    one = make_config("cpu")
+    assert (one.symmetry, one.mu_flip, one.model_actor_steps, one.agent_kwargs["mu_dependent_init"]) == \
+        ("equivariant", True, 2, 0.1)
+    for case in (2, 3):
+        c = make_config("cpu", case=case)
+        assert (c.symmetry, c.mu_flip, c.model_actor_steps) == ("none", False, 5)
+        assert c.agent_kwargs == CPU_AGENT and "mu_dependent_init" not in c.agent_kwargs
+        assert set(CASE_OVERRIDES["cpu"][case]) == {"symmetry", "mu_flip", "model_actor_steps", "agent_kwargs"}
+        assert make_config("cpu", case=case, model_actor_steps=0).model_actor_steps == 0
+        assert make_config("cpu", case=case, agent_kwargs={"mu_dependent_init": 0.1}).agent_kwargs[
+            "mu_dependent_init"] == 0.1
+        # the symmetry group holds in case 1 only: asked for in case 2, it is refused, naming both fields
+        with pytest.raises(ValueError, match=r"TrainConfig\.symmetry=.*case=1"):
+            make_config("cpu", case=case, symmetry="equivariant", mu_flip=True)
+    assert make_config("smoke", case=2).symmetry == "none" and make_config("paper", case=3).model_actor_steps == 0
+
+
+@pytest.mark.parametrize("change", [dict(symmetry="none"), dict(sampling="stratified")])
+def test_what_a_user_sets_is_what_runs_an_incompatible_change_is_refused(change):
+    """The cpu profile's μ flip needs its symmetry group and uniform sampling: turning either off alone is refused
+    with a message naming mu_flip and the other field, not silently changed; with mu_flip off as well it runs."""
+    (field, value), = change.items()
+    with pytest.raises(ValueError, match=rf"TrainConfig\.mu_flip=True is invalid.*{field}"):
+        make_config("cpu", **change)
+    assert getattr(make_config("cpu", mu_flip=False, **change), field) == value
+
+
+def test_set_strings_are_parsed_into_the_fields_type():
+    c = make_config("smoke", total_env_steps="1e3", tau="1", device="cpu:0", symmetry="none", rollout_mu="[0.1]",
+                    agent_kwargs='{"hidden": 8}')
+    assert c.total_env_steps == 1000 and isinstance(c.total_env_steps, int)
+    assert c.tau == 1.0 and isinstance(c.tau, float) and c.device == "cpu:0" and c.rollout_mu == (0.1,)
+    assert c.agent_kwargs["hidden"] == 8
+    with pytest.raises(ValueError, match=r"TrainConfig\.env_kwargs="):
+        make_config("smoke", env_kwargs="notjson")

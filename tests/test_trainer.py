@@ -1,4 +1,4 @@
-"""Training loop (issue 4 §1, §5, §7; paper Algorithm 1): smoke runs of every encoder × critic × case through
+"""Training loop (paper Algorithm 1): smoke runs of every encoder × critic × case through
 the real ``train`` entry point, exact resume, cache reuse, checkpoint safety, diverging envs, NaN actions."""
 
 import csv
@@ -70,21 +70,6 @@ def test_smoke_profile_writes_rollouts_and_random_phase():
     assert first.abs().max() <= 1 and 0.4 < float(first.std()) < 0.75
 
 
-def test_time_limit_shortens_training_episodes_only():
-    """time_limit 8 of the smoke profile's 16 steps (clocks not staggered): every training env finishes an
-    episode every 8 steps instead of every 16, while the final test still runs full 16-step episodes."""
-    kw = dict(encoder="concat", rollout_mu=(), staggered=False)
-    cfg = _cfg(time_limit=8, **kw)
-    res = train(cfg, progress=False)
-    assert res.trainer.env.time_limit == 8 and res.trainer.env.episode_steps == 16
-    full = train(_cfg(final_test=False, **kw), progress=False)
-    assert runs.config_hash(cfg) != runs.config_hash(full.trainer.cfg)
-    n_vec = cfg.vector_steps
-    assert sum(m["train_episodes"] for m in res.metrics) == cfg.num_envs * (n_vec // 8)
-    assert sum(m["train_episodes"] for m in full.metrics) == cfg.num_envs * (n_vec // 16)
-    assert res.test["episode_steps"] == 16
-
-
 def _metrics_without_wall(path):
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
@@ -103,8 +88,8 @@ class _Kill(Exception):
     pass
 
 
-# explore_noise_min: per-env exploration stds, early_share: per-env episode ages — both part of the resumed state
-@pytest.mark.parametrize("extra", [{}, {"explore_noise_min": 0.01}, {"early_share": 0.25, "early_steps": 4}])
+# the symmetry group's elements are drawn from the trainer's generator: part of the resumed state
+@pytest.mark.parametrize("extra", [{}, {"symmetry": "equivariant", "mu_flip": True, "obs_norm": False}])
 def test_resume_after_kill_equals_uninterrupted(tmp_path, extra):
     cfg = _cfg(total_env_steps=8 * 60, eval_every=8 * 15, encoder="mlp", **extra)  # 4 evals
     full = train(cfg, run_dir=tmp_path / "full", progress=False)
@@ -221,13 +206,6 @@ def test_load_trained_reproduces_final_policy(tmp_path):
         tr.env_step()
 
 
-def test_norm_freeze_stops_statistics_after_the_given_env_steps(tmp_path):
-    cfg = _cfg(encoder="concat", norm_freeze_steps=8 * 10, final_test=False)
-    res = train(cfg, run_dir=tmp_path / "f", progress=False)
-    assert float(res.trainer.obs_rms.count) == 8 * 10  # one obs per env and vector step, 10 steps
-    assert float(res.trainer.rew_scaler.rms.count) == 8 * 10
-
-
 @pytest.mark.parametrize("scale", ["none", "return"])
 def test_critic_rewards_carry_the_scaler_factor_and_the_gain(scale):
     cfg = _cfg(encoder="concat", reward_scale=scale, reward_gain=10.0, final_test=False)
@@ -263,71 +241,10 @@ def test_target_weights_are_generated_once_per_polyak_step_and_stay_exact():
         assert all(torch.equal(tc, tf) for c, f in zip(cw.layers, fw.layers) for tc, tf in zip(c, f))
 
 
-@pytest.mark.parametrize("encoder", ["concat", "mlp"])
-def test_actor_q_mean_averages_both_critics_actor_objectives(encoder):
-    """actor_q="mean" (TQC's actor objective): the actor loss is the mean of the two single-critic losses,
-    −mean of critic 1's quantiles (Algorithm 1's "critic1") and −mean of critic 2's, at the same π(s)."""
-    tr = train(_cfg(encoder=encoder, final_test=False, actor_q="mean"), run_dir=None, progress=False).trainer
-    b = tr.rb.sample(32, torch.Generator().manual_seed(3))
-    o, mu = b["obs"], b["mu"]
-    with torch.no_grad():
-        cw = tr.agent.critic_weights(tr.mu_all, presorted=True) if encoder != "concat" else [None, None]
-        layers = [None if w is None else w.layers for w in cw]
-        loss_mean = tr._actor_core(o, mu, layers)
-        aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
-        a = tr._pi(lambda y, m, gr: tr.agent.act(y, m, aw, groups=gr), o, mu, None)
-        q2 = tr.agent.q_values(o, a, mu, None if cw[0] is None else cw)[1]
-        tr.cfg = tr.cfg.replace(actor_q="critic1")
-        loss_1 = tr._actor_core(o, mu, layers)
-    loss_2 = -q2.mean()
-    assert abs(float(loss_1 - loss_2)) > 1e-6  # the two critics differ, so the objectives do
-    torch.testing.assert_close(loss_mean, (loss_1 + loss_2) / 2, atol=1e-6, rtol=1e-5)
-
-
-@pytest.mark.parametrize("encoder", ["concat", "mlp"])
-def test_actor_q_target_climbs_the_target_critics(encoder):
-    """actor_q="target": the update hands the actor step the target critics' cached weights, and its loss is
-    −mean over both *target* critics' quantiles at π(s) — not the online critics' ("mean")."""
-    tr = train(_cfg(encoder=encoder, final_test=False, actor_q="target"), run_dir=None, progress=False).trainer
-    for opt in (tr.opt_critic, tr.opt_actor):  # the cosine schedule ended at lr 0: let the online nets move
-        for g in opt.param_groups:
-            g["lr"] = 1e-2
-    for _ in range(4):
-        tr.update()
-    b = tr.rb.sample(32, torch.Generator().manual_seed(3))
-    o, mu = b["obs"], b["mu"]
-    with torch.no_grad():
-        tw_c = tr.target_weights()[1]
-        layers = [None if w is None else w.layers for w in tw_c]
-        loss = tr._actor_core(o, mu, layers)
-        aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
-        a = tr._pi(lambda y, m, gr: tr.agent.act(y, m, aw, groups=gr), o, mu, None)
-        expect = -tr.target.q_values(o, a, mu, None if tw_c[0] is None else tw_c).mean()
-        online = -tr.agent.q_values(o, a, mu, None if tw_c[0] is None else tr.agent.critic_weights(tr.mu_all)).mean()
-    torch.testing.assert_close(loss, expect, atol=1e-6, rtol=1e-5)
-    assert abs(float(expect - online)) > 1e-5  # online and target critics differ, so the objectives do
-    if tr.grad_steps % tr.cfg.policy_delay == 0:
-        tr.update()  # a critic-only update, so that the next one has the actor step
-    seen = []
-    orig = tr._actor_fn
-    tr._actor_fn = lambda o, mu, cw, y: seen.append(cw) or orig(o, mu, cw, y)
-    cached = tr.target_weights()[1]
-    tr.update()  # critic step, then the actor step
-    assert len(seen) == 1
-    if encoder == "concat":
-        assert seen[0] == [None, None]  # plain target critics: read directly
-    else:
-        assert all(torch.equal(ts, tc) for sl, w in zip(seen[0], cached) for s, c in zip(sl, w.layers)
-                   for ts, tc in zip(s, c))
-    with pytest.raises(ValueError, match="fresh_critic_weights"):
-        _cfg(actor_q="target", fresh_critic_weights=True)
-
-
-@pytest.mark.parametrize("fresh", [False, True])
-def test_actor_step_reads_critic_weights_from_before_or_after_the_critic_step(fresh):
-    """fresh_critic_weights False (Algorithm 1): the actor step gets the critic-1 weights generated for that
-    step's critic update, i.e. from before it; True: those of the updated critics."""
-    cfg = _cfg(encoder="mlp", final_test=False, fresh_critic_weights=fresh)
+def test_actor_step_reads_critic_weights_from_before_the_critic_step():
+    """Algorithm 1: the actor step gets the critic-1 weights generated for that step's critic update, i.e. from
+    before it."""
+    cfg = _cfg(encoder="mlp", final_test=False)
     tr = train(cfg, run_dir=None, progress=False).trainer
     for opt in (tr.opt_critic, tr.opt_actor):  # the cosine schedule ended at lr 0
         for g in opt.param_groups:
@@ -345,8 +262,7 @@ def test_actor_step_reads_critic_weights_from_before_or_after_the_critic_step(fr
     with torch.no_grad():
         after = tr.agent.critic_weights(tr.mu_all)[0].layers[0]
     assert (after[0] - before[0]).abs().max() > 1e-4  # the critic step moved the generated W
-    expect = after if fresh else before
-    assert all(torch.allclose(s, e, atol=1e-6, rtol=1e-5) for s, e in zip(seen[0], expect))
+    assert all(torch.allclose(s, e, atol=1e-6, rtol=1e-5) for s, e in zip(seen[0], before))
 
 
 def test_fast_path_bf16_autocast_matches_plain_losses_on_a_fixed_batch():
@@ -389,98 +305,32 @@ def test_compiled_env_step_matches_eager():
     assert (a - c).abs().max() < 1e-5 * a.abs().max()
 
 
-@pytest.mark.parametrize("flip", [False, True])
-def test_reward_mu_weight_lqr_divides_each_mus_rewards_by_lqrs_return_there(flip):
-    """reward_mu_weight="lqr": the critics' rewards at μ are × w(μ) ∝ 1 / |LQR's mean return at μ| (LQR's own
-    evaluation below, on the run's env), normalised to mean 1 over the run's μ̃; with mu_flip, μ and −μ share the
-    mean of their costs. An unknown value is refused by name."""
-    from hfrl.experiments.evaluation import evaluate_policy
-    from hfrl.physics.baselines import LQR
-    from hfrl.training.trainer import LQR_WEIGHT_SEED
-
-    grid = (-0.2, -0.1, 0.0, 0.1, 0.2) if flip else (0.0, 0.1, 0.2)  # mu_flip needs a symmetric grid
-    extra = dict(symmetry="augment", mu_flip=True) if flip else {}
-    cfg = _cfg(encoder="concat", mu_grid=grid, reward_mu_weight="lqr", reward_gain=10.0, **extra)
-    tr = Trainer(cfg)
-    ret = evaluate_policy(LQR().policy_for, mu_values=list(grid), episodes_per_mu=8, seed=LQR_WEIGHT_SEED,
-                          episode_steps=cfg.episode_steps, env_kwargs=cfg.env_settings)["returns"].mean(1).abs()
-    c = dict(zip(grid, ret.tolist()))
-    mus = grid
-    if flip:
-        c = {m: (c.get(m, c.get(-m)) + c.get(-m, c.get(m))) / 2 for m in mus}
-    w = torch.tensor([1 / c[m] for m in mus], dtype=torch.float64)
-    w = w / w.mean()
-    assert torch.allclose(tr.mu_all / tr.env.mu_scale, torch.tensor(mus, dtype=tr.mu_all.dtype), atol=1e-6)
-    torch.testing.assert_close(tr.mu_weights.double(), w, rtol=1e-5, atol=1e-6)
-    assert w.max() / w.min() > 1.2  # the outer μ cost LQR more (16-step episodes here): a real reweighting
-    r = torch.tensor([-0.5, -0.01, -0.3])
-    mu = tr.mu_all[torch.tensor([0, 1, len(mus) - 1])]
-    torch.testing.assert_close(tr.critic_rewards(r, mu), r * 10.0 * w[[0, 1, len(mus) - 1]].float())
-    with pytest.raises(ValueError, match="mu"):
-        tr.critic_rewards(r)
-    assert Trainer(cfg.replace(reward_mu_weight="none")).mu_weights is None
-    with pytest.raises(ValueError, match="reward_mu_weight"):
-        cfg.replace(reward_mu_weight="per_mu")
+#: Run folders of cpu-profile configs as notebooks 02-04 named them on 2026-12-24 (2f7fbd4), before fields were
+#: removed from TrainConfig and the profiles were rewritten as tables: a stored run keeps its folder.
+STORED_RUNS = {("mlp", 1, 0, 1): "mlp-tqc_gs1_s0_c1_68898507e3", ("mlp", 2, 1, 1): "mlp-tqc_gs2_s1_c1_01954b411e",
+               ("kan", 1, 0, 2): "kan-tqc_gs1_s0_c2_e678b3be9e", ("concat", 1, 0, 3): "concat-tqc_gs1_s0_c3_90d03db6e4",
+               ("fourier", 1, 0, 2): "fourier-tqc_gs1_s0_c2_12adc2ee78"}
 
 
-def test_early_share_ages_follow_each_envs_episodes_and_reach_the_batch():
-    """Every stored transition's age is its control steps since its episode began (0 after every end, also
-    the staggered first episodes'), and early_share puts that share of each batch among the young ones."""
-    cfg = _cfg(encoder="concat", final_test=False, early_share=0.25, early_steps=3)
-    tr = train(cfg, progress=False).trainer
-    rb, n = tr.rb, tr.step  # the smoke buffer never wraps: slot p holds vector step p
-    age, done = rb.age[:n].long(), (rb.terminated | rb.truncated)[:n]
-    assert bool((age[0] == 0).all())
-    want = torch.where(done[:-1], torch.zeros_like(age[1:]), age[:-1] + 1)
-    assert torch.equal(age[1:], want)
-    assert int(age[rb.truncated[:n]].max()) == cfg.episode_steps - 1  # a full episode ends at age T − 1
-    assert bool((age[rb.truncated[:n]] < cfg.episode_steps - 1).any())  # staggered clocks: shorter first episodes
-    assert cfg.early_batch == 8  # round(0.25 · 32)
-    b = rb.sample(cfg.batch_size, torch.Generator().manual_seed(0), early=cfg.early_batch)
-    young = rb.age[:n] < 3  # a sample's age, found by matching its observation in the buffer
-    match = (b["obs"][:, None, None, :] == rb.obs[None, :n]).all(-1)  # (B, n, E)
-    assert bool((match & young[None]).flatten(1).any(1)[-8:].all())
-    with pytest.raises(ValueError, match=r"early_share=1.0 is invalid; allowed: a number in \[0, 1\)"):
-        _cfg(early_share=1.0)
-    with pytest.raises(ValueError, match="early_share=0.25 is invalid; allowed: 0 unless sampling='uniform'"):
-        _cfg(early_share=0.25, early_steps=3, sampling="stratified")
-    with pytest.raises(ValueError, match=r"early_steps=17 is invalid; allowed: an int in \[1, episode_steps=16\]"):
-        _cfg(early_share=0.25, early_steps=17)
-    with pytest.raises(ValueError, match=r"round\(early_share · batch_size\) < batch_size=32"):
-        _cfg(early_share=0.99, early_steps=3)
-    with pytest.raises(ValueError, match=r"early_share=0.25 is invalid; allowed: 0 unless buffer_size/num_envs ≥ "
-                                         r"episode_steps \+ n_step = 19"):
-        _cfg(early_share=0.25, early_steps=3, buffer_size=8 * 16)
+@pytest.mark.parametrize("key", list(STORED_RUNS))
+def test_cpu_profile_runs_keep_their_stored_folder_names(key):
+    from hfrl.experiments.runs import run_name
+
+    encoder, gs, seed, case = key
+    assert run_name(make_config("cpu", encoder=encoder, gs=gs, seed=seed, case=case)) == STORED_RUNS[key]
 
 
 def test_config_hash_ignores_later_fields_at_their_default():
-    from hfrl.experiments.runs import config_hash
+    from hfrl.experiments.runs import HASH_IF_NON_DEFAULT, config_hash
 
     cfg = make_config("smoke")
-    d = cfg.to_dict()
-    for k in ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend", "kappa",
-              "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights", "time_limit", "explore_noise_final",
-              "actor_q", "reward_mu_weight", "early_share", "early_steps", "critic_log_floor", "model_actor_steps",
-              "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch", "finetune_late_batch",
-              "overlap_updates"):
-        d.pop(k)
-    d["results_version"] = runs.RESULTS_VERSION
-    import hashlib
-
-    old_style = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:10]
-    assert config_hash(cfg) == old_style  # a run stored before these fields existed keeps its folder
-    assert config_hash(cfg.replace(autocast="bf16")) != config_hash(cfg)
-    assert config_hash(cfg.replace(time_limit=8)) != config_hash(cfg)
-    assert config_hash(cfg.replace(explore_noise_final=0.01)) != config_hash(cfg)
-    assert config_hash(cfg.replace(actor_q="mean")) != config_hash(cfg)
-    assert config_hash(cfg.replace(reward_mu_weight="lqr")) != config_hash(cfg)
-    assert config_hash(cfg.replace(early_share=0.25, early_steps=4)) != config_hash(cfg)
-    assert config_hash(cfg.replace(critic_log_floor=0.01)) != config_hash(cfg)
-    assert config_hash(cfg.replace(model_actor_steps=3)) != config_hash(cfg)
-    assert config_hash(cfg.replace(finetune_iters=3, finetune_horizon=8)) != config_hash(cfg)
+    for k, v in (("autocast", "bf16"), ("model_actor_steps", 3), ("kappa", 0.5), ("reward_gain", 2.0)):
+        assert k in HASH_IF_NON_DEFAULT and config_hash(cfg.replace(**{k: v})) != config_hash(cfg)
     ft = cfg.replace(finetune_iters=3, finetune_horizon=8)
+    assert config_hash(ft) != config_hash(cfg)
     assert config_hash(ft.replace(finetune_late_batch=2)) != config_hash(ft)
     assert config_hash(cfg.replace(encoder="concat", compile_agent="default")) != config_hash(cfg.replace(encoder="concat"))
+    assert config_hash(cfg.replace(overlap_updates=True)) == config_hash(cfg)
 
 
 def test_run_from_an_older_results_version_is_not_reused(tmp_path):
@@ -584,107 +434,6 @@ def test_kappa_reaches_the_critic_loss():
         torch.testing.assert_close(loss, C.quantile_huber_loss(q, y, kappa=kappa))
         losses[kappa] = loss.item()
     assert losses[0.01] < 0.1 * losses[1.0]  # errors of order 1: the linear branch κ(|δ| − κ/2) is far smaller
-
-
-@pytest.mark.parametrize("critic", ["tqc", "td3"])
-def test_log_cost_critics_fit_mapped_targets_and_the_actor_minimises_the_log_cost(critic):
-    """``critic_log_floor`` c₀: the trainer's critic loss is the loss against the log-cost target built here
-    from the target networks, the actor loss is the mean over states of log(mean of e^θ over critic 1's atoms)
-    at π(s), and a whole run through
-    ``train`` stays finite with Q (metrics' q_mean) ≤ c₀."""
-    from hfrl.agents import critics as C
-
-    c0 = 0.05
-    res = train(_cfg(encoder="mlp", critic=critic, critic_log_floor=c0, final_test=False), progress=False)
-    assert res.run_dir.name != runs.run_name(_cfg(encoder="mlp", critic=critic, final_test=False))
-    for k in ("critic_loss", "actor_loss", "q_mean", "eval_mean"):
-        assert math.isfinite(res.metrics[-1][k]), k
-    assert res.metrics[-1]["q_mean"] <= c0
-    tr = res.trainer
-    b = tr.rb.sample(32, torch.Generator().manual_seed(0))
-    o, o2, mu = tr.normalize(b["obs"]), tr.normalize(b["next_obs"]), b["mu"]
-    r = tr.critic_rewards(b["reward_n"], mu)
-    assert (r <= 0).all() and (r < 0).any()
-    state = tr.gen.get_state()
-    loss, q, cw = tr.critic_loss(o, o2, b["action"], mu, r, b["discount"])
-    tr.gen.set_state(state)
-    noise = torch.randn((32, tr.env.n_actuators), generator=tr.gen)
-    with torch.no_grad():
-        tw_a, tw_c = tr.target_weights()
-        a2 = C.smoothed_target_action(tr.target.act(o2, mu, tw_a), tr.cfg.policy_noise, tr.cfg.noise_clip, noise=noise)
-        theta2 = tr.target.q_values(o2, a2, mu, tw_c)
-        k_next = torch.exp(theta2) - c0  # the target critics' cost-to-go atoms, mapped back by hand
-        if critic == "tqc":
-            kept = torch.sort(k_next.permute(1, 0, 2).reshape(32, -1), 1).values[:, tr.cfg.top_drop:]
-            y = torch.log((-r[:, None] + b["discount"][:, None] * kept).clamp_min(0) + c0)
-            want = C.quantile_huber_loss(q, y, kappa=tr.cfg.kappa)
-        else:
-            y = torch.log((-r + b["discount"] * k_next[..., 0].max(0).values).clamp_min(0) + c0)
-            want = C.td3_loss(q, y)
-    torch.testing.assert_close(loss, want, rtol=1e-5, atol=1e-6)
-    with torch.no_grad():
-        loss_a = tr._actor_core(o, mu, [w.layers for w in cw])
-        aw = tr.agent.actor_weights(tr.mu_all, presorted=True)
-        a = tr._pi(lambda y_, m, gr: tr.agent.act(y_, m, aw, groups=gr), o, mu, None)
-        theta1 = tr.agent.q1(o, a, mu, cw)
-    torch.testing.assert_close(loss_a, (torch.log(torch.exp(theta1).mean(-1))).mean())  # log of each state's mean
-    with pytest.raises(ValueError, match="critic_log_floor"):
-        _cfg(critic_log_floor=0)
-    assert make_config("smoke", critic_log_floor="1").critic_log_floor == 1.0
-
-
-def test_per_env_exploration_noise_is_drawn_per_episode_and_scales_each_env():
-    """``explore_noise_min``: every env's std lies in [min, explore_noise], is redrawn exactly when that env's
-    episode ends, and scales that env's exploration noise (rebuilt from the same generator state)."""
-    cfg = make_config("smoke", encoder="concat", explore_noise=0.4, explore_noise_min=0.1, random_fraction=0.0)
-    tr = Trainer(cfg)
-    std0 = tr._noise_std.clone()
-    assert std0.shape == (cfg.num_envs,) and bool(((std0 >= 0.1) & (std0 <= 0.4)).all())
-    assert std0.unique().numel() == cfg.num_envs  # drawn per env, not one value for all
-    tr.step = cfg.learning_starts_steps  # act with the policy, without updates in between
-    obs = tr.obs
-    state = tr.gen.get_state()
-    u = tr.act(obs)
-    tr.gen.set_state(state)
-    noise = torch.randn(u.shape, generator=tr.gen) * std0[:, None].float()
-    torch.testing.assert_close(u, (tr._act_fn(obs) + noise).clamp(-1, 1))
-    seen, env_step = {}, tr.env.step
-
-    def recording_step(a):
-        out = env_step(a)
-        seen["done"] = out[4]["done"].clone()
-        return out
-
-    tr.env.step, tr.update = recording_step, lambda: None  # the real env_step, without gradient steps
-    changed = torch.zeros(cfg.num_envs, dtype=torch.bool)
-    for _ in range(cfg.episode_steps + cfg.burn_in + 2):  # long enough for every staggered env to finish once
-        before = tr._noise_std.clone()
-        tr.env_step()
-        moved = tr._noise_std != before
-        assert torch.equal(moved, seen["done"])
-        changed |= moved
-    assert bool(changed.all()) and bool(((tr._noise_std >= 0.1) & (tr._noise_std <= 0.4)).all())
-
-
-def test_exploration_noise_schedule_falls_linearly_to_its_final_value_and_scales_the_noise():
-    """``explore_noise_final``: std ``explore_noise`` at the first policy step, the final value at the last vector
-    step, linear in between (worked by hand for a 40-step run with 10 random steps), and it is the std act() uses."""
-    cfg = make_config("smoke", encoder="concat", explore_noise=0.4, explore_noise_final=0.1)
-    assert (cfg.vector_steps, cfg.random_steps) == (40, 10)
-    tr = Trainer(cfg)
-    for step, want in ((0, 0.4), (10, 0.4), (20, 0.4 - 0.3 * 10 / 29), (39, 0.1), (45, 0.1)):
-        tr.step = step
-        assert tr.explore_std() == pytest.approx(want, abs=1e-12)
-    tr.step = 25
-    obs = tr.obs
-    state = tr.gen.get_state()
-    u = tr.act(obs)
-    tr.gen.set_state(state)
-    noise = torch.randn(u.shape, generator=tr.gen) * (0.4 - 0.3 * 15 / 29)
-    torch.testing.assert_close(u, (tr._act_fn(obs) + noise).clamp(-1, 1))
-    assert Trainer(cfg.replace(explore_noise_final=None)).explore_std() == 0.4
-    with pytest.raises(ValueError, match=r"TrainConfig\.explore_noise_final=.*explore_noise_min"):
-        cfg.replace(explore_noise_min=0.2)  # the per-env stds and the schedule are alternatives
 
 
 @pytest.mark.parametrize("kw", [dict(encoder="concat"), dict(encoder="mlp", agent_kwargs={**SMALLEST, "plain_part": "critics"})])
@@ -799,19 +548,12 @@ def test_model_actor_steps_is_validated():
         _cfg(model_actor_steps=-1)
     with pytest.raises(ValueError, match="model_actor_steps"):
         _cfg(model_actor_steps=17)
-    with pytest.raises(ValueError, match="model_actor_steps=2 is invalid; allowed: 0 with critic_log_floor"):
-        _cfg(model_actor_steps=2, critic_log_floor=0.01)
     assert make_config("smoke", model_actor_steps="4").model_actor_steps == 4
-    # the cpu profile's K = 2 in case 1 (session 35; 5 in sessions 29-34) and 5 in the tracking cases 2-3 gives way
-    # to log-cost critics, which have no return to add rewards to; an explicit K with them is still refused, an
-    # explicit K holds in every case, and K = 0 gives the model-free profile of session 28
+    # the cpu profile's K = 2 in case 1 and 5 in the tracking cases 2-3 (CASE_OVERRIDES); an explicit K holds in
+    # every case, and K = 0 gives the model-free variant
     assert make_config("cpu").model_actor_steps == 2 and make_config("cpu", case=1).model_actor_steps == 2
     assert make_config("cpu", case=2).model_actor_steps == 5 and make_config("cpu", case=3).model_actor_steps == 5
     assert make_config("cpu", case=3, model_actor_steps=2).model_actor_steps == 2
-    assert make_config("cpu", case=2, critic_log_floor=0.01).model_actor_steps == 0
-    assert make_config("cpu", critic_log_floor=0.01).model_actor_steps == 0
-    with pytest.raises(ValueError, match="model_actor_steps=5 is invalid; allowed: 0 with critic_log_floor"):
-        make_config("cpu", critic_log_floor=0.01, model_actor_steps=5)
     assert make_config("cpu", model_actor_steps=0).model_actor_steps == 0
     assert make_config("paper").model_actor_steps == 0 and make_config("smoke").model_actor_steps == 0
 
@@ -991,12 +733,9 @@ def test_overlap_updates_is_not_part_of_a_runs_identity(tmp_path):
 @pytest.mark.parametrize("kw,why", [
     (dict(encoder="concat"), "plain networks"),
     (dict(encoder="mlp", agent_kwargs={**SMALLEST, "plain_part": "critics"}), "plain networks"),
-    (dict(encoder="mlp", agent_kwargs={**SMALLEST, "critic_hidden_layers": 2, "critic_shared_hidden": True}),
-     "shared by every"),
-    (dict(encoder="mlp", fresh_critic_weights=True), "fresh_critic_weights"),
 ])
 def test_overlap_updates_stays_serial_where_the_actor_step_reads_the_critic_step(monkeypatch, kw, why):
-    from hfrl.training.trainer import overlap_blocker
+    from hfrl.training.overlap import overlap_blocker
 
     names = _spy_critic_steps(monkeypatch)
     tr = train(_cfg(overlap_updates=True, final_test=False, **kw), run_dir=None, progress=False).trainer

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from hfrl.experiments import evaluation, runs
 from hfrl.physics.env import KSControlEnv
 from hfrl.training.config import TrainConfig
-from hfrl.training.finetune import EVAL_EVERY, FIELDS, FinetuneStage, base_config
+from hfrl.training import finetune
 from hfrl.training.trainer import Trainer
 
 __all__ = ["RunResult", "train", "load_trained", "in_store", "write_results", "periodic_eval", "final_test",
@@ -207,11 +207,11 @@ def load_trained(run_dir, device: Optional[str] = None) -> Trainer:
 def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_after_rows: Optional[int]):
     """The fine-tuning body of :func:`train` once :func:`in_store` has locked ``store`` for this process."""
 
-    base = train(base_config(cfg), progress=progress)
+    base = train(finetune.base_config(cfg), progress=progress)
     store.init(cfg)
     tr = load_trained(base.run_dir)
     tr.cfg = cfg  # the fine-tuned run's config: checkpoints and the final test carry it
-    stage = FinetuneStage(tr, cfg)
+    stage = finetune.FinetuneStage(tr, cfg)
     ck = store.load_checkpoint(map_location=tr.device)
     rows: List[Dict[str, float]] = []
     if ck is not None:
@@ -234,7 +234,7 @@ def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, sto
             stage.wall_s = wall0 + time.perf_counter() - t0
             if bar is not None:
                 bar.update(1)
-            if stage.iteration % EVAL_EVERY == 0 or stage.iteration == cfg.finetune_iters:
+            if stage.iteration % finetune.EVAL_EVERY == 0 or stage.iteration == cfg.finetune_iters:
                 rows.append({"iteration": stage.iteration, "wall_s": stage.wall_s,
                              "objective": sum(a["objective"] for a in acc) / len(acc),
                              "grad_norm": sum(a["grad_norm"] for a in acc) / len(acc), "val_return": stage.validate()})
@@ -258,10 +258,10 @@ def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, sto
 
 def _write_rows(store: runs.RunStore, rows: List[Dict[str, float]]) -> None:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=FIELDS)
+    w = csv.DictWriter(buf, fieldnames=finetune.FIELDS)
     w.writeheader()
     for r in rows:
-        w.writerow({k: (f"{r[k]:.8g}" if isinstance(r[k], float) else r[k]) for k in FIELDS})
+        w.writerow({k: (f"{r[k]:.8g}" if isinstance(r[k], float) else r[k]) for k in finetune.FIELDS})
     runs.atomic_write(store.path / "finetune.csv", buf.getvalue())
 
 

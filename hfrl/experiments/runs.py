@@ -63,11 +63,13 @@ def runs_root() -> Path:
 #: Fields added to TrainConfig after runs were first stored: they enter the hash only when they differ from
 #: their default, so a run made before the field existed (≡ the default) keeps its folder and cache.
 HASH_IF_NON_DEFAULT = ("autocast", "tf32", "compile_env", "reward_gain", "sampling", "compile_agent", "compile_backend",
-                       "kappa", "symmetry", "explore_noise_min", "mu_flip", "fresh_critic_weights",
-                       "time_limit", "explore_noise_final", "actor_q", "reward_mu_weight",
-                       "early_share", "early_steps", "critic_log_floor", "model_actor_steps",
-                       "finetune_iters", "finetune_horizon", "finetune_lr", "finetune_batch",
-                       "finetune_late_batch")
+                       "kappa", "symmetry", "mu_flip", "model_actor_steps", "finetune_iters", "finetune_horizon",
+                       "finetune_lr", "finetune_batch", "finetune_late_batch")
+
+#: Fields that TrainConfig no longer has but that every stored run was hashed with, at these (their only) values:
+#: they enter the hash as before, so the runs stored before their removal keep their folders and caches.
+HASH_REMOVED_FIELDS = {"lr_final_fraction": 0.0, "learning_starts": None, "max_grad_norm": 0.0,
+                       "norm_freeze_steps": None}
 
 
 #: Fields that never change a run's results (how it is executed, checked bit for bit by the tests): not hashed,
@@ -85,6 +87,7 @@ def config_hash(cfg: TrainConfig, length: int = 10) -> str:
     """SHA-256 of the canonical JSON of the resolved config and :data:`RESULTS_VERSION` (first ``length``
     hex digits)."""
     d = cfg.to_dict()
+    d.update(HASH_REMOVED_FIELDS)
     d["results_version"] = RESULTS_VERSION
     defaults = TrainConfig()
     for name in HASH_IF_NON_DEFAULT:

@@ -12,11 +12,6 @@ truncates (never across an episode boundary); the bootstrap discount is ``γ^{n_
 truncation or a complete window and ``0`` after a termination (instability); the bootstrap observation is
 ``next_obs`` of step ``t + n_eff − 1``. Only windows whose n slots are all written are sampled.
 
-With ``early_steps`` set, each slot also stores the transition's age (control steps since its episode
-began, 0 for the first) and :meth:`NStepReplay.sample` can draw a share of the batch among the windows whose
-first transition is younger than ``early_steps`` (``early=k``): the episode's transient, where the policies
-lose to LQR at the inner μ (docs/what-we-tried.md, sessions 19 and 22). Not in the paper.
-
 Nothing non-finite is ever stored: :meth:`NStepReplay.add` raises ValueError on the host check (every
 ``check_every`` adds: 1 on CPU; on CUDA, default 64, non-finite entries are written as 0 meanwhile and
 the error is raised at the next check, so the buffer never holds NaN/inf and the hot loop has no
@@ -41,14 +36,11 @@ class NStepReplay:
 
     def __init__(self, capacity_per_env: int, num_envs: int, obs_dim: int = 64, act_dim: int = 8, n_step: int = 3,
                  gamma: float = 0.99, device="cpu", dtype: torch.dtype = torch.float32,
-                 check_every: Optional[int] = None, early_steps: Optional[int] = None):
+                 check_every: Optional[int] = None):
         for name, v in (("capacity_per_env", capacity_per_env), ("num_envs", num_envs), ("obs_dim", obs_dim),
                         ("act_dim", act_dim), ("n_step", n_step)):
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-        if early_steps is not None and (not isinstance(early_steps, int) or isinstance(early_steps, bool)
-                                        or early_steps < 1):
-            raise ValueError(f"early_steps must be None or an int >= 1, got {early_steps!r}")
         if capacity_per_env < n_step:
             raise ValueError(f"capacity_per_env must be >= n_step={n_step}, got {capacity_per_env}")
         if not 0.0 <= gamma <= 1.0:
@@ -69,9 +61,6 @@ class NStepReplay:
         self.terminated = torch.zeros(C, E, dtype=torch.bool, device=self.device)
         self.truncated = torch.zeros(C, E, dtype=torch.bool, device=self.device)
         self.mu = torch.zeros(C, E, **kw)
-        self.early_steps = early_steps
-        # transition age (control steps since the episode began), only kept for early sampling
-        self.age = torch.zeros(C, E, dtype=torch.int32, device=self.device) if early_steps is not None else None
         self.ptr = 0  # next slot to write
         self.size = 0  # written slots per env (≤ capacity)
         self._adds = 0
@@ -86,14 +75,9 @@ class NStepReplay:
         """Transitions that start a complete n-slot window (what :meth:`sample` draws from)."""
         return max(self.size - self.n_step + 1, 0) * self.num_envs
 
-    def add(self, obs, action, reward, next_obs, terminated, truncated, mu, age=None) -> None:
+    def add(self, obs, action, reward, next_obs, terminated, truncated, mu) -> None:
         """Store one vectorised step: obs/next_obs (E, obs_dim), action (E, act_dim), reward/terminated/
-        truncated/mu (E,). ``next_obs`` must be the terminal observation where the env finished. ``age`` (E,
-        integer, ≥ 0): each transition's control steps since its episode began — required with ``early_steps``,
-        refused without."""
-        if (age is None) != (self.age is None):
-            raise ValueError("age must be given (an integer tensor of shape (num_envs,)) exactly when the buffer "
-                             f"was built with early_steps (early_steps={self.early_steps})")
+        truncated/mu (E,). ``next_obs`` must be the terminal observation where the env finished."""
         E = self.num_envs
         shapes = {"obs": (E, self.obs_dim), "action": (E, self.act_dim), "reward": (E,),
                   "next_obs": (E, self.obs_dim), "terminated": (E,), "truncated": (E,), "mu": (E,)}
@@ -104,9 +88,6 @@ class NStepReplay:
             if not torch.is_tensor(v) or tuple(v.shape) != want:
                 got = tuple(v.shape) if torch.is_tensor(v) else type(v).__name__
                 raise ValueError(f"{name} must be a tensor of shape {want}, got {got}")
-        if age is not None and (not torch.is_tensor(age) or tuple(age.shape) != (E,) or age.dtype.is_floating_point):
-            got = f"{age.dtype} {tuple(age.shape)}" if torch.is_tensor(age) else type(age).__name__
-            raise ValueError(f"age must be an integer tensor of shape ({E},), got {got}")
         p = self.ptr
         bad = self._bad
         for name in ("obs", "action", "reward", "next_obs", "mu"):
@@ -114,8 +95,6 @@ class NStepReplay:
             fin = torch.isfinite(v)
             bad = bad | ~fin.all()
             getattr(self, name)[p] = torch.where(fin, v, torch.zeros_like(v))
-        if age is not None:
-            self.age[p] = age.to(self.device, torch.int32)
         self.terminated[p] = vals["terminated"].to(self.device, torch.bool)
         self.truncated[p] = vals["truncated"].to(self.device, torch.bool)
         self._bad = bad
@@ -128,15 +107,12 @@ class NStepReplay:
                              "next_obs or mu; allowed: finite values only (stored as 0 instead)")
 
     def sample(self, batch_size: int, generator: Optional[torch.Generator] = None,
-               envs: Optional[torch.Tensor] = None, early: int = 0) -> Dict[str, torch.Tensor]:
+               envs: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
         """Uniform sample of ``batch_size`` complete n-step windows.
 
         ``envs`` (long tensor (batch_size,)) fixes the env of every sample instead of drawing it uniformly —
         the trainer's stratified sampling passes each env B/N_env times, in an order grouped by μ; the
         window start within each env stays uniform.
-
-        ``early`` = k > 0 (needs ``early_steps``, not with ``envs``): the last k samples are drawn uniformly
-        among the windows whose first transition is younger than ``early_steps``, the first B − k among all.
 
         Returns dict: ``obs`` (B, D), ``action`` (B, A), ``mu`` (B,), ``reward_n`` (raw n-step return, B),
         ``discount`` (γ^{n_eff}·(1 − terminated), B), ``n_eff`` (B,), ``next_obs`` (bootstrap obs, B, D).
@@ -148,22 +124,15 @@ class NStepReplay:
             raise ValueError(f"cannot sample: the buffer holds {self.size} steps per env, need n_step={self.n_step}")
         dev = self.device
         oldest = (self.ptr - self.size) % self.capacity
-        if not isinstance(early, int) or isinstance(early, bool) or not 0 <= early < batch_size:
-            raise ValueError(f"early must be an int in [0, batch_size={batch_size}), got {early!r}")
-        if early and (self.age is None or envs is not None):
-            raise ValueError("early > 0 needs a buffer built with early_steps and envs=None (uniform envs)")
-        off = torch.randint(0, n_start, (batch_size - early,), generator=generator, device=dev)
+        off = torch.randint(0, n_start, (batch_size,), generator=generator, device=dev)
         if envs is None:
-            env = torch.randint(0, self.num_envs, (batch_size - early,), generator=generator, device=dev)
+            env = torch.randint(0, self.num_envs, (batch_size,), generator=generator, device=dev)
         else:
             if not torch.is_tensor(envs) or envs.shape != (batch_size,) or envs.dtype != torch.long:
                 got = f"{envs.dtype} {tuple(envs.shape)}" if torch.is_tensor(envs) else type(envs).__name__
                 raise ValueError(f"envs must be a torch.long tensor of shape ({batch_size},) with env indices in "
                                  f"[0, {self.num_envs}), got {got}")
             env = envs.to(dev)
-        if early:
-            young_off, young_env = self._young_windows(early, n_start, oldest, generator)
-            off, env = torch.cat([off, young_off]), torch.cat([env, young_env])
         start = (oldest + off) % self.capacity
         win = (start[:, None] + torch.arange(self.n_step, device=dev)[None, :]) % self.capacity  # (B, n)
         envw = env[:, None].expand_as(win)
@@ -173,20 +142,6 @@ class NStepReplay:
         return {"obs": self.obs[start, env], "action": self.action[start, env], "mu": self.mu[start, env],
                 "reward_n": R, "discount": disc, "n_eff": n_eff, "next_obs": self.next_obs[last, env]}
 
-    def _young_windows(self, k, n_start, oldest, generator):
-        """k (window offset, env) pairs drawn uniformly among the sampleable windows whose first transition has
-        age < early_steps."""
-        dev, E = self.device, self.num_envs
-        rows = (oldest + torch.arange(n_start, device=dev)) % self.capacity
-        young = (self.age[rows] < self.early_steps).reshape(-1).to(self.obs.dtype)  # (n_start·E,), offset-major
-        # TrainConfig.validate keeps an episode start in every env's sampleable ring (capacity_per_env ≥
-        # episode_steps + n_step), so the trainer never meets an empty set; checked here on CPU only (no host read)
-        if self.device.type == "cpu" and not bool(young.any()):
-            raise ValueError(f"cannot sample early windows: none of the {n_start * E} sampleable windows starts "
-                             f"within the first early_steps={self.early_steps} steps of its episode")
-        flat = torch.multinomial(young, k, replacement=True, generator=generator)
-        return flat // E, flat % E
-
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> Dict[str, torch.Tensor]:
         """Only the written slots in ring order (oldest first), plus counters — all tensors. A non-finite value
@@ -195,8 +150,6 @@ class NStepReplay:
             raise ValueError("a non-finite value reached the replay buffer (stored as 0) since the last check")
         idx = (torch.arange(self.size, device=self.device) + (self.ptr - self.size)) % self.capacity
         sd = {name: getattr(self, name)[idx] for name in _FIELDS}
-        if self.age is not None:
-            sd["age"] = self.age[idx]
         sd.update(capacity=torch.tensor(self.capacity), size=torch.tensor(self.size), adds=torch.tensor(self._adds))
         return sd
 
@@ -209,8 +162,4 @@ class NStepReplay:
             if t.shape[0] != size or t.shape[1:] != getattr(self, name).shape[1:]:
                 raise ValueError(f"checkpoint buffer field {name} has shape {tuple(t.shape)}, incompatible")
             getattr(self, name)[:size] = t
-        if (self.age is None) != ("age" not in sd):
-            raise ValueError("checkpoint buffer and this buffer differ in keeping transition ages (early_steps)")
-        if self.age is not None:
-            self.age[:size] = sd["age"].to(self.device, torch.int32)
         self.size, self.ptr, self._adds = size, size % self.capacity, int(sd["adds"])

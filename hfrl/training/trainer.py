@@ -4,34 +4,24 @@ Read top to bottom, one vectorised env step of :meth:`Trainer.env_step` (driven 
 
 1. act: for the first ``random_fraction`` of the budget uniform random actions in [−1, 1]^8; afterwards the
    actor's weights are generated once from the envs' μ̃ (θ_π ← H_φ(μ̃)), u = softsign(π(ŷ; θ_π)) +
-   N(0, 0.05²) (``explore_noise``; with ``explore_noise_min`` each env's std is drawn from
-   U[explore_noise_min, explore_noise] at each of its episode starts, as FastTD3 does; with
-   ``explore_noise_final`` the std falls linearly to that value over the policy phase), clipped to [−1, 1], where
-   ŷ is the Welford z-scored observation;
+   N(0, 0.05²) (``explore_noise``), clipped to [−1, 1], where ŷ is the Welford z-scored observation;
 2. step all N_env envs (same-step auto-reset, staggered clocks); store the raw transition — with the terminal
    observation for finished envs — in the per-env n-step ring buffer (:mod:`hfrl.training.replay`);
-3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.training.normalizers`) —
-   until ``norm_freeze_steps`` env steps if that is set (the paper updates them throughout; freezing them
-   keeps the actor's effective feedback gain from drifting as the controlled states shrink);
-4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows (with ``early_share`` that share of
-   them among transitions in the first ``early_steps`` control steps of their episode, not in the paper);
+3. update the observation normaliser with s_t and the reward scaler with r_t (:mod:`hfrl.training.normalizers`);
+4. GS gradient steps (:meth:`Trainer.update`): sample B n-step windows;
    generate the *target* actor and critic weights on the run's unique μ̃ (once per Polyak step: the targets do
    not change in between);
    u' = π⁻(ŷ') + clip(N(0, 0.2²), ±0.5) clipped to [−1, 1]; TQC target (pool both target critics' 25 atoms,
-   sort, drop the top ``top_drop``) or the TD3 min-target (with ``critic_log_floor`` both on log-costs,
-   :mod:`hfrl.agents.critics`, not in the paper); generate the online critic weights once,
+   sort, drop the top ``top_drop``) or the TD3 min-target (:mod:`hfrl.agents.critics`); generate the online critic
+   weights once,
    quantile-Huber (threshold ``kappa``; MSE for TD3) loss, AdamW step, cosine LR step; every
    ``policy_delay``-th gradient step generate the online actor weights once, maximise critic 1's mean quantile
-   (critic weights reused, detached; ``actor_q="mean"``: both critics' quantiles, as TQC; ``"target"``: both
-   target critics'), AdamW step, and
+   (critic weights reused, detached), AdamW step, and
    Polyak-average (τ) all target hypernetworks. With ``model_actor_steps`` K ≥ 1 (not in the paper; a
    short-horizon model-based actor gradient as in MVE / SHAC) the actor instead maximises the K-step return of
    the env's own solver rolled out under π from each sampled field plus γ^K Q there, differentiated through the
-   solver (:meth:`Trainer._model_rollout`). With ``overlap_updates`` (CPU) a second thread takes what touches
-   state disjoint from this thread's work: critic 1's forward beside critic 2's; at an actor step the whole
-   critic step and the target critics' Polyak step, beside the actor step and the next env step; otherwise
-   critic 1's backward beside critic 2's, then AdamW beside the next env step and the next update's target. The
-   same arithmetic in the same order, so the same bits (:meth:`Trainer.sync`);
+   solver (:meth:`Trainer._model_rollout`). With ``overlap_updates`` (CPU) a second thread takes the work that
+   touches state disjoint from this thread's (:mod:`hfrl.training.overlap`; the same bits, :meth:`Trainer.sync`);
    With ``symmetry`` other than "none" (case 1, :mod:`hfrl.training.symmetry`) every sampled transition is first moved by
    a random element of the problem's symmetry group (with ``mu_flip`` also the elements that move it to −μ);
    with "equivariant" the actor is averaged over the group wherever it acts (steps 1, 4 and 5), so the policy
@@ -52,27 +42,24 @@ resumed run reproduces an uninterrupted one bit for bit.
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import copy
-import threading
 from typing import Any, Callable, Dict, List, Optional
 
 import torch
 
 from hfrl.agents import critics as C
-from hfrl.agents.hypernet import GroupedWeights, HyperAgent, SharedHead, batch_groups, build_agent, optimiser_groups, polyak_update
+from hfrl.agents.hypernet import GroupedWeights, batch_groups, build_agent, optimiser_groups, polyak_update
 from hfrl.physics.env import KSControlEnv
 from hfrl.training.config import TrainConfig
 from hfrl.training.normalizers import RewardScaler, RunningMeanStd
+from hfrl.training.overlap import SecondThread, overlap_blocker, twin_critic_step, twin_forward
 from hfrl.training.replay import NStepReplay
 from hfrl.training.symmetry import KSSymmetry
 
 __all__ = ["Trainer", "make_policy_for"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
-#: initial states of the LQR episodes behind ``reward_mu_weight="lqr"`` (apart from the eval and test seeds)
-LQR_WEIGHT_SEED = 31337
 
 
 def resolve_device(device: str) -> torch.device:
@@ -101,41 +88,6 @@ def _frozen(params):
     finally:
         for p in ps:
             p.requires_grad_(True)
-
-
-_SECOND_THREAD: Optional[concurrent.futures.ThreadPoolExecutor] = None
-_SECOND_THREAD_LOCK = threading.Lock()
-
-
-def _second_thread() -> concurrent.futures.ThreadPoolExecutor:
-    """The process's one worker thread for ``overlap_updates`` (made on first use; trainers share it, and each
-    waits for its own job within the update, so a second Trainer only queues behind the first)."""
-    global _SECOND_THREAD
-    with _SECOND_THREAD_LOCK:
-        if _SECOND_THREAD is None:
-            _SECOND_THREAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="hfrl-critic-step")
-        return _SECOND_THREAD
-
-
-def overlap_blocker(cfg: TrainConfig, agent, device: torch.device) -> Optional[str]:
-    """Why ``overlap_updates`` cannot overlap the critic and actor steps of this run (None: it can). The actor
-    step may run beside the critic step only if it reads no critic parameter: generated critics reach it as
-    detached weights — unless a layer's W is a μ̃-shared parameter (:class:`SharedHead`, its weights a view of
-    the parameter that the critic step changes) or ``fresh_critic_weights`` regenerates them after the step."""
-    if device.type != "cpu":
-        return "a CUDA device queues kernels asynchronously already"
-    if cfg.compile_agent != "none":
-        return "compile_agent is not 'none'"
-    if not isinstance(agent, HyperAgent) or agent.config.plain_part == "critics":
-        return "the critics are plain networks, which the actor step reads"
-    if any(isinstance(m, SharedHead) for m in agent.critic_hypers.modules()):
-        return "a critic layer's W is shared by every μ̃ (a parameter the actor step reads)"
-    if cfg.fresh_critic_weights:
-        return "fresh_critic_weights regenerates the critic weights after the critic step"
-    first, second = ({id(p) for p in h.parameters()} for h in agent.critic_hypers)
-    if first & second:
-        return "the twin critics share a parameter (their passes run side by side)"
-    return None
 
 
 def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional[KSSymmetry] = None):
@@ -186,7 +138,7 @@ class Trainer:
             torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
             torch.backends.cudnn.allow_tf32 = cfg.tf32
         self.env = KSControlEnv(cfg.num_envs, cfg.case, mu=None, device=dev, seed=cfg.seed, mu_grid=cfg.mu_grid,
-                                episode_steps=cfg.episode_steps, time_limit=cfg.time_limit, staggered=cfg.staggered,
+                                episode_steps=cfg.episode_steps, staggered=cfg.staggered,
                                 dtype=self.dtype, **self.env_kwargs)
         if env_hook is not None:
             env_hook(self.env)
@@ -220,31 +172,23 @@ class Trainer:
             if self._strat_mu is not None:
                 self._groups = batch_groups(self._strat_mu, self.mu_all)
         self._build_loss_fns()
-        # agent_kwargs.mu_dependent_lr < 1: a second group at a lower lr (hypernet.optimiser_groups); with
-        # eta_min = lr_final_fraction = 0 (validated) the cosine schedule keeps the groups' lr ratio
         self.opt_actor = adamw(optimiser_groups(self.agent, "actor", cfg.actor_lr), cfg.actor_lr, cfg.weight_decay)
         self.opt_critic = adamw(optimiser_groups(self.agent, "critics", cfg.critic_lr), cfg.critic_lr, cfg.weight_decay)
         n_updates = max(1, (cfg.vector_steps - cfg.learning_starts_steps + 1) * cfg.gs)
         self.sched_critic = torch.optim.lr_scheduler.CosineAnnealingLR(
-            self.opt_critic, T_max=n_updates, eta_min=cfg.critic_lr * cfg.lr_final_fraction)
+            self.opt_critic, T_max=n_updates, eta_min=0.0)
         self.sched_actor = torch.optim.lr_scheduler.CosineAnnealingLR(
-            self.opt_actor, T_max=max(1, n_updates // cfg.policy_delay), eta_min=cfg.actor_lr * cfg.lr_final_fraction)
+            self.opt_actor, T_max=max(1, n_updates // cfg.policy_delay), eta_min=0.0)
         # replay=False (evaluation only, load_trained): no buffer (≈ 2 GB at the paper's 4·10⁶ transitions)
         self.rb = NStepReplay(cfg.capacity_per_env, cfg.num_envs, self.env.N, self.env.n_actuators, cfg.n_step,
-                              cfg.gamma, device=dev, dtype=self.dtype,
-                              early_steps=cfg.early_steps if cfg.early_share else None) if replay else None
-        # early_share: each env's control steps since its episode began (the age of the transition it adds next)
-        self._ep_age = torch.zeros(cfg.num_envs, dtype=torch.long, device=dev) if cfg.early_share else None
+                              cfg.gamma, device=dev, dtype=self.dtype) if replay else None
         self.obs_rms = RunningMeanStd((self.env.N,), device=dev) if cfg.obs_norm else None
         self.rew_scaler = RewardScaler(cfg.num_envs, cfg.gamma, cfg.reward_scale, device=dev)
-        self.mu_weights = self._mu_weights() if cfg.reward_mu_weight != "none" else None  # (len(mu_all),)
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(cfg.seed + 1_000_003)
-        # explore_noise_min set: per-env exploration std, redrawn at each env's episode start (FastTD3)
-        self._noise_std = self._draw_noise_std() if cfg.explore_noise_min is not None else None
         self._target_cache = None  # target-network weights since the last Polyak step (see target_weights)
         self._overlap = cfg.overlap_updates and overlap_blocker(cfg, self.agent, dev) is None
-        self._pending: Optional[concurrent.futures.Future] = None  # a critic step still running (see sync)
+        self._second = SecondThread(self._autocast)  # its pending job: a critic step still running (see sync)
         self._twin_q = None  # overlap_updates: this update's (q1, q2), kept for its critic step (update)
         # counters (host ints) and device accumulators (read once per eval)
         self.step = 0  # vectorised env steps done
@@ -281,25 +225,8 @@ class Trainer:
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()
         u = self._act_fn(self.normalize(obs))  # θ_π ← H_φ(μ̃) (the actor changed in the last updates), then π
-        std = self.explore_std() if self._noise_std is None else self._noise_std[:, None].to(u.dtype)
-        noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * std
+        noise = torch.randn(u.shape, generator=self.gen, device=self.device, dtype=u.dtype) * cfg.explore_noise
         return (u + noise).clamp(-1.0, 1.0)
-
-    def explore_std(self) -> float:
-        """The exploration std of vector step ``self.step``: ``explore_noise``, or with ``explore_noise_final``
-        the straight line from ``explore_noise`` at the first policy step to ``explore_noise_final`` at the last
-        vector step (a host float of the step counter: no device read)."""
-        cfg = self.cfg
-        if cfg.explore_noise_final is None:
-            return cfg.explore_noise
-        span = max(1, cfg.vector_steps - 1 - cfg.random_steps)
-        frac = min(1.0, max(0.0, (self.step - cfg.random_steps) / span))
-        return cfg.explore_noise + (cfg.explore_noise_final - cfg.explore_noise) * frac
-
-    def _draw_noise_std(self) -> torch.Tensor:
-        """One exploration std per env, uniform in [explore_noise_min, explore_noise]."""
-        lo, hi = self.cfg.explore_noise_min, self.cfg.explore_noise
-        return lo + (hi - lo) * torch.rand(self.cfg.num_envs, generator=self.gen, device=self.device, dtype=torch.float64)
 
     def _pi(self, actor: Callable, obs: torch.Tensor, mu: torch.Tensor, groups=None, groups_flip=None) -> torch.Tensor:
         """``actor(obs, mu, groups)``, or with ``symmetry="equivariant"`` its group average (1/|G|) Σ_g
@@ -322,17 +249,12 @@ class Trainer:
                 raise FloatingPointError(
                     f"the policy produced non-finite actions (NaN/inf) at vector step {self.step} "
                     f"(env step {self.env_steps}); the actor has diverged — check the losses in metrics.csv, "
-                    f"lower the learning rates or enable max_grad_norm") from e
+                    f"lower the learning rates") from e
             raise
-        self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde, age=self._ep_age)
-        if self._ep_age is not None:
-            self._ep_age = torch.where(info["done"], torch.zeros_like(self._ep_age), self._ep_age + 1)
-        if cfg.norm_freeze_steps is None or self.env_steps < cfg.norm_freeze_steps:
-            if self.obs_rms is not None:
-                self.obs_rms.update(obs)
-            self.rew_scaler.update(reward, info["done"])
-        if self._noise_std is not None:  # a new episode gets a new std (drawn for all envs: no host sync)
-            self._noise_std = torch.where(info["done"], self._draw_noise_std(), self._noise_std)
+        self.rb.add(obs, actions, reward, info["final_obs"], term, trunc, self.env.mu_tilde)
+        if self.obs_rms is not None:
+            self.obs_rms.update(obs)
+        self.rew_scaler.update(reward, info["done"])
         self.acc["ret_sum"] += info["episode_return"].to(torch.float64).sum()
         self.acc["ret_n"] += info["done"].to(torch.float64).sum()
         self.obs = next_obs
@@ -347,15 +269,13 @@ class Trainer:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.autocast == "bf16")
 
     def _optimise(self, loss, opt, sched, params) -> None:
-        """zero_grad → backward → optional grad-norm clip → AdamW step → cosine LR step."""
+        """zero_grad → backward → AdamW step → cosine LR step."""
         opt.zero_grad(set_to_none=True)
         loss.backward()
         self._step(opt, sched, params)
 
     def _step(self, opt, sched, params) -> None:
-        """The gradients are in: optional grad-norm clip → AdamW step → cosine LR step."""
-        if self.cfg.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(list(params()), self.cfg.max_grad_norm)
+        """The gradients are in: AdamW step → cosine LR step."""
         opt.step()
         sched.step()
 
@@ -364,9 +284,7 @@ class Trainer:
         and after an actor step also the target critics' Polyak step, finish beside the next env step, which reads
         only the actor). Every method here that reads the critics, their targets or their optimiser calls it; call
         it before reading ``agent``'s or ``target``'s critics yourself."""
-        if self._pending is not None:
-            job, self._pending = self._pending, None
-            job.result()
+        self._second.sync()
 
     def _critic_step(self, loss_c) -> None:
         """The critics' backward, AdamW and LR step."""
@@ -379,90 +297,9 @@ class Trainer:
         self._critic_step(loss_c)
         polyak_update(self.target.critic_hypers, self.agent.critic_hypers, self.cfg.tau)
 
-    def _in_second(self, fn, *args) -> concurrent.futures.Future:
-        """``fn(*args)`` as a job of the second thread (``overlap_updates``), under this thread's torch thread count
-        (MKL's is per thread), grad mode and autocast (both thread-local)."""
-        n, grad = torch.get_num_threads(), torch.is_grad_enabled()
-
-        def job():
-            if torch.get_num_threads() != n:
-                torch.set_num_threads(n)
-            with torch.set_grad_enabled(grad), self._autocast():
-                return fn(*args)
-
-        return _second_thread().submit(job)
-
-    def _side_by_side(self, there, here):
-        """``there()`` on the second thread beside ``here()`` on this one; returns (``there()``, ``here()``) once
-        both have finished (an error of either is raised only after the second thread's job is done)."""
-        first = self._in_second(there)
-        try:
-            mine = here()
-        finally:
-            theirs = first.result()
-        return theirs, mine
-
-    def _twin_forward(self, o, act, mu):
-        """``overlap_updates``: the online critics' weights and quantiles, critic 1's on the second thread beside
-        critic 2's here — the same arithmetic as ``critic_weights`` + ``q_values``, on two hypernetworks that share
-        no tensor. Returns ([weights 1, weights 2], (q1, q2)), each q (B, M)."""
-        agent = self.agent
-        g = self._groups if self._groups is not None else batch_groups(mu, self.mu_all)  # once, for both
-
-        def one(c):
-            w = agent.critic_hypers[c](self.mu_all)
-            return w, agent.critic_q(c, o, act, mu, w, groups=g)
-
-        (w1, q1), (w2, q2) = self._side_by_side(lambda: one(0), lambda: one(1))
-        return [w1, w2], (q1, q2)
-
-    def _twin_critic_step(self, loss_c, q_parts) -> concurrent.futures.Future:
-        """``overlap_updates``, an update without an actor step (this thread would otherwise wait for the critic
-        step): the loss's gradient w.r.t. each critic's quantiles ``q_parts``, then the two critics' backward
-        passes side by side (critic 1's on the second thread) — the gradients ``loss_c.backward()`` gives, as the
-        critics' graphs share no tensor — then AdamW and the LR step as a second-thread job, returned (pending)."""
-        self.opt_critic.zero_grad(set_to_none=True)
-        grads = torch.autograd.grad(loss_c, q_parts)
-        self._side_by_side(lambda: torch.autograd.backward(q_parts[0], grads[0]),
-                           lambda: torch.autograd.backward(q_parts[1], grads[1]))
-        return self._in_second(self._step, self.opt_critic, self.sched_critic, self.agent.critic_parameters)
-
-    def critic_rewards(self, reward_n: torch.Tensor, mu: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain`` (× the
-        factor of each sample's μ̃ ``mu`` with ``reward_mu_weight``)."""
-        r = reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
-        if self.mu_weights is not None:
-            if mu is None:
-                raise ValueError("critic_rewards needs the samples' mu (μ̃) with reward_mu_weight="
-                                 f"{self.cfg.reward_mu_weight!r}")
-            r = r * self.mu_weights[torch.searchsorted(self.mu_all, mu.to(self.mu_all.dtype))].to(self.dtype)
-        return r
-
-    def _mu_weights(self) -> torch.Tensor:
-        """``reward_mu_weight="lqr"``: per μ̃ of :attr:`mu_all`, 1 / LQR's mean |return| at that μ over 8 episodes
-        (seed :data:`LQR_WEIGHT_SEED`), averaged over ±μ where both are in the run, normalised to mean 1."""
-        from hfrl.experiments.evaluation import evaluate_policy
-        from hfrl.physics.baselines import LQR
-
-        grid = [float(m) for m in self.cfg.mu_grid]
-        res = evaluate_policy(LQR().policy_for, case=self.cfg.case, mu_values=grid, episodes_per_mu=8,
-                              seed=LQR_WEIGHT_SEED, device=self.device, episode_steps=self.cfg.episode_steps,
-                              env_kwargs=self.env_kwargs)
-        cost = res["returns"].mean(1).abs()  # per grid μ
-        g = torch.tensor(grid, dtype=torch.float64) * float(self.env.mu_scale)  # the grid's μ̃
-        u = self.mu_all.detach().to("cpu", torch.float64)
-        # each μ̃ of the run is a grid value or (mu_flip) minus one; ±μ share the mean of their costs
-        pos = (u[:, None] - g[None]).abs().argmin(1)
-        neg = (-u[:, None] - g[None]).abs().argmin(1)
-        hit_p = (u - g[pos]).abs() < 1e-6 * (1 + u.abs())
-        hit_n = (-u - g[neg]).abs() < 1e-6 * (1 + u.abs())
-        if not bool((hit_p | hit_n).all()):
-            raise RuntimeError("reward_mu_weight: a μ̃ of the run is neither a grid value nor minus one")
-        c = torch.where(hit_p & hit_n, (cost[pos] + cost[neg]) / 2, torch.where(hit_p, cost[pos], cost[neg]))
-        if not bool(torch.isfinite(c).all()) or bool((c <= 0).any()):
-            raise RuntimeError(f"reward_mu_weight='lqr': LQR's mean returns per μ must be finite and < 0, got {c.tolist()}")
-        w = 1.0 / c
-        return (w / w.mean()).to(device=self.device, dtype=self.mu_all.dtype)
+    def critic_rewards(self, reward_n: torch.Tensor) -> torch.Tensor:
+        """The n-step rewards as the critics see them: × the reward scaler's factor × ``reward_gain``."""
+        return reward_n * (self.rew_scaler.scale.to(self.dtype) * self.cfg.reward_gain)
 
     def target_weights(self):
         """(actor, [critic 1, critic 2]) weights of the target hypernetworks on all μ̃ of the run. The targets
@@ -515,15 +352,14 @@ class Trainer:
             a2 = self._pi(lambda y, m, gr: target.act(y, m, self._weights(tw_a), groups=gr), o2, mu, g).to(self.dtype)
             a2 = C.smoothed_target_action(a2, cfg.policy_noise, cfg.noise_clip, noise=noise)
             nq = target.q_values(o2, a2, mu, [self._weights(w) for w in tw_c], groups=g).to(self.dtype)
-        c0 = cfg.critic_log_floor
-        return C.tqc_target(nq, r, discount, cfg.top_drop, c0) if cfg.critic == "tqc" else C.td3_target(nq, r, discount, c0)
+        return C.tqc_target(nq, r, discount, cfg.top_drop) if cfg.critic == "tqc" else C.td3_target(nq, r, discount)
 
     def _critic_online(self, o, act, mu, y):
         """The second half of :meth:`_critic_core`: the online critics' weights, quantiles and loss against ``y``."""
         cfg, agent, g = self.cfg, self.agent, self._groups
         with self._autocast():
             if self._overlap:  # the twin critics side by side; update() backpropagates each on its own thread
-                cw, self._twin_q = self._twin_forward(o, act, mu)
+                cw, self._twin_q = twin_forward(self._second, agent, self.mu_all, self._groups, o, act, mu)
                 q = torch.stack(self._twin_q)
             else:
                 cw = agent.critic_weights(self.mu_all, presorted=True)  # online critics: generated once
@@ -533,8 +369,7 @@ class Trainer:
         return loss, q, [None if w is None else w.layers for w in cw]
 
     def _actor_core(self, o, mu, cw, y=None):
-        """Actor loss (compilable): actor weights generated once, critic 1 (``actor_q="mean"``: both critics;
-        ``"target"``: both target critics) with the given (detached) layers. ``y`` the raw observations of ``o``:
+        """Actor loss (compilable): actor weights generated once, critic 1 with the given (detached) layers. ``y`` the raw observations of ``o``:
         with ``model_actor_steps`` K ≥ 1 the objective is the K-step model return plus the discounted Q there
         (:meth:`_model_rollout`)."""
         agent, g, K = self.agent, self._groups, self.cfg.model_actor_steps
@@ -547,16 +382,7 @@ class Trainer:
                 o = self.normalize(y).to(o.dtype)
             a = pi(o)
             weights = [self._weights(w) for w in cw]
-            if self.cfg.actor_q == "target":  # cw are the target critics' layers (see update)
-                q = self.target.q_values(o, a, mu, weights, groups=g)
-            elif self.cfg.actor_q == "mean":
-                q = agent.q_values(o, a, mu, weights, groups=g)
-            else:
-                q = agent.q1(o, a, mu, weights, groups=g)
-            if self.cfg.critic_log_floor is not None:  # log-costs: log of the mean cost over all atoms given
-                return C.log_cost_actor_loss(q.to(self.dtype))
-            if self.cfg.actor_q != "critic1":
-                q = q.mean(0)
+            q = agent.q1(o, a, mu, weights, groups=g)
         if not K:
             return C.actor_loss(q.to(self.dtype))
         q = q.to(self.dtype)
@@ -572,12 +398,7 @@ class Trainer:
         ret, ok, y = env.model_rollout(y, lambda f: pi(self.normalize(f).to(self.dtype)), K,
                                        mu.to(env.ks.dtype) / env.mu_scale, self.cfg.gamma)
         # critic_rewards is a per-sample factor, so it may scale the discounted sum
-        return self.critic_rewards(ret.to(self.dtype), mu), self.cfg.gamma ** K, ok.to(self.dtype), y
-
-    def q_of(self, out: torch.Tensor) -> torch.Tensor:
-        """Q (critic reward units) from the critics' outputs: the outputs themselves, or from log-costs."""
-        c0 = self.cfg.critic_log_floor
-        return out if c0 is None else C.q_from_log_cost(out, c0)
+        return self.critic_rewards(ret.to(self.dtype)), self.cfg.gamma ** K, ok.to(self.dtype), y
 
     def critic_loss(self, o, o2, act, mu, r, discount):
         """TQC (or TD3) critic loss on one batch: target weights from :meth:`target_weights` (no grad), online
@@ -587,7 +408,7 @@ class Trainer:
                             dtype=self.dtype)
         tw_a, tw_c = self.target_weights()
         tw = (None if tw_a is None else tw_a.layers, [None if w is None else w.layers for w in tw_c])
-        if self._pending is None:
+        if self._second.pending is None:
             loss, q, cw = self._critic_fn(o, o2, act, mu, r, discount, noise, *tw)
         else:  # the last critic step still runs (overlap_updates, eager): the target needs only the targets
             y = self._critic_target(o2, mu, r, discount, noise, *tw)
@@ -601,34 +422,31 @@ class Trainer:
         cfg, agent, target = self.cfg, self.agent, self.target
         if cfg.compile_agent == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()  # a new iteration: earlier CUDA-graph outputs are consumed
-        b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs, early=cfg.early_batch)
+        b = self.rb.sample(cfg.batch_size, self.gen, envs=self._strat_envs)
         if self.sym is not None:  # each transition moved by a random element of the symmetry group (μ → ±μ)
             b = self.sym.augment(b, self.gen)
         o, o2, act = self.normalize(b["obs"]), self.normalize(b["next_obs"]), b["action"]
         mu = b["mu"] if self._strat_mu is None else self._strat_mu  # equal values, one tensor for the whole run
-        r = self.critic_rewards(b["reward_n"], mu)
+        r = self.critic_rewards(b["reward_n"])
         loss_c, q, cw = self.critic_loss(o, o2, act, mu, r, b["discount"])
         actor_step = (self.grad_steps + 1) % cfg.policy_delay == 0  # delayed actor update + Polyak of all targets
         q_parts, self._twin_q = self._twin_q, None
         if not self._overlap:
             self._critic_step(loss_c)
         elif actor_step:  # the critic step and the critics' Polyak step beside the actor step and the next env step
-            self._pending = self._in_second(self._critic_step_and_polyak, loss_c)
+            self._second.pending = self._second.submit(self._critic_step_and_polyak, loss_c)
         else:  # no actor step: the critics' backward passes side by side, AdamW beside the next env step
-            self._pending = self._twin_critic_step(loss_c, q_parts)
+            self._second.pending = twin_critic_step(
+                self._second, loss_c, q_parts, self.opt_critic,
+                lambda: self._step(self.opt_critic, self.sched_critic, agent.critic_parameters))
         self.grad_steps += 1
         self.acc["critic_loss"] += loss_c.detach().to(torch.float64)
         self.acc["critic_n"] += 1
-        self.acc["q_mean"] += self.q_of(q.detach()).mean().to(torch.float64)
+        self.acc["q_mean"] += q.detach().mean().to(torch.float64)
         if actor_step:
             # Algorithm 1 generates the current networks once per gradient step, so the actor sees the critic
             # weights from before this step's critic update; `concat` has no generated weights and sees its
             # updated critic (a one-step difference, noted in README).
-            if cfg.actor_q == "target":  # the target critics (their weights are cached since the last Polyak step)
-                cw = self.target_weights()[1]
-            elif cfg.fresh_critic_weights and cw[0] is not None:  # the critics as the step left them
-                with torch.no_grad(), self._autocast():
-                    cw = agent.critic_weights(self.mu_all, presorted=True)
             # plain critics: dQ/du only, no gradients for their weights (not while the critic step runs beside:
             # generated critics reach the actor detached, and a parameter's flag must not change under its backward)
             frozen = contextlib.nullcontext() if self._overlap else _frozen(agent.critic_parameters())
@@ -676,7 +494,7 @@ class Trainer:
         """Q of (raw obs, actions) at μ̃: the mean over both critics' quantiles, in the critics' reward units."""
         agent = self.agent
         dt = next(agent.parameters()).dtype
-        return self.q_of(agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt))).mean((0, 2))
+        return agent.q_values(self.normalize(obs).to(dt), actions.to(dt), mu_tilde.to(dt)).mean((0, 2))
 
 
     # ------------------------------------------------------------------ checkpointing
@@ -691,7 +509,7 @@ class Trainer:
               "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
               "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else None,
               "rew_scaler": self.rew_scaler.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
-              "rng": rng, "acc": dict(self.acc), "noise_std": self._noise_std, "ep_age": self._ep_age,
+              "rng": rng, "acc": dict(self.acc),
               "counters": {"step": self.step, "grad_steps": self.grad_steps, "actor_steps": self.actor_steps,
                            "n_evals": self.n_evals, "wall_s": self.wall_s},
               "buffer": self.rb.state_dict() if with_buffer and self.rb is not None else None}
@@ -726,10 +544,6 @@ class Trainer:
         if "cuda" in sd["rng"] and self.device.type == "cuda":
             torch.cuda.set_rng_state(sd["rng"]["cuda"].cpu(), self.device)
         self.acc = {k: v.to(self.device) for k, v in sd["acc"].items()}
-        if self._noise_std is not None:
-            self._noise_std = sd["noise_std"].to(self.device)
-        if self._ep_age is not None:
-            self._ep_age = sd["ep_age"].to(self.device)
         c = sd["counters"]
         self.step, self.grad_steps, self.actor_steps = int(c["step"]), int(c["grad_steps"]), int(c["actor_steps"])
         self.n_evals, self.wall_s = int(c["n_evals"]), float(c["wall_s"])
