@@ -1,4 +1,4 @@
-"""Command line of hfrl (issue 4 §6).
+"""Command line of hfrl: ``python -m hfrl train | evaluate | baselines | compare``.
 
     python -m hfrl train --profile cpu --encoder kan --gs 2 --seed 0 --case 1 [--set field=value ...] [--force]
     python -m hfrl evaluate RUN_DIR

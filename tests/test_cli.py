@@ -1,4 +1,4 @@
-"""Command line (issue 4 §6): help texts, smoke training, evaluate, baselines."""
+"""Command line: help texts, smoke training, evaluate, baselines."""
 
 import os
 import subprocess

@@ -370,7 +370,7 @@ def test_stratified_sampling_draws_every_env_equally_grouped_by_mu():
 
 
 def test_stratified_update_makes_no_host_sync(tmp_path):
-    """Issue 6 (host–device syncs): after its first batch, a stratified update and the act step read nothing back
+    """Host–device syncs: after its first batch, a stratified update and the act step read nothing back
     from the device — no torch.unique, torch.equal, .item(), .tolist() or bool(tensor). On CUDA each of those
     would stall the stream; on CPU we count the calls."""
     env_kwargs = dict(check_actions_every=10_000)  # the env's own amortised action check is not the update's

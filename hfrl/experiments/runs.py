@@ -1,4 +1,4 @@
-"""Run store (issue 4 §5): one folder per resolved training config, atomic files, safe checkpoints.
+"""Run store: one folder per resolved training config, atomic files, safe checkpoints.
 
 Layout of ``<runs root>/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/``:
 

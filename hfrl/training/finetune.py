@@ -1,8 +1,8 @@
-"""Fine-tuning a trained actor by backpropagation through the solver (not in the paper; issue 4's inner-μ bar).
+"""Fine-tuning a trained actor by backpropagation through the solver (not in the paper).
 
 The paper's actor learns from its critics alone (§2.4, Algorithm 1). On this task the critics' action gradient
 is unrelated to the true one in the transient from the chaotic initial state (cosine median −0.25 … 0.00 over
-control steps 0–10, docs/what-we-tried.md, session 24), where a planner with the exact model finds 1–3 % of
+control steps 0–10, docs/experiments.md), where a planner with the exact model finds 1–3 % of
 LQR's return at the inner μ that no policy took. This stage hands the actor the model's gradient instead:
 
     maximise  J(φ) = E_{μ ∈ grid, y₀} [ Σ_{t < H} r(y_{t+1}, u_t) ],   u_t = π(y_t; θ_π(μ̃; φ)),
