@@ -19,6 +19,13 @@ import argparse
 import json
 import sys
 
+from hfrl.experiments import evaluation as evaluate
+from hfrl.experiments.profiles import PROFILES, make_config
+from hfrl.experiments.runner import final_test, load_trained, read_finetune_rows, train
+from hfrl.experiments.runs import RunLockedError, RunStore, atomic_write
+from hfrl.physics import baselines
+from hfrl.plots import table_markdown
+
 
 def _parse_sets(items):
     out = {}
@@ -52,9 +59,6 @@ def _table(rows, mus):
 
 
 def cmd_train(args) -> int:
-    from hfrl.experiments.profiles import make_config
-    from hfrl.experiments.runner import train
-
     kw = _parse_sets(args.set)
     for name in ("encoder", "critic", "gs", "seed", "case", "device"):
         v = getattr(args, name)
@@ -65,8 +69,6 @@ def cmd_train(args) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from hfrl.experiments.runs import RunLockedError
-
     try:
         res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
     except RunLockedError as e:  # another process trains this config right now
@@ -79,9 +81,7 @@ def cmd_train(args) -> int:
         print(f"final periodic eval: mean {m['eval_mean']:.3f} [min {m['eval_min']:.3f}, max {m['eval_max']:.3f}]"
               f" after {m['env_steps']} env steps, {m['wall_s']:.0f} s", file=sys.stderr)
     if cfg.finetune_iters and res.completed:
-        from hfrl.experiments.runner import read_finetune_rows as read_rows
-
-        rows = read_rows(res.run_dir)
+        rows = read_finetune_rows(res.run_dir)
         print(f"then fine-tuned through the solver: validation return {rows[0]['val_return']:.4f} → "
               f"{rows[-1]['val_return']:.4f} over {rows[-1]['iteration']} iterations, {rows[-1]['wall_s']:.0f} s "
               f"(the test below is the fine-tuned policy's)", file=sys.stderr)
@@ -92,9 +92,6 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from hfrl.experiments.runner import final_test, load_trained
-    from hfrl.experiments.runs import RunStore
-
     store = RunStore(args.run_dir)
     if not store.is_complete():
         # test.json marks a run complete (train() would then never resume it): only re-test finished runs
@@ -111,9 +108,6 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_baselines(args) -> int:
-    from hfrl.experiments import evaluation as evaluate
-    from hfrl.physics import baselines
-
     names = args.only or list(baselines.BASELINES)
     rows, results, mus = [], {}, None
     for name in names:
@@ -145,13 +139,10 @@ def _positive_int(text: str) -> int:
 
 def cmd_compare(args) -> int:
     from hfrl.experiments.sweep import compare_runs
-    from hfrl.plots import table_markdown
 
     try:
         if args.wide == 0:  # --wide without a number (E itself must be >= 1)
-            from hfrl.experiments.evaluation import WIDE_EPISODES
-
-            args.wide = WIDE_EPISODES
+            args.wide = evaluate.WIDE_EPISODES
         table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z, wide_episodes=args.wide,
                              ensemble=args.ensemble)
     except (ValueError, FileNotFoundError) as e:
@@ -162,8 +153,6 @@ def cmd_compare(args) -> int:
         return 1
     print(table_markdown(table, floatfmt="{:.4f}"))
     if args.csv:
-        from hfrl.experiments.runs import atomic_write
-
         atomic_write(args.csv, table.to_csv(index=False))
     return 0
 
@@ -172,9 +161,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m hfrl", description="hyperFastRL reimplementation: train, evaluate, "
                                 "baselines (paper Algorithm 1; protocol of §2.5).")
     sub = p.add_subparsers(dest="command", required=True)
-
-    from hfrl.experiments.profiles import PROFILES, make_config
-
     gs_defaults = " / ".join(f"{name} {make_config(name).gs}" for name in PROFILES)
     t = sub.add_parser("train", help="train one configuration (resumes a killed run, reuses a completed one)",
                        description="Train one configuration and print its run folder. Results go to "

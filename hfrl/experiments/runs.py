@@ -34,8 +34,10 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+import numpy as np
 import torch
 
+from hfrl import __version__
 from hfrl.experiments.paths import repo_root
 from hfrl.training.config import TrainConfig
 
@@ -385,8 +387,6 @@ class RunStore:
         return json.loads(self.test_path.read_text()) if self.test_path.is_file() else None
 
     def write_rollout(self, name: str, arrays: Dict[str, Any]) -> Path:
-        import numpy as np
-
         buf = io.BytesIO()
         np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
         path = self.rollouts_dir / f"{name}.npz"
@@ -402,6 +402,4 @@ class RunStore:
 
 
 def _version() -> str:
-    from hfrl import __version__
-
     return __version__
