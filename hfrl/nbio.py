@@ -1,25 +1,27 @@
-"""Notebook I/O: a papermill reader for jupytext text notebooks, and the CI smoke-run helper.
+"""Notebook I/O: a papermill reader for jupytext text notebooks, and the CI smoke-run helper (tooling).
 
 The notebooks in ``notebooks/`` are jupytext percent-format ``.py`` files (the source of truth; no
 ``.ipynb`` is committed). Two things need them as real notebooks:
 
 1. **papermill** (``papermill notebooks/01_ks_solver.py runs/01_ks_solver.ipynb -p name value``).
    papermill only reads nbformat JSON, but it lets packages plug in I/O handlers through the
-   ``papermill.io`` entry-point group and picks one by ``path.startswith(scheme)``, entry points first.
-   :class:`JupytextHandler` is registered there (see ``pyproject.toml``). It converts *local* ``.py`` /
-   ``.md`` files with jupytext and hands everything else — ``.ipynb`` reads, every write, ``listdir``,
-   ``pretty_path``, ``s3://``/``gs://``/``http(s)://``/``-`` paths — to the handler papermill itself
-   would have chosen had this one not been registered.
+   ``papermill.io`` entry-point group. :class:`JupytextHandler` converts *local* ``.py`` / ``.md`` files
+   with jupytext and hands everything else — ``.ipynb`` reads, every write, ``listdir``, ``pretty_path``,
+   ``s3://``/``gs://``/``http(s)://``/``-`` paths — to the handler papermill itself would have chosen had
+   this one not been registered.
 
-   *How paths are caught.* An entry point cannot have an empty name (``entrypoints`` reads
-   ``entry_points.txt`` with ``configparser``, which rejects an empty key and would break papermill's
-   import for everyone), so there is no "match everything" scheme. Instead the handler is registered
-   under every character a path can start with in practice: ``/`` (absolute POSIX paths), ``.``
-   (``./``, ``../``, hidden folders), ``~``, ``_``, the digits and the ASCII letters (relative paths
-   such as ``notebooks/01_ks_solver.py`` or ``01_ks_solver.py``, Windows drive letters). Because
-   non-notebook and remote paths are delegated, catching more than needed is harmless. A path starting
-   with any other character (e.g. a non-ASCII file name) falls through to papermill's own local handler,
-   which cannot parse ``.py``; prefix it with ``./`` in that case.
+   *How paths are caught.* ``PapermillIO.get_handler`` returns the first registered handler whose scheme
+   is a prefix of the path and otherwise falls back to the *last* handler registered under the scheme
+   ``"local"`` (papermill's own ``LocalHandler``, registered first). An entry-point name cannot be empty,
+   so no scheme matches every path; instead ``pyproject.toml`` registers one entry point, ``local``, whose
+   object is the attribute ``hfrl.nbio:papermill_local_handler``. papermill loads it with ``getattr``; this
+   module's :func:`__getattr__` answers by calling :func:`claim_local_paths`, which appends
+   ``("local", JupytextHandler)`` to papermill's handler list, so that papermill's fallback — every path
+   no remote scheme claims, relative or absolute — is this handler. papermill then registers the same
+   class under ``"local"`` at the front of its list (paths starting with ``local``). The claim happens
+   whenever papermill loads its entry points, whether or not this module was imported before. Remote
+   schemes are still matched first, and papermill's ``LocalHandler`` stays in the list as the handler
+   that local non-text paths are delegated to.
 
    *Parameters.* jupytext keeps the ``tags=["parameters"]`` cell metadata of percent notebooks, so
    papermill injects its ``injected-parameters`` cell right after it. A Python text notebook without a
@@ -42,11 +44,13 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import jupytext
 import nbformat
 
 __all__ = [
     "TEXT_NOTEBOOK_EXTENSIONS",
     "JupytextHandler",
+    "claim_local_paths",
     "read_text_notebook",
     "text_to_notebook",
     "SmokeRun",
@@ -87,8 +91,6 @@ def text_to_notebook(text: str, extension: str) -> nbformat.NotebookNode:
     """Parse the contents of a jupytext text notebook whose file ends in ``extension`` (``".py"``...)."""
     if extension.lower() not in TEXT_NOTEBOOK_EXTENSIONS:
         raise ValueError(f"extension must be one of {TEXT_NOTEBOOK_EXTENSIONS}, got {extension!r}")
-    import jupytext  # deferred: papermill imports this module at start-up, for every path
-
     return _ensure_kernelspec(jupytext.reads(text, fmt=extension.lower()))
 
 
@@ -96,15 +98,14 @@ def read_text_notebook(path) -> nbformat.NotebookNode:
     """Read a jupytext text notebook file (``.py`` or ``.md``) with ``jupytext.read``."""
     if _text_extension(path) is None:
         raise ValueError(f"path must end in one of {TEXT_NOTEBOOK_EXTENSIONS}, got {os.fspath(path)!r}")
-    import jupytext
-
     return _ensure_kernelspec(jupytext.read(os.fspath(path)))
 
 
 class JupytextHandler:
     """papermill I/O handler: local jupytext text notebooks are converted, everything else delegated.
 
-    Registered as the class itself (stateless, classmethods only, like papermill's ``S3Handler``).
+    Registered as the class itself (stateless, classmethods only, like papermill's ``S3Handler``) and made
+    papermill's fallback for local paths by :func:`claim_local_paths`.
     Delegation re-runs papermill's own handler choice (``PapermillIO.get_handler``) over the registered
     handlers with this one left out, so ``s3://...``, ``https://...``, ``-`` and ``.ipynb`` paths behave
     exactly as without hfrl installed. A path counts as local when papermill would give it to its
@@ -115,6 +116,8 @@ class JupytextHandler:
     @classmethod
     def _choose(cls, path):
         """(scheme, handler) papermill would pick for ``path`` if this handler were not registered."""
+        # Imported here, not at the top: papermill.iorw imports this module while it loads its entry
+        # points, half-initialised, so a top-level import would close an import circle.
         from papermill.exceptions import PapermillException
         from papermill.iorw import papermill_io
 
@@ -163,6 +166,37 @@ class JupytextHandler:
         return cls._delegate("local").cwd(new_path)
 
 
+def claim_local_paths(io=None) -> type[JupytextHandler]:
+    """Make :class:`JupytextHandler` the handler papermill's ``io`` falls back to; return the class.
+
+    ``io`` is a ``papermill.iorw.PapermillIO`` (default: papermill's global ``papermill_io``). Its lookup
+    falls back to the last handler listed under ``"local"``, so the class is appended under that scheme,
+    behind papermill's own ``LocalHandler`` (which stays, as the delegate for local non-text paths).
+    Idempotent: nothing is appended when the fallback already is this handler.
+    """
+    if io is None:
+        from papermill.iorw import papermill_io as io  # see JupytextHandler._choose: no top-level import
+
+    handlers = io._handlers  # papermill offers only register(), which inserts at the front
+    fallback = next((handler for scheme, handler in reversed(handlers) if scheme == "local"), None)
+    if fallback is not JupytextHandler:
+        handlers.append(("local", JupytextHandler))
+    return JupytextHandler
+
+
+def __getattr__(name: str):
+    """PEP 562 hook for the ``papermill.io`` entry point ``local = "hfrl.nbio:papermill_local_handler"``.
+
+    papermill loads an entry point with ``getattr`` on this module, so the attribute is computed at each
+    load: it claims the local paths for :class:`JupytextHandler` (:func:`claim_local_paths`) and returns
+    the class for papermill to register. A plain module attribute would do the claim only at the first
+    import, which need not be papermill's.
+    """
+    if name == "papermill_local_handler":
+        return claim_local_paths()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 @dataclass
 class SmokeRun:
     """Result of :func:`execute_notebook_smoke`."""
@@ -193,6 +227,8 @@ def execute_notebook_smoke(
     slightly lower); on expiry the process group is killed and the run reported as failed. A failing cell makes
     nbmake's pytest exit non-zero, i.e. ``SmokeRun.ok`` is False; the pytest output is in ``.output``.
     """
+    # Imported here: hfrl.experiments imports torch (about 1 s), and papermill imports this module in every
+    # run, .ipynb or not, which needs none of it.
     from hfrl.experiments.paths import repo_root
     from hfrl.experiments.profiles import PROFILES
 

@@ -1,7 +1,9 @@
 """Tests for hfrl.nbio.JupytextHandler: papermill runs jupytext text notebooks given any local path.
 
 The CLI tests run the real ``papermill`` console script of this environment, so they also check that the
-``papermill.io`` entry points in pyproject.toml are installed and catch relative and absolute paths.
+one ``papermill.io`` entry point in pyproject.toml is installed and catches relative, absolute and
+non-ASCII paths. The lookup tests ask papermill's global handler registry, and a fresh one set up the way
+papermill sets up its own, which handler each path form gets.
 """
 
 from __future__ import annotations
@@ -12,11 +14,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import entrypoints
 import nbformat
 import pytest
-from papermill.iorw import HttpHandler, LocalHandler, S3Handler, StreamHandler, papermill_io
+from papermill.iorw import HttpHandler, LocalHandler, PapermillIO, S3Handler, StreamHandler, papermill_io
 
-from hfrl.nbio import JupytextHandler, read_text_notebook
+from hfrl.nbio import JupytextHandler, claim_local_paths, read_text_notebook
 
 PAPERMILL = str(Path(sys.executable).parent / "papermill")
 
@@ -74,15 +77,18 @@ def workdir(tmp_path: Path) -> Path:
     return tmp_path
 
 
-@pytest.mark.parametrize("form", ["subdir", "bare", "dot", "absolute"])
+@pytest.mark.parametrize("form", ["subdir", "bare", "dot", "absolute", "non-ascii"])
 def test_papermill_cli_runs_py_notebook_with_parameter(workdir: Path, form: str):
+    if form == "non-ascii":
+        (workdir / "sub" / "ü_tiny.py").write_text(NOTEBOOK_PY)
     src = {
         "subdir": "sub/tiny.py",  # like notebooks/01_ks_solver.py from the repo root
         "bare": "tiny.py",  # like 01_ks_solver.py from inside notebooks/
         "dot": "./sub/tiny.py",
         "absolute": str(workdir / "sub" / "tiny.py"),
+        "non-ascii": "ü_tiny.py",  # no scheme starts with ü: only papermill's local fallback catches it
     }[form]
-    cwd = workdir / "sub" if form == "bare" else workdir
+    cwd = workdir / "sub" if form in ("bare", "non-ascii") else workdir
     res = _run_papermill(cwd, src, str(workdir / "out.ipynb"), "-p", "x", "3")
     assert res.returncode == 0, res.stdout + res.stderr
     assert "does not end in one of" not in res.stderr  # the extension warning is silenced for .py
@@ -115,12 +121,56 @@ def test_papermill_cli_missing_input_fails(workdir: Path):
     assert not (workdir / "out.ipynb").exists()
 
 
-@pytest.mark.parametrize(
-    "path", ["notebooks/01_ks_solver.py", "01_ks_solver.py", "/abs/x.py", "./x.py", "../x.py", "x.ipynb"]
-)
+LOCAL_PATHS = [
+    "notebooks/01_ks_solver.py", "01_ks_solver.py", "/abs/x.py", "./x.py", "../x.py", "~/x.py", "x.ipynb",
+    "ü/x.py", "local/x.md",
+]  # fmt: skip
+
+
+def test_one_entry_point_is_installed():
+    ours = [ep for ep in entrypoints.get_group_all("papermill.io") if ep.module_name == "hfrl.nbio"]
+    assert [(ep.name, ep.object_name) for ep in ours] == [("local", "papermill_local_handler")]
+    assert ours[0].load() is JupytextHandler
+
+
+def test_papermill_falls_back_to_the_handler_once():
+    local = [handler for scheme, handler in papermill_io._handlers if scheme == "local"]
+    assert local[-1] is JupytextHandler  # the fallback of papermill's lookup
+    assert sum(isinstance(handler, LocalHandler) for handler in local) == 1  # papermill's own stays, as delegate
+    entrypoints.get_single("papermill.io", "local").load()  # papermill loading it again claims nothing more
+    assert [handler for scheme, handler in papermill_io._handlers if scheme == "local"] == local
+
+
+@pytest.mark.parametrize("path", LOCAL_PATHS)
 def test_local_paths_are_routed_to_the_handler(path: str):
     assert papermill_io.get_handler(path) is JupytextHandler
     assert isinstance(JupytextHandler._delegate(path), LocalHandler)
+
+
+def _fresh_papermill_io() -> PapermillIO:
+    """A registry set up like papermill's global one, its entry-point step done as hfrl's entry point does."""
+    io = PapermillIO()
+    io.register("local", LocalHandler())
+    io.register("s3://", S3Handler)
+    io.register("https://", HttpHandler)
+    io.register("-", StreamHandler())
+    io.register("local", claim_local_paths(io))  # = io.register(entrypoint.name, entrypoint.load())
+    return io
+
+
+@pytest.mark.parametrize("path", LOCAL_PATHS)
+def test_claimed_registry_routes_local_paths_to_the_handler(path: str):
+    assert _fresh_papermill_io().get_handler(path) is JupytextHandler
+
+
+def test_claimed_registry_keeps_remote_schemes_and_claims_once():
+    io = _fresh_papermill_io()
+    assert io.get_handler("s3://bucket/x.py") is S3Handler
+    assert io.get_handler("https://example.org/x.py") is HttpHandler
+    assert isinstance(io.get_handler("-"), StreamHandler)
+    before = list(io._handlers)
+    assert claim_local_paths(io) is JupytextHandler
+    assert io._handlers == before
 
 
 def test_other_schemes_are_delegated_to_papermill_handlers():
