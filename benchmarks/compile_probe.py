@@ -1,4 +1,4 @@
-"""``torch.compile`` of the agent (issue 6, ``TrainConfig.compile_agent``): graphs, compile time and speed.
+r"""``torch.compile`` of the agent (``TrainConfig.compile_agent``): graphs, compile time and speed.
 
 Two trainers of the same profile and seed, stratified sampling, are filled by their own random phase: one
 eager, one with ``compile_agent=MODE``. Printed, in the same process:
@@ -11,7 +11,8 @@ eager, one with ``compile_agent=MODE``. Printed, in the same process:
 * seconds per vectorised env step of the real loop (act + env + GS updates), eager against compiled, both
   trainers starting from the same state.
 
-    .venv/bin/python benchmarks/compile_probe.py --profile cpu --encoder mlp --steps 20 [--mode reduce-overhead --device cuda]
+    .venv/bin/python benchmarks/compile_probe.py --profile cpu --encoder mlp --steps 20 \
+        [--mode reduce-overhead --device cuda]
 """
 
 from __future__ import annotations

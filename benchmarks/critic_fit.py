@@ -1,4 +1,6 @@
-"""Critic parameterisations fitted to a fixed teacher critic, supervised (issue 4 diagnostic, session 10).
+"""Critic parameterisations (the TQC critics of paper §2.2) fitted to a fixed teacher critic, supervised.
+
+A diagnostic, added 2026-12-17 (e2b91e5).
 
 The RL loop mixes how well a critic *can* represent Q with how it behaves under TD targets, a moving actor and
 Polyak targets. This script takes the first part alone: it rolls out a trained run's policy (its own exploration

@@ -1,4 +1,4 @@
-"""Soak test of the control env: many envs × many control steps of random actions, all three cases.
+"""Soak test of the control env (paper §2.1): many envs × many control steps of random actions, all three cases.
 
 Counts non-finite observations/rewards (must be 0), terminations and episode returns, and prints the
 throughput. Larger than the unit test (1024 × 2000):

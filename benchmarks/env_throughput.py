@@ -1,10 +1,10 @@
-"""Env throughput: control steps/s (4 ETDRK4 solver steps each, float32, 3/2 de-aliasing).
+"""Env throughput (paper §2.1): control steps/s (4 ETDRK4 solver steps each, float32, 3/2 de-aliasing).
 
 Prints hfrl's batched env for B = 1, 64, 1024, 16384 on the chosen device and, measured in the same run,
 a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as the ratio baseline; with
 ``--peers`` also exponax (jax.vmap) and controlgym (one numpy env) where installed, with hfrl's bare solver
 (no env bookkeeping) beside exponax as the like-for-like row. exponax is not a dependency: for the row in
-RESULTS.md it was installed aside, ``pip install --target /tmp/exg exponax`` and ``PYTHONPATH=/tmp/exg``.
+docs/performance.md it was installed aside, ``pip install --target /tmp/exg exponax`` and ``PYTHONPATH=/tmp/exg``.
 
     .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384] [--compile] [--peers]
 """
@@ -146,7 +146,8 @@ def main():
     p.add_argument("--peers", action="store_true",
                    help="also time exponax and controlgym (each if installed) in the same run")
     a = p.parse_args()
-    name = torch.cuda.get_device_name(a.device) if a.device.startswith("cuda") else platform.processor() or platform.machine()
+    name = (torch.cuda.get_device_name(a.device) if a.device.startswith("cuda")
+            else platform.processor() or platform.machine())
     print(f"device: {a.device} ({name}); torch {torch.__version__}; threads {torch.get_num_threads()}")
     base = numpy_loop_throughput()
     print(f"numpy per-env loop (baseline): {base:,.0f} control-steps/s")
@@ -162,7 +163,8 @@ def main():
             print(f"  hfrl bare solver (no env):     {rs:>12,.0f} control-steps/s")
             rx = exponax_throughput(B)
             print(f"  peer exponax (vmap, 2/3 rule): " + ("not installed" if rx is None else
-                  f"{rx:>12,.0f} control-steps/s   (hfrl env / exponax {r / rx:.2f}, bare solver / exponax {rs / rx:.2f})"))
+                  f"{rx:>12,.0f} control-steps/s   (hfrl env / exponax {r / rx:.2f}, "
+                  f"bare solver / exponax {rs / rx:.2f})"))
     if a.peers:
         rc = controlgym_throughput()
         if rc is None:

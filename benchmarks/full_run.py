@@ -1,4 +1,4 @@
-"""End-to-end wall clock of the real training loop, split by component.
+"""End-to-end wall clock of the real training loop (paper §2.4, Algorithm 1), split by component.
 
 Runs ``hfrl.training.trainer.Trainer`` for N vectorised env steps of a profile (after its random phase, so every
 step includes GS updates) and attributes the time to: env (KS solver + resets), replay (add + sample),
@@ -142,12 +142,14 @@ def main():
     for _ in range(a.steps):
         tr.env_step()
     total = _now() - t0
-    dev = torch.cuda.get_device_name(tr.device) if tr.device.type == "cuda" else (platform.processor() or platform.machine())
-    print(f"{cfg.encoder}/{cfg.critic} profile={a.profile} device={tr.device} ({dev}) threads={torch.get_num_threads()} "
-          f"envs={cfg.num_envs} batch={cfg.batch_size} gs={cfg.gs} sampling={cfg.sampling} "
-          f"compile={cfg.compile_agent}")
+    dev = (torch.cuda.get_device_name(tr.device) if tr.device.type == "cuda"
+           else (platform.processor() or platform.machine()))
+    print(f"{cfg.encoder}/{cfg.critic} profile={a.profile} device={tr.device} ({dev}) "
+          f"threads={torch.get_num_threads()} envs={cfg.num_envs} batch={cfg.batch_size} gs={cfg.gs} "
+          f"sampling={cfg.sampling} compile={cfg.compile_agent}")
     n_env, n_grad = a.steps * cfg.num_envs, a.steps * cfg.gs
-    print(f"{a.steps} vector steps in {total:.2f} s: {n_env / total:,.0f} env-steps/s, {n_grad / total:.2f} grad-steps/s")
+    print(f"{a.steps} vector steps in {total:.2f} s: {n_env / total:,.0f} env-steps/s, "
+          f"{n_grad / total:.2f} grad-steps/s")
     print(f"extrapolated {cfg.total_env_steps:,} env steps: {cfg.total_env_steps / (n_env / total) / 60:.1f} min")
     other = total - sum(TIMES.values())
     for k, v in sorted(list(TIMES.items()) + [("other", other)], key=lambda kv: -kv[1]):

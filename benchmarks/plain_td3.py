@@ -1,6 +1,6 @@
-"""Reference experiment (issue 4), not part of hfrl: a plain batched TD3 with μ̃ concatenated to the input.
+"""Reference experiment, not part of hfrl: a plain batched TD3 with μ̃ concatenated to the input.
 
-The issue calibrates the `cpu` profile against "a plain batched TD3 with μ concatenated (64 envs, 2 cores)".
+The `cpu` profile is calibrated against a plain batched TD3 with μ concatenated (64 envs, 2 cores).
 This script is that reference, written independently of hfrl's trainer (no hypernetwork, no n-step replay,
 no normalisers, no TQC) on hfrl's own env and evaluation protocol, so its numbers can sit beside the
 trainer's. It trains in about 1 min per 6000 vector steps on one core and prints the periodic evaluation

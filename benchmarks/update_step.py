@@ -50,8 +50,8 @@ def make_batch(B, cfg, device, gen):
     mu_grid = torch.linspace(-10, 10, N_UNIQUE)
     mu = mu_grid[torch.arange(B) % N_UNIQUE][torch.randperm(B, generator=gen)]
     f = lambda *s: torch.randn(*s, generator=gen).to(device)  # noqa: E731
-    return dict(obs=f(B, cfg.obs_dim), act=f(B, cfg.act_dim).clamp(-1, 1), r=f(B), disc=torch.full((B,), 0.97).to(device),
-                next_obs=f(B, cfg.obs_dim), mu=mu.to(device))
+    return dict(obs=f(B, cfg.obs_dim), act=f(B, cfg.act_dim).clamp(-1, 1), r=f(B),
+                disc=torch.full((B,), 0.97).to(device), next_obs=f(B, cfg.obs_dim), mu=mu.to(device))
 
 
 def grouped_update(agent, target, opt_a, opt_c, b, tau=0.01, autocast=False):
@@ -292,7 +292,8 @@ def main():
     ap.add_argument("--trainer-only", action="store_true",
                     help="time only the real Trainer.update rows (uniform and stratified sampling)")
     ap.add_argument("--compile", default=None, metavar="MODE",
-                    help="with --trainer/--trainer-only: also time the stratified Trainer.update with compile_agent=MODE")
+                    help="with --trainer/--trainer-only: also time the stratified Trainer.update with "
+                         "compile_agent=MODE")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.steps < 1 or args.batch < 1 or args.naive_batch < 1:
@@ -345,7 +346,8 @@ def main():
                   f"{ts['stratified']['s_per_step'] / ts['uniform']['s_per_step']:.3f}", flush=True)
             if args.compile:
                 print(f"{scale:5s} compiled ({args.compile}) / stratified eager: "
-                      f"{ts['stratified+' + args.compile]['s_per_step'] / ts['stratified']['s_per_step']:.3f}", flush=True)
+                      f"{ts['stratified+' + args.compile]['s_per_step'] / ts['stratified']['s_per_step']:.3f}",
+                      flush=True)
             if args.trainer_only:
                 continue
         variants = [("grouped", args.batch)] + ([("grouped-bf16", args.batch)] if args.bf16 else [])
@@ -359,13 +361,16 @@ def main():
         g_big = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.batch)
         t_flop = g_big["gflop"] / g_big["gemm_gflops"]
         t_mem = g_big["opt_gb"] / g_big["copy_gbs"]
-        print(f"{scale:5s} roofline at B={args.batch}: {g_big['gflop']:.1f} GFLOP at the measured GEMM rate = {t_flop:.3f} s; "
+        print(f"{scale:5s} roofline at B={args.batch}: {g_big['gflop']:.1f} GFLOP at the measured GEMM rate = "
+              f"{t_flop:.3f} s; "
               f"optimiser + Polyak >= {g_big['opt_gb']:.2f} GB at the measured copy bandwidth "
               f"{g_big['copy_gbs']:.1f} GB/s = {t_mem:.3f} s; lower bound max/sum {max(t_flop, t_mem):.3f}/"
               f"{t_flop + t_mem:.3f} s against {g_big['s_per_step']:.3f} s measured", flush=True)
-        g_small = next(r for r in rows if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.naive_batch)
+        g_small = next(r for r in rows
+                       if r["scale"] == scale and r["variant"] == "grouped" and r["batch"] == args.naive_batch)
         n_small = next(r for r in rows if r["scale"] == scale and r["variant"] == "naive")
-        print(f"{scale:5s} naive/grouped at B={args.naive_batch}: {n_small['s_per_step'] / g_small['s_per_step']:.1f}x; "
+        print(f"{scale:5s} naive/grouped at B={args.naive_batch}: "
+              f"{n_small['s_per_step'] / g_small['s_per_step']:.1f}x; "
               f"per-sample cost naive {n_small['s_per_step'] / args.naive_batch * 1e6:.1f} us vs grouped "
               f"{g_big['s_per_step'] / args.batch * 1e6:.2f} us at B={args.batch} "
               f"({n_small['s_per_step'] / args.naive_batch / (g_big['s_per_step'] / args.batch):.0f}x)")

@@ -1,5 +1,8 @@
 """Plotting helpers shared by the notebooks (figures only; no computation beyond reshaping).
 
+They draw the kinds of figure of paper §3 (learning curves, test returns over μ, spacetime heatmaps as in
+§3.3) and the notebooks' own diagnostics (solver convergence, gaps to LQR, fine-tuning curves, tables).
+
 Every function takes a matplotlib ``Axes`` (or creates a figure) and returns it, so notebooks compose
 panels. ``save(fig, name)`` writes ``figures/<name>.png`` with a stable name.
 """
@@ -15,6 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hfrl.experiments.paths import figures_dir  # noqa: E402
+from hfrl.experiments.runs import atomic_write  # noqa: E402
 
 
 def save(fig, name: str, dpi: int = 110):
@@ -183,7 +187,8 @@ def paired_gaps(ax, paired, title: str = ""):
         rows = paired[paired["policy"] == label].sort_values("mu")
         x = rows["mu"].to_numpy() + (i - (len(labels) - 1) / 2) * 0.6 * step / max(len(labels), 1)
         ax.errorbar(x, rows["gap"].to_numpy(float), yerr=z * rows["se"].to_numpy(float), fmt="o", ms=3, capsize=2,
-                    label=f"{label} ({_count(rows['episodes'].iloc[0], 'episode')} × {_count(rows['seeds'].iloc[0], 'seed')})")
+                    label=f"{label} ({_count(rows['episodes'].iloc[0], 'episode')} × "
+                          f"{_count(rows['seeds'].iloc[0], 'seed')})")
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xlabel("μ")
     ax.set_ylabel(f"return − LQR's, same episodes (± {z:g} SE)")
@@ -209,7 +214,8 @@ def fixed_point_modes(axes, table, title: str = ""):
     mode (m = 2: the feed-forward against the forcing; m = 4: the alternating pattern), with the policy's steady
     cost per 150 steps against LQR's in the legend.
 
-    ``axes``: a sequence of Axes, one per μ of ``table`` (:func:`hfrl.experiments.sweep.fixed_point_table`); returns it."""
+    ``axes``: a sequence of Axes, one per μ of ``table`` (:func:`hfrl.experiments.sweep.fixed_point_table`);
+    returns it."""
     modes = sorted(int(c[4:]) for c in table.columns if c.startswith("du_m"))
     mus = list(dict.fromkeys(table["mu"]))
     if len(axes) != len(mus):
@@ -254,8 +260,8 @@ def handover_gap(ax, table, reference: str = "lqr", title: str = ""):
 
 def headroom(ax, table, title: str = ""):
     """Per test μ: the gain above LQR of the planner (:func:`hfrl.experiments.sweep.planned_test`, black) and of each
-    policy (``gain_<policy>`` columns), on the same initial states. ``table``: :func:`hfrl.experiments.sweep.headroom_table`
-    (its ``mean`` row is left out here)."""
+    policy (``gain_<policy>`` columns), on the same initial states.
+    ``table``: :func:`hfrl.experiments.sweep.headroom_table` (its ``mean`` row is left out here)."""
     rows = table[table["mu"] != "mean"]
     mu = rows["mu"].astype(float)
     ax.plot(mu, rows["planned_gain"], "k-o", ms=4, label="planner (open-loop optimum, LQR after it)")
@@ -269,7 +275,8 @@ def headroom(ax, table, title: str = ""):
     return ax
 
 
-def finetune_curves(ax, rows_by_label: dict, title: str = "", ylabel: str = "validation return (first H control steps)"):
+def finetune_curves(ax, rows_by_label: dict, title: str = "",
+                    ylabel: str = "validation return (first H control steps)"):
     """The fine-tuning stage's validation return (:mod:`hfrl.analysis.finetune`, ``finetune.csv``) over its iterations:
     one line per run, one colour per label. ``rows_by_label``: label → list of runs' row lists
     (:func:`hfrl.analysis.finetune.read_rows`); ``ylabel``: what the validation return covers (the whole episode for
@@ -340,8 +347,6 @@ def table_markdown(df, floatfmt: str = "{:.2f}") -> str:
 
 def save_table(df, name: str, floatfmt: str = "{:.2f}") -> str:
     """Write figures/<name>.csv and figures/<name>.md (atomically) and return the markdown."""
-    from hfrl.experiments.runs import atomic_write
-
     md = table_markdown(df, floatfmt)
     atomic_write(figures_dir() / f"{name}.csv", df.to_csv(index=False))
     atomic_write(figures_dir() / f"{name}.md", md + "\n")

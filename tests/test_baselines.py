@@ -64,7 +64,8 @@ def test_linearisation_about_reference(case):
     y_ref, e = ks.to_physical(v_ref), ks.to_physical(x)
     M2 = 4 * env.N  # fine grid: y_ref·e is resolved exactly
     coef = lambda w: torch.fft.rfft(w, norm="forward")  # noqa: E731
-    up = lambda y: torch.fft.irfft(torch.nn.functional.pad(coef(y), (0, M2 // 2 + 1 - (env.N // 2 + 1))), n=M2, norm="forward")  # noqa: E731
+    up = lambda y: torch.fft.irfft(  # noqa: E731
+        torch.nn.functional.pad(coef(y), (0, M2 // 2 + 1 - (env.N // 2 + 1))), n=M2, norm="forward")
     p = coef(up(y_ref) * up(e))[: env.N // 2]
     kk = 2 * math.pi * torch.arange(env.N // 2, dtype=torch.float64) / env.L
     dp = -1j * kk * p

@@ -1,4 +1,4 @@
-"""The benchmark scripts (issue 6 §1) run as README says, with tiny sizes: each is started as a subprocess
+"""The benchmark scripts run as README says, with tiny sizes: each is started as a subprocess
 and must exit 0 and print its figures (finite, positive rates). Timings themselves are never asserted —
 speed is measured by running the scripts, not by tests."""
 

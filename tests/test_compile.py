@@ -1,4 +1,4 @@
-"""torch.compile of the agent (issue 6 §2, fast path): the acting policy and the update's critic and actor losses
+"""torch.compile of the agent (fast path): the acting policy and the update's critic and actor losses
 trace whole (fullgraph: a graph break is an error), compile once per run, and train like the eager path on CPU."""
 
 import pytest

@@ -26,7 +26,8 @@ def test_step_reward_is_reward_of_next_state_and_clipped_action():
     assert torch.allclose(r, env.reward(info["final_obs"], a.clamp(-1, 1)), atol=1e-7)
     # case 2: reward uses y − y_ref
     e = info["final_obs"] - env.reference
-    assert torch.allclose(r, -(env.dx * (e * e).sum(-1) + 0.1 * env.dx * (a.clamp(-1, 1) ** 2).sum(-1)) / 500, atol=1e-7)
+    assert torch.allclose(r, -(env.dx * (e * e).sum(-1) + 0.1 * env.dx * (a.clamp(-1, 1) ** 2).sum(-1)) / 500,
+                          atol=1e-7)
 
 
 def test_out_of_range_actions_are_clipped():
@@ -92,7 +93,8 @@ def test_time_limit_truncates_early_and_keeps_the_reward_scale():
         o_s, r_s, _, tr_s, info = short.step(u)
         assert torch.allclose(r_s, r_f, rtol=1e-4, atol=0)  # same 1/(2·250) scale (batch size rounds the solve)
         assert not tr_f.any() and bool(tr_s.all()) == (k == 49)
-    assert torch.equal(info["episode_length"], torch.full((6,), 50)) and torch.equal(short.t, torch.zeros(6, dtype=torch.long))
+    assert torch.equal(info["episode_length"], torch.full((6,), 50))
+    assert torch.equal(short.t, torch.zeros(6, dtype=torch.long))
     for k in range(50):  # the shadows begun at the first truncation: 25 rides × 4 solver steps by the second
         _, _, _, tr_s, info = short.step(u)
     assert bool(tr_s.all()) and torch.equal(info["burn_in"], torch.full((6,), 100))
@@ -194,7 +196,8 @@ def test_model_rollout_is_the_envs_own_dynamics_and_leaves_the_env_alone():
     env = KSControlEnv(3, 3, seed=2, staggered=False, episode_steps=20, dtype=torch.float64)
     y0, _ = env.reset(seed=2)
     state = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in env.state_dict().items()}
-    acts = [torch.linspace(-1.5, 1.5, 24, dtype=torch.float64).reshape(3, 8) * (k + 1) / 3 for k in range(3)]  # some clipped
+    # some clipped
+    acts = [torch.linspace(-1.5, 1.5, 24, dtype=torch.float64).reshape(3, 8) * (k + 1) / 3 for k in range(3)]
     it = iter(acts)
     w = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
     ret, ok, y3 = env.model_rollout(y0, lambda y: next(it) * w / 0.7, 3)

@@ -123,7 +123,7 @@ def test_state_dict_round_trip_gives_identical_samples():
 
 
 def test_sample_with_given_envs_draws_exactly_those_envs():
-    """Stratified sampling (issue 6): ``envs`` fixes each sample's env; windows stay uniform within it."""
+    """Stratified sampling: ``envs`` fixes each sample's env; windows stay uniform within it."""
     E = 5
     buf = NStepReplay(16, E, obs_dim=2, act_dim=1, n_step=2, gamma=0.9)
     env_id = torch.arange(E, dtype=torch.float32)

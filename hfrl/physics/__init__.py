@@ -1,4 +1,4 @@
-"""Physics (paper §2.1–2.2): the Kuramoto–Sivashinsky solver, its control environment and the classical baselines.
+"""Physics (paper §2.1, §2.5): the Kuramoto–Sivashinsky solver, its control environment and the classical baselines.
 
 ``etdrk4`` (exponential time-differencing RK4 coefficients), ``ks`` (the pseudo-spectral KS solver), ``env``
 (:class:`KSControlEnv`, the batched control task of cases 1–3), ``baselines`` (uncontrolled, random, LQR).

@@ -1,5 +1,5 @@
-"""Classical baselines for the forced-KS control task (issue 4 §3; paper §2.1 eqs. for the controlled KS
-PDE, the admissible set |u_i| ≤ 1 and the reward r_k; §2.5 evaluation protocol).
+"""Classical baselines for the forced-KS control task (paper §2.1 eqs. for the controlled KS PDE, the
+admissible set |u_i| ≤ 1 and the reward r_k; §2.5 evaluation protocol).
 
 Every baseline has the same interface as a trained policy::
 
@@ -82,9 +82,9 @@ measure that on the real nonlinear env. In case 3 at |μ| ≳ 0.2 the optimal ta
 (≈ 1.23 at μ = 0.225) and is saturated; the least-squares feed-forward stays below 1 (max ≈ 0.96 over
 |μ| ≤ 0.25).
 
-Measured (hfrl.experiments.evaluation.final_test, seed TEST_SEED, 5 episodes per μ, 250 steps; case 1): uncontrolled −15.3
-(μ = 0) … −25.5 (μ = −0.25); LQR −0.22 … −0.62 — far better than the paper's trained policies' test returns
-([−2.8, −0.9], reference-facts). Cases 2 / 3 at μ = 0: uncontrolled −15.8 / −17.2, LQR −0.28 / −0.35.
+Measured (hfrl.experiments.evaluation.final_test, seed TEST_SEED, 5 episodes per μ, 250 steps; case 1):
+uncontrolled −15.3 (μ = 0) … −25.5 (μ = −0.25); LQR −0.22 … −0.62 — far better than the paper's trained policies'
+test returns ([−2.8, −0.9], reference-facts). Cases 2 / 3 at μ = 0: uncontrolled −15.8 / −17.2, LQR −0.28 / −0.35.
 """
 
 from __future__ import annotations

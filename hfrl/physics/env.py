@@ -1,4 +1,4 @@
-"""Batched, GPU-native KS control environment (paper §2.1, §2.4 "Experimental Setup", Appendix A).
+"""Batched, GPU-native KS control environment (paper §2.1, §2.5 "Experimental Setup", Appendix A).
 
 Controlled PDE (periodic on [0, L), L = 22):
 
@@ -48,6 +48,7 @@ non-finite actions are replaced by 0 before stepping, so the state is never corr
 from __future__ import annotations
 
 import math
+import time
 from typing import Sequence
 
 import torch
@@ -60,7 +61,8 @@ MU_SCALE: float = 10.0 / 0.225
 CASES = (1, 2, 3)
 
 
-def periodic_gaussian_actuators(x: torch.Tensor, L: float, n: int = 8, sigma: float = 0.8, amp: float = 1.0) -> torch.Tensor:
+def periodic_gaussian_actuators(x: torch.Tensor, L: float, n: int = 8, sigma: float = 0.8,
+                                amp: float = 1.0) -> torch.Tensor:
     """(n, N) actuator profiles g_i(x) = amp·exp(−(dist(x, c_i)/σ)²), c_i = (i + ½)L/n, periodic distance."""
     c = (torch.arange(n, dtype=torch.float64) + 0.5) * (L / n)
     d = torch.remainder(x[None, :].to(torch.float64) - c[:, None] + L / 2, L) - L / 2
@@ -134,10 +136,12 @@ class KSControlEnv:
         if time_limit is None:
             time_limit = episode_steps
         if not (isinstance(time_limit, int) and not isinstance(time_limit, bool) and 1 <= time_limit <= episode_steps):
-            raise ValueError(f"time_limit must be None or an integer in [1, episode_steps={episode_steps}], got {time_limit!r}")
+            raise ValueError(f"time_limit must be None or an integer in [1, episode_steps={episode_steps}], "
+                             f"got {time_limit!r}")
         if shadow_blocks is None:
             # 8; with a shorter time limit as few as still give a shadow its full burn-in within one episode
-            shadow_blocks = 8 if time_limit == episode_steps else max(1, min(8, time_limit * substeps // max(burn_in, 1)))
+            shadow_blocks = (8 if time_limit == episode_steps
+                             else max(1, min(8, time_limit * substeps // max(burn_in, 1))))
         if not (isinstance(shadow_blocks, int) and shadow_blocks >= 1):
             raise ValueError(f"shadow_blocks must be a positive integer, got {shadow_blocks!r}")
         for name, val in (("alpha", alpha), ("max_abs_y", max_abs_y), ("actuator_sigma", actuator_sigma),
@@ -148,7 +152,8 @@ class KSControlEnv:
             raise ValueError("mu_grid must contain at least one value")
         self.num_envs, self.case = num_envs, case
         self.device = torch.device(device)
-        self.ks = KuramotoSivashinsky(L=L, N=N, dt=dt, dtype=dtype, device=self.device, backend=backend, compile=compile)
+        self.ks = KuramotoSivashinsky(L=L, N=N, dt=dt, dtype=dtype, device=self.device, backend=backend,
+                                      compile=compile)
         self.N, self.L, self.dx = N, float(L), float(L) / N
         self.substeps, self.episode_steps, self.alpha = substeps, episode_steps, float(alpha)
         self.time_limit = time_limit
@@ -208,7 +213,8 @@ class KSControlEnv:
         return f if u is None else f + u @ self._G_hat
 
     def _random_spectral(self, batch: int) -> torch.Tensor:
-        """Random 8-mode fields (:func:`hfrl.physics.ks.random_spectral`) with the case's mean, from the env's generator."""
+        """Random 8-mode fields (:func:`hfrl.physics.ks.random_spectral`) with the case's mean, from the env's
+        generator."""
         v = random_spectral(self.ks, batch, 8, self.init_mean_square, self.generator)
         v[:, 0] = self.mean
         return v
@@ -353,8 +359,6 @@ class KSControlEnv:
 
 def measure_throughput(num_envs: int, n_steps: int = 50, device="cpu", warmup: int = 5, **env_kwargs) -> float:
     """Control steps per second (summed over envs; 4 solver steps each) for random actions."""
-    import time
-
     env = KSControlEnv(num_envs=num_envs, device=device, seed=0, **env_kwargs)
     env.reset()
     g = torch.Generator(device=env.device).manual_seed(0)

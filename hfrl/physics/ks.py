@@ -57,7 +57,7 @@ class KuramotoSivashinsky:
     device : any torch device.
     backend : "auto" | "fft" | "matmul" (see module docstring).
     n_contour : contour points for the ETDRK4 coefficients (paper: 32).
-    compile : torch.compile the matmul back-end's step loop (see benchmarks/RESULTS.md for when it pays).
+    compile : torch.compile the matmul back-end's step loop (see docs/performance.md for when it pays).
     """
 
     def __init__(
@@ -201,7 +201,8 @@ class KuramotoSivashinsky:
             v[..., 0] = float(mean)
         return v
 
-    def step_spectral(self, v: torch.Tensor, f_hat: torch.Tensor | None = None, n_steps: int = 1, mean=None) -> torch.Tensor:
+    def step_spectral(self, v: torch.Tensor, f_hat: torch.Tensor | None = None, n_steps: int = 1,
+                      mean=None) -> torch.Tensor:
         """Advance spectral state ``v`` (B, N) by ``n_steps`` ETDRK4 steps with constant forcing ``f_hat``.
 
         ``mean``: None (free k = 0 mode) or a value / (B,) tensor the k = 0 mode is pinned to.
@@ -351,7 +352,8 @@ def attractor_statistics(ks: KuramotoSivashinsky, batch: int = 16, t_transient: 
     finite-time error bar)."""
     f_hat = ks.forcing_to_spectral(forcing)
     g = torch.Generator().manual_seed(seed)
-    v = ks.step_spectral(ks.to_spectral(random_fields(ks, batch, generator=g)), f_hat, round(t_transient / ks.dt), mean=0.0)
+    v = ks.step_spectral(ks.to_spectral(random_fields(ks, batch, generator=g)), f_hat, round(t_transient / ks.dt),
+                         mean=0.0)
     k = max(1, round(sample_every / ks.dt))
     e, mx = [], torch.zeros((), dtype=torch.float64)
     for _ in range(max(1, round(t_total / (k * ks.dt)))):
