@@ -149,7 +149,7 @@ def test_repo_root_and_figures_dir_do_not_depend_on_cwd(tmp_path: Path, monkeypa
     monkeypatch.chdir(tmp_path)  # outside the checkout: found from hfrl's install location
     monkeypatch.delenv("HFRL_FIGURES_DIR", raising=False)
     root = repo_root()
-    assert (root / "pyproject.toml").is_file() and (root / "hfrl" / "config.py").is_file()
+    assert (root / "pyproject.toml").is_file() and (root / "hfrl" / "training" / "config.py").is_file()
     assert root == Path(__file__).resolve().parent.parent
     assert figures_dir() == root / "figures" and (root / "figures").is_dir()
 
