@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from hfrl.agents.hypernet import build_agent
+from hfrl.agents import build_agent
 from hfrl.experiments.runner import load_trained
 
 NEARLY_PLAIN = dict(critic_mu_dependent_init=0.01, critic_mu_input=True, critic_scale_heads=False)

@@ -37,7 +37,7 @@ from collections import defaultdict
 
 import torch
 
-from hfrl.agents import critics, hypernet
+from hfrl.agents import agent as hypernet, critics
 from hfrl.experiments.profiles import make_config
 from hfrl.physics.env import KSControlEnv
 from hfrl.training import replay

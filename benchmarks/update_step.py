@@ -39,7 +39,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from hfrl.agents.critics import actor_loss, quantile_huber_loss, smoothed_target_action, tqc_target  # noqa: E402
-from hfrl.agents.hypernet import build_agent, count_parameters, polyak_update  # noqa: E402
+from hfrl.agents import build_agent, count_parameters, polyak_update  # noqa: E402
 
 SCALES = {"paper": dict(), "cpu": dict(widths=(64, 128, 256))}
 N_UNIQUE = 19

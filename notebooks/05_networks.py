@@ -44,7 +44,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from hfrl.agents import critics
-from hfrl.agents import hypernet  # noqa: E402
+import hfrl.agents as hypernet  # noqa: E402
 from hfrl.experiments.paths import figures_dir
 from hfrl.experiments.profiles import resolve_profile  # noqa: E402
 

@@ -176,7 +176,7 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
     with pytest.raises(ValueError, match="mu_flip"):
         make_config("cpu", sampling="stratified", mu_flip=True)
     # the profile's shared start (ρ 0.1) is case 1's too; cases 2-3 get the paper's ρ = 1 unless it is given
-    from hfrl.agents.hypernet import make_config as hyper_config
+    from hfrl.agents import make_hyper_config as hyper_config
     assert make_config("cpu").agent_kwargs["mu_dependent_init"] == 0.1
     for case in (2, 3):
         cfg = make_config("cpu", case=case)

@@ -40,7 +40,7 @@ from typing import Any, Dict, Optional, Tuple
 
 import torch
 
-from hfrl.agents.hypernet import batch_groups
+from hfrl.agents import batch_groups
 from hfrl.physics.env import KSControlEnv
 from hfrl.training.config import TrainConfig
 

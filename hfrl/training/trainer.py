@@ -61,7 +61,7 @@ from typing import Any, Callable, Dict, List, Optional
 import torch
 
 from hfrl.agents import critics as C
-from hfrl.agents.hypernet import GroupedWeights, HyperAgent, SharedHead, batch_groups, build_agent, optimiser_groups, polyak_update
+from hfrl.agents import GroupedWeights, HyperAgent, batch_groups, build_agent, optimiser_groups, polyak_update
 from hfrl.physics.env import KSControlEnv
 from hfrl.training.config import TrainConfig
 from hfrl.training.normalizers import RewardScaler, RunningMeanStd
