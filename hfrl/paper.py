@@ -4,7 +4,8 @@ Transcribed from ../shared/paper/hyperfastrl.tex (Table 2 "gs_ablation_summary",
 "gs_runtime_compare", Table 5 "param_counts"); runtimes are H100 wall-clock (Table 3: summed over 5 seeds).
 """
 
-#: Table 2 — MLP encoder, GS ablation, 7.5M env steps: GS → (runtime, final train, ±σ, final eval, ±σ, test min, test max, test σ)
+#: Table 2 — MLP encoder, GS ablation, 7.5M env steps:
+#: GS → (runtime, final train, ±σ, final eval, ±σ, test min, test max, test σ)
 TABLE2 = {
     1: ("29m 32s", -7.32, 0.30, -7.12, 2.87, -6.04, -2.25, 1.28),
     2: ("39m 11s", -5.61, 0.04, -5.50, 2.57, -2.80, -1.55, 0.43),

@@ -45,7 +45,8 @@ def test_critic_hidden_layers_deepens_plain_and_generated_critics_alike():
     assert sum(isinstance(m, torch.nn.Linear) for m in hyb.critic_hypers[0]) == 4
     gen = build_agent("mlp", critic_hidden_layers=2, **kw).eval()
     assert [(i, o) for i, o, _ in gen.config.critic_layers] == [(72, 16), (16, 16), (16, 25)]
-    assert [(i, o) for i, o, _ in gen.config.actor_layers] == [(i, o) for i, o, _ in build_agent("mlp", **kw).config.actor_layers]
+    one_layer = build_agent("mlp", **kw).config.actor_layers
+    assert [(i, o) for i, o, _ in gen.config.actor_layers] == [(i, o) for i, o, _ in one_layer]
     w = gen.critic_weights(mu)[0]
     idx = w.index_of(mu)
     h = torch.cat([obs, act], 1)
@@ -63,10 +64,15 @@ def test_plain_part_is_concat_there_and_hypernetwork_elsewhere(plain):
     in, that part computes what concat computes and the other part what the hypernetwork agent computes."""
     torch.manual_seed(8)
     kw = dict(hidden=16, widths=(8, 16))
-    hyb, hyper, concat = build_agent("mlp", plain_part=plain, **kw), build_agent("mlp", **kw), build_agent("concat", **kw)
+    hyb = build_agent("mlp", plain_part=plain, **kw)
+    hyper, concat = build_agent("mlp", **kw), build_agent("concat", **kw)
     with torch.no_grad():
-        plain_src, plain_dst = (concat.actor_net, hyb.actor_hyper) if plain == "actor" else (concat.critic_nets, hyb.critic_hypers)
-        hyper_src, hyper_dst = (hyper.critic_hypers, hyb.critic_hypers) if plain == "actor" else (hyper.actor_hyper, hyb.actor_hyper)
+        if plain == "actor":
+            plain_src, plain_dst = concat.actor_net, hyb.actor_hyper
+            hyper_src, hyper_dst = hyper.critic_hypers, hyb.critic_hypers
+        else:
+            plain_src, plain_dst = concat.critic_nets, hyb.critic_hypers
+            hyper_src, hyper_dst = hyper.actor_hyper, hyb.actor_hyper
         plain_dst.load_state_dict(plain_src.state_dict())
         hyper_dst.load_state_dict(hyper_src.state_dict())
     obs, act, mu = torch.randn(6, 64), torch.rand(6, 8) * 2 - 1, torch.tensor([0.0, 1.0, 1.0, 2.0, 0.0, 3.0])
@@ -106,7 +112,8 @@ def test_optimiser_groups_are_one_group_in_parameter_order(enc):
 def test_tanh_actor_output(encoder):
     torch.manual_seed(7)
     obs, mu = torch.randn(5, 64) * 3, torch.tensor([0.0, 1.0, 1.0, 2.0, 3.0])
-    soft, tanh = build_agent(encoder, hidden=16, widths=(8, 16)), build_agent(encoder, hidden=16, widths=(8, 16), actor_out="tanh")
+    soft = build_agent(encoder, hidden=16, widths=(8, 16))
+    tanh = build_agent(encoder, hidden=16, widths=(8, 16), actor_out="tanh")
     tanh.load_state_dict(soft.state_dict())  # the same weights: only the squashing differs
     s = soft.act(obs, mu).double()
     pre = s / (1 - s.abs())  # the pre-activation, inverting softsign(x) = x / (1 + |x|)

@@ -196,7 +196,8 @@ def test_silu_hidden_activation(encoder):
     else:
         with torch.no_grad():
             ref_a = _per_sample_reference(silu.actor_hyper, silu.config.actor_layers, obs, mu)
-            ref_q1 = _per_sample_reference(silu.critic_hypers[0], silu.config.critic_layers, torch.cat([obs, act], 1), mu)
+            ref_q1 = _per_sample_reference(silu.critic_hypers[0], silu.config.critic_layers,
+                                           torch.cat([obs, act], 1), mu)
         torch.testing.assert_close(silu.act(obs, mu), ref_a, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(silu.q1(obs, act, mu), ref_q1, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="hidden_act"):

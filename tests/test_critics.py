@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.agents.critics import (actor_loss, huber, log_cost_actor_loss, nstep_returns, q_from_log_cost, quantile_huber_loss,
-                          smoothed_target_action, td3_loss, td3_target, tqc_target)
+from hfrl.agents.critics import (actor_loss, huber, log_cost_actor_loss, nstep_returns, q_from_log_cost,
+                                 quantile_huber_loss, smoothed_target_action, td3_loss, td3_target, tqc_target)
 
 
 def test_tqc_target_pools_sorts_and_drops_top_d():
@@ -55,7 +55,8 @@ def test_log_cost_targets_are_the_linear_targets_mapped(c0):
     y0 = tqc_target(torch.full((2, 1, 5), float(np.log(c0 / 2))), torch.zeros(1), torch.ones(1), 0, log_floor=c0)
     torch.testing.assert_close(y0, torch.full((1, 10), float(np.log(c0))))
     # a diverged atom stays finite in float32 (e^θ would overflow above 88.7)
-    assert torch.isfinite(tqc_target(torch.full((2, 1, 5), 200.0), -torch.ones(1), torch.ones(1), 0, log_floor=c0)).all()
+    diverged = tqc_target(torch.full((2, 1, 5), 200.0), -torch.ones(1), torch.ones(1), 0, log_floor=c0)
+    assert torch.isfinite(diverged).all()
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="log_floor"):
             tqc_target(theta, -cost, disc, top_drop=3, log_floor=bad)
@@ -69,7 +70,9 @@ def test_log_cost_actor_loss_is_the_log_of_the_mean_cost_per_state():
     torch.testing.assert_close(log_cost_actor_loss(torch.log(torch.tensor([[1.0, 3.0], [4.0, 4.0]]))),
                                torch.tensor((np.log(2.0) + np.log(4.0)) / 2, dtype=torch.float32))
     g = torch.Generator().manual_seed(5)
-    c0, k = 0.01, torch.rand(2, 7, 5, generator=g, dtype=torch.float64) * torch.logspace(-5, 0, 7, dtype=torch.float64)[None, :, None]
+    c0 = 0.01
+    scales = torch.logspace(-5, 0, 7, dtype=torch.float64)[None, :, None]
+    k = torch.rand(2, 7, 5, generator=g, dtype=torch.float64) * scales
     theta = torch.log(k + c0)
     torch.testing.assert_close(log_cost_actor_loss(theta), torch.log(k.mean((0, 2)) + c0).mean())
     torch.testing.assert_close(log_cost_actor_loss(theta[0]), torch.log(k[0].mean(1) + c0).mean())
@@ -220,8 +223,8 @@ def test_quantile_huber_float32_large_offsets():
     torch.manual_seed(3)
     pred = (torch.randn(2, 64, 25) - 300.0)  # return-scale offsets: no cancellation error in float32
     target = torch.randn(64, 45) - 300.0
-    torch.testing.assert_close(quantile_huber_loss(pred, target), _dense_reference(pred.double(), target.double()).float(),
-                               rtol=1e-5, atol=1e-4)
+    dense = _dense_reference(pred.double(), target.double()).float()
+    torch.testing.assert_close(quantile_huber_loss(pred, target), dense, rtol=1e-5, atol=1e-4)
 
 
 def test_quantile_huber_float32_wide_targets():

@@ -83,7 +83,8 @@ class HyperAgent(nn.Module):
 
     # generated-network evaluation
     # ``groups`` (all three): the batch's grouping from :func:`batch_groups` (see :func:`apply_generated`);
-    # ``act`` also takes obs (k, B, obs_dim), k images of one batch (hfrl.training.symmetry), and returns (k, B, act_dim)
+    # ``act`` also takes obs (k, B, obs_dim), k images of one batch (hfrl.training.symmetry), and returns
+    # (k, B, act_dim)
     def act(self, obs, mu_tilde, weights: Optional[GroupedWeights] = None, groups=None) -> torch.Tensor:
         cfg = self.config
         check_batch("obs", obs, cfg.obs_dim, images=True)
@@ -147,7 +148,8 @@ def _unique_sorted(mu: torch.Tensor, presorted: bool = False) -> torch.Tensor:
         raise ValueError("mu_tilde_unique must be a tensor of shape (U,) or (U, 1)")
     if presorted:
         if mu.dim() != 1:
-            raise ValueError(f"presorted=True needs a 1-D tensor of unique ascending mu_tilde, got shape {tuple(mu.shape)}")
+            raise ValueError("presorted=True needs a 1-D tensor of unique ascending mu_tilde, "
+                             f"got shape {tuple(mu.shape)}")
         return mu
     return torch.unique(mu.reshape(-1))  # sorted; cheap no-op on already-unique input
 

@@ -135,7 +135,8 @@ class _QuantileHuber(torch.autograd.Function):
     (δ < −κ, −κ ≤ δ < 0, 0 ≤ δ ≤ κ, δ > κ) are contiguous index ranges found by ``searchsorted``; each piece
     is a polynomial in q with coefficients given by prefix sums of Y and Y² over its range. At paper scale
     this replaces a 2×32768×25×45 (≈ 300 MB) difference tensor with a few (2, B, M) tensors. Prefix sums
-    are taken around the per-sample target mean so the quadratic pieces lose little to cancellation. The gradient w.r.t. the predictions is computed in the same pass and saved.
+    are taken around the per-sample target mean so the quadratic pieces lose little to cancellation. The gradient
+    w.r.t. the predictions is computed in the same pass and saved.
     """
 
     @staticmethod

@@ -30,7 +30,8 @@ class Groups:
         if self.single:
             return
         counts = torch.bincount(idx, minlength=n_groups)
-        is_sorted = (idx[1:] >= idx[:-1]).all() if idx.numel() > 1 else torch.ones((), dtype=torch.bool, device=idx.device)
+        is_sorted = ((idx[1:] >= idx[:-1]).all() if idx.numel() > 1
+                     else torch.ones((), dtype=torch.bool, device=idx.device))
         host = torch.cat([counts, is_sorted.to(counts.dtype).reshape(1)]).tolist()  # the one host sync
         self.counts, self.presorted = host[:-1], bool(host[-1])
         if not self.presorted:
@@ -124,7 +125,8 @@ def check_batch(name: str, x: torch.Tensor, width: int, batch: Optional[int] = N
     ok = x.dim() == 2 or (images and x.dim() == 3)
     if not ok or x.shape[-1] != width or (batch is not None and x.shape[-2] != batch):
         want = f"({batch if batch is not None else 'B'}, {width})"
-        raise ValueError(f"{name} must have shape {want}{' or (k, ' + want[1:] if images else ''}, got {tuple(x.shape)}")
+        raise ValueError(f"{name} must have shape {want}{' or (k, ' + want[1:] if images else ''}, "
+                         f"got {tuple(x.shape)}")
 
 
 def mu_vector(mu_tilde: torch.Tensor, batch: int) -> torch.Tensor:
