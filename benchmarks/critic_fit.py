@@ -16,9 +16,7 @@ teacher's.
 Students (all with the teacher's profile ``agent_kwargs``, so the same widths and activations):
 ``plain`` concat's MLP critics (``plain_part="critics"``; torch's nn.Linear init, std 1/√(3 fan_in));
 ``plain_x3`` the same with weights × √3 (std 1/√fan_in, the generated networks' fan-in-correct scale);
-``gen_profile`` the profile's generated critics; ``gen_nearly_plain`` generated critics with
-ρ = 0.01, a μ̃ input column and no s heads, i.e. one shared network plus a 1 % μ̃-dependent part;
-``gen_nearly_plain_g058`` the same at ``init_gain`` 1/√3.
+``gen_profile`` the profile's generated critics.
 """
 
 from __future__ import annotations
@@ -28,16 +26,13 @@ import time
 
 import torch
 
-from hfrl.agents.hypernet import build_agent
+from hfrl.agents import build_agent
 from hfrl.experiments.runner import load_trained
 
-NEARLY_PLAIN = dict(critic_mu_dependent_init=0.01, critic_mu_input=True, critic_scale_heads=False)
 VARIANTS = {
     "plain": dict(plain_part="critics"),
     "plain_x3": dict(plain_part="critics"),
     "gen_profile": dict(),
-    "gen_nearly_plain": NEARLY_PLAIN,
-    "gen_nearly_plain_g058": dict(NEARLY_PLAIN, init_gain=3 ** -0.5),
 }
 
 

@@ -97,7 +97,7 @@ def test_critic_fit_prints_a_row_per_student(tmp_path):
     train(make_config("smoke", encoder="mlp", final_test=False), run_dir=run, progress=False)
     out = run_script("benchmarks/critic_fit.py", str(run), "--steps", "8", "--steps-data", "12")
     assert "96 samples" in out  # 12 control steps × the smoke profile's 8 envs
-    for name in ("plain", "plain_x3", "gen_profile", "gen_nearly_plain", "gen_nearly_plain_g058"):
+    for name in ("plain", "plain_x3", "gen_profile"):
         row = re.search(rf"^\| {name} \| ([^|]+) \| ([\d.]+) \|", out, flags=re.M)
         assert row, f"no row for {name}:\n{out}"
         mse = [float(x) for x in row.group(1).split(" / ")]

@@ -14,7 +14,7 @@ from typing import Any, Dict, Optional, Tuple
 
 __all__ = ["TrainConfig", "ENCODERS", "CRITICS", "CASES", "MU_TRAIN", "MU_TEST"]
 
-#: Values duplicated from hfrl.physics.env / hfrl.agents.hypernet so that importing the config costs no torch import.
+#: Values duplicated from hfrl.physics.env / hfrl.agents.hyperconfig so that importing the config costs no torch import.
 ENCODERS = ("mlp", "fourier", "kan", "concat")
 CRITICS = ("tqc", "td3")
 CASES = (1, 2, 3)

@@ -22,7 +22,7 @@ from typing import Callable, ContextManager, Optional
 
 import torch
 
-from hfrl.agents.hypernet import HyperAgent, SharedHead, batch_groups
+from hfrl.agents import HyperAgent, batch_groups
 
 __all__ = ["SecondThread", "overlap_blocker", "twin_forward", "twin_critic_step", "THREAD_NAME"]
 
@@ -46,16 +46,13 @@ def _executor() -> concurrent.futures.ThreadPoolExecutor:
 def overlap_blocker(cfg, agent, device: torch.device) -> Optional[str]:
     """Why ``overlap_updates`` cannot overlap the critic and actor steps of this run (None: it can). The actor
     step may run beside the critic step only if it reads no critic parameter: generated critics reach it as
-    detached weights — unless a layer's W is a μ̃-shared parameter (:class:`SharedHead`, its weights a view of
-    the parameter that the critic step changes)."""
+    detached weights."""
     if device.type != "cpu":
         return "a CUDA device queues kernels asynchronously already"
     if cfg.compile_agent != "none":
         return "compile_agent is not 'none'"
     if not isinstance(agent, HyperAgent) or agent.config.plain_part == "critics":
         return "the critics are plain networks, which the actor step reads"
-    if any(isinstance(m, SharedHead) for m in agent.critic_hypers.modules()):
-        return "a critic layer's W is shared by every μ̃ (a parameter the actor step reads)"
     first, second = ({id(p) for p in h.parameters()} for h in agent.critic_hypers)
     if first & second:
         return "the twin critics share a parameter (their passes run side by side)"
