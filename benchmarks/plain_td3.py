@@ -4,7 +4,7 @@ The `cpu` profile is calibrated against a plain batched TD3 with μ concatenated
 This script is that reference, written independently of hfrl's trainer (no hypernetwork, no n-step replay,
 no normalisers, no TQC) on hfrl's own env and evaluation protocol, so its numbers can sit beside the
 trainer's. It trains in about 1 min per 6000 vector steps on one core and prints the periodic evaluation
-and the final test (9 μ, 4 episodes each, the same seeds as every hfrl policy). docs/what-we-tried.md lists
+and the final test (9 μ, 4 episodes each, the same seeds as every hfrl policy). docs/experiments.md lists
 what it measured.
 
     .venv/bin/python benchmarks/plain_td3.py steps=6000 rscale=10 layers=1 hidden=128

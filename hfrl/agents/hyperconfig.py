@@ -48,7 +48,7 @@ class HyperConfig:
     actor_out: str = "softsign"  # actor output squashing: "softsign" (paper, Algorithm 1) or "tanh"
     # hidden-layer activation of the generated actor and critics (and of concat's MLPs): "relu" (paper eq. for
     # h_ℓ) or "silu", smooth — a piecewise-linear critic resolves the nearly quadratic Q of this regulator
-    # problem coarsely (plain TD3 test means, 3 seeds: ReLU −0.68, SiLU −0.53; docs/what-we-tried.md)
+    # problem coarsely (plain TD3 test means, 3 seeds: ReLU −0.68, SiLU −0.53; docs/experiments.md)
     hidden_act: str = "relu"
     concat_mu_scale: float = 1.0 / MU_TILDE_STD  # concat only: μ̃ enters its MLPs as μ̃ · this (unit std)
     # share ρ of the generated W_ℓ's init std that depends on μ̃. 1 (paper): the W heads' biases start at 0, so
@@ -62,7 +62,7 @@ class HyperConfig:
     plain_part: str = "none"
     # hidden layers (each `hidden` wide) of the critics, generated or plain: 1 (Table 5). A deeper critic resolves
     # the nearly quadratic Q near the target more finely: with 2 the mlp hypernetwork's wide-test gap to LQR went
-    # from −0.0066 to +0.0009 (docs/what-we-tried.md, 2026-12-18, 4adc20d); each extra generated layer adds a
+    # from −0.0066 to +0.0009 (docs/experiments.md, 2026-12-18, 4adc20d); each extra generated layer adds a
     # head of hidden² × z entries
     critic_hidden_layers: int = 1
 
