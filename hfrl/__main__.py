@@ -144,7 +144,7 @@ def _positive_int(text: str) -> int:
 
 
 def cmd_compare(args) -> int:
-    from hfrl.experiments.sweep import compare_runs
+    from hfrl.analysis.compare import compare_runs
     from hfrl.plots import table_markdown
 
     try:

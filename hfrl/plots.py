@@ -58,7 +58,7 @@ def curves_by_group(ax, frames: dict, y: str = "eval_mean", x: str = "env_steps"
 
     ``frames``: {label: [metrics DataFrame per seed]} (as returned by :func:`hfrl.experiments.sweep.load_metrics`).
     Seeds are aligned on the shared evaluation points (every run of a group has the same schedule)."""
-    from hfrl.experiments.sweep import mean_ci
+    from hfrl.analysis.stats import mean_ci
 
     for label, dfs in frames.items():
         dfs = [d for d in dfs if len(d)]
