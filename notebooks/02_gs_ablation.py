@@ -14,10 +14,11 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# *Profile note (session 37):* the committed figures `figures/02_*_case1_cpu.*` are the current `cpu` profile's,
-# whose actor objective adds a 2-step model return (`model_actor_steps` 2, not in the paper; notebook 03), on two
-# seeds per GS (the K = 5 profile of sessions 29–34 had one: `git show 5f913db:figures/02_table2_case1_cpu.md` and
-# siblings; the model-free profile's are `git show 8a7434b:figures/02_table2_case1_cpu.md`).
+# *Profile note (2026-12-22, 8a5ff0d):* the committed figures `figures/02_*_case1_cpu.*` are the current `cpu`
+# profile's, whose actor objective adds a 2-step model return (`model_actor_steps` 2, not in the paper; notebook
+# 03), on two seeds per GS (the K = 5 profile of 2026-12-21/22 had one: `git show
+# 5f913db:figures/02_table2_case1_cpu.md` and siblings; the model-free profile's are `git show
+# 8a7434b:figures/02_table2_case1_cpu.md`).
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
 # paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but
@@ -37,21 +38,23 @@ total_env_steps = None
 executor = "local"
 workers = 1
 force = False
-wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) states per μ in the wide test; smoke: 2
 
 # %%
 import matplotlib.pyplot as plt
 
 from hfrl import plots
+from hfrl.analysis import stats, wide
 from hfrl.experiments import sweep
+from hfrl.experiments.notebook_params import notebook_list
 from hfrl.experiments.profiles import resolve_profile
 from hfrl.paper import TABLE2
 
 profile = resolve_profile(profile)
 defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0, 1]),
             "paper": dict(gs=[1, 2, 3, 4, 6, 8], seeds=[0])}[profile]
-gs_list = sweep.notebook_list(gs_list, "gs_list", defaults["gs"])
-seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
+gs_list = notebook_list(gs_list, "gs_list", defaults["gs"])
+seeds = notebook_list(seeds, "seeds", defaults["seeds"])
 fixed = dict(case=case, encoder=encoder)
 if total_env_steps is not None:
     fixed["total_env_steps"] = int(total_env_steps)
@@ -91,35 +94,35 @@ plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
 # `paper_time`: H100, one run.
 
 # %%
-summary = sweep.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE2)
+summary = stats.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE2)
 print(plots.save_table(summary, f"02_table2_case{case}_{profile}"))
 
 # %% [markdown]
 # ## Each GS against LQR on the same test episodes
 # Every policy and LQR see the same test initial states, so the per-μ difference is taken episode by episode
-# (`sweep.paired_lqr_gaps`): mean over seeds of return − LQR's, ± its standard error over the episodes;
+# (`stats.paired_lqr_gaps`): mean over seeds of return − LQR's, ± its standard error over the episodes;
 # "worse" / "better" beyond 2 SE, "level" where the test episodes cannot tell them apart.
 
 # %%
-paired = sweep.paired_lqr_gaps(tests, baselines["lqr"])
+paired = stats.paired_lqr_gaps(tests, baselines["lqr"])
 if not paired.empty:
-    print(plots.save_table(sweep.paired_wide(paired, list(tests)), f"02_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(stats.paired_wide(paired, list(tests)), f"02_lqr_paired_case{case}_{profile}"))
     print(paired.groupby("policy", sort=False)["vs_lqr"].value_counts().unstack(fill_value=0))
 
 # %% [markdown]
 # ### The same pairing on 64 fresh initial states per μ (the wide test)
 # The final test's 4 states per μ (`cpu`) give a rough standard error, so "level" above often means "not
-# resolved". As in notebook 03, the wide test (`sweep.wide_test`, cached in each run folder; seed
+# resolved". As in notebook 03, the wide test (`wide.wide_test`, cached in each run folder; seed
 # `hfrl.experiments.evaluation.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and pairs
 # each GS with LQR on those. The GS = 1 runs are notebook 03's seeds 0 / 1, the same runs as there.
 
 # %%
-wide_E = sweep.wide_episodes(profile, wide_episodes)
-paired_wide, wide, _ = sweep.paired_wide_test({f"GS={g}": [c for c in configs if c.gs == g] for g in gs_list},
+wide_E = wide.wide_episodes(profile, wide_episodes)
+paired_wide, wide_tests, _ = wide.paired_wide_test({f"GS={g}": [c for c in configs if c.gs == g] for g in gs_list},
                                               episodes_per_mu=wide_E)
 if not paired_wide.empty:
-    print(plots.save_table(sweep.paired_wide(paired_wide, list(wide)), f"02_lqr_paired_wide_case{case}_{profile}"))
-    print(sweep.paired_counts(paired_wide).to_string(index=False))
+    print(plots.save_table(stats.paired_wide(paired_wide, list(wide_tests)), f"02_lqr_paired_wide_case{case}_{profile}"))
+    print(stats.paired_counts(paired_wide).to_string(index=False))
     fig = plots.paired_gap_panels([(paired, f"final test: return − LQR's on its {paired.episodes.max()} states per μ"),
                                    (paired_wide, f"wide test: return − LQR's on {wide_E} other states per μ")])
     plots.save(fig, f"02_lqr_paired_case{case}_{profile}")

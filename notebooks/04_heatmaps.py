@@ -14,11 +14,11 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
-# *Profile note (session 36):* the `cpu` profile adds a model return to the actor's objective (notebook 03):
-# K = 2 steps in case 1 since session 35 (`model_actor_steps` 2), K = 5 in cases 2–3
-# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every committed
-# figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1 (session 35), cases
-# 2–3's were trained in sessions 31–33. The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`;
+# *Profile note (2026-12-22, 5b8f1ed):* the `cpu` profile adds a model return to the actor's objective (notebook
+# 03): K = 2 steps in case 1 since 2026-12-22 (`model_actor_steps` 2), K = 5 in cases 2–3
+# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every
+# committed figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1, cases 2–3's
+# were trained on 2026-12-22 (4b14ed2 to f66e6bf). The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`;
 # `-p overrides '{"model_actor_steps": 5}'` reruns that profile (every figure name then gets the suffix
 # `_model_actor_steps5`; cases 2–3 have K = 5 anyway, so their runs are reused).
 # `-p cases 2,3` runs a subset; its all-case tables and reward plot are then suffixed (`_cases23`) so that they
@@ -37,15 +37,15 @@
 #
 # The `cpu` profile's case-1 extras do not carry over to the tracking cases: the equivariant symmetry and the
 # μ flip do not hold with a reference, and the shared start of the generated networks
-# (`agent_kwargs.mu_dependent_init` 0.1) cost every encoder 0.009–0.098 of test mean in cases 2–3 (session 12),
-# so `make_config` gives cases 2–3 the paper's ρ = 1 unless it is set explicitly.
+# (`agent_kwargs.mu_dependent_init` 0.1) cost every encoder 0.009–0.098 of test mean in cases 2–3 (2026-12-17,
+# a210ca6), so `make_config` gives cases 2–3 the paper's ρ = 1 unless it is set explicitly.
 
 # %% tags=["parameters"]
 profile = "auto"
 cases = [1, 2, 3]
 encoders = None  # None → profile default
 critic = "tqc"
-seeds = None  # None → profile default: smoke [0], cpu [0, 1] (notebook 03 has four since session 16), paper 5 seeds
+seeds = None  # None → profile default: smoke [0], cpu [0, 1] (notebook 03 has four), paper 5 seeds
 gs = None  # None → the profile's GS (so case-1 runs are notebook 03's)
 heat_mu = [0.1125, -0.25]
 T_heat = 1000
@@ -53,25 +53,27 @@ control_from = 500
 executor = "local"
 workers = 1
 force = False
-wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
-overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) states per μ in the wide test; smoke: 2
+overrides = None  # extra TrainConfig fields for every run (dict/JSON), e.g. {"model_actor_steps": 5}; suffixes figures
 
 # %%
 import matplotlib.pyplot as plt
 import numpy as np
 
 from hfrl import plots
+from hfrl.analysis import rollouts, stats, wide
 from hfrl.experiments import sweep
+from hfrl.experiments.notebook_params import notebook_list, notebook_variant
 from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = int(gs or make_config(profile).gs)
-encoders = sweep.notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
+encoders = notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
                              "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
-seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
-cases = sweep.notebook_list(cases, "cases")
-heat_mu = [float(m) for m in sweep.notebook_list(heat_mu, "heat_mu")]
-overrides, variant = sweep.notebook_variant(overrides, reserved=("case", "encoder", "seed", "gs", "critic"))
+seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+cases = notebook_list(cases, "cases")
+heat_mu = [float(m) for m in notebook_list(heat_mu, "heat_mu")]
+overrides, variant = notebook_variant(overrides, reserved=("case", "encoder", "seed", "gs", "critic"))
 # every figure name gets the variant's suffix; the tables over all cases also get one when only some cases run,
 # so a partial rerun leaves the full book's files alone
 tag = variant + ("" if sorted(cases) == [1, 2, 3] else "_cases" + "".join(str(c) for c in cases))
@@ -112,7 +114,7 @@ plots.save(fig, f"04_rewards_cases_{profile}{tag}")
 # %%
 import pandas as pd
 
-summary = pd.concat([sweep.summary_table(table[table["case"] == case], ("encoder",),
+summary = pd.concat([stats.summary_table(table[table["case"] == case], ("encoder",),
                                          baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}).assign(case=case)
                      for case in cases], ignore_index=True)
 print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_min", "test_max", "test_mean",
@@ -121,35 +123,35 @@ print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_m
 # %% [markdown]
 # ## Against LQR on the same test episodes
 # Per case and policy: at how many of the 9 test μ the seed-mean return is worse than LQR's, level with it or
-# better, beyond 2 standard errors of the per-episode differences (`sweep.paired_lqr_gaps`: the final test's
+# better, beyond 2 standard errors of the per-episode differences (`stats.paired_lqr_gaps`: the final test's
 # fixed seeds give every policy and LQR the same initial states; `n/a` with a single test episode), and the
 # mean gap over μ (above 0 = better).
 
 # %%
-paired_final = {case: sweep.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs if c.case == case and c.encoder == e]
+paired_final = {case: stats.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs if c.case == case and c.encoder == e]
                                              for e in encoders}, base[case]["lqr"]) for case in cases}
-paired_by_case = pd.concat([sweep.paired_counts(p).assign(case=case) for case, p in paired_final.items()], ignore_index=True)
+paired_by_case = pd.concat([stats.paired_counts(p).assign(case=case) for case, p in paired_final.items()], ignore_index=True)
 print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
                        f"04_lqr_paired_by_case_{profile}{tag}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ### The same pairing on 64 fresh initial states per μ (the wide test)
 # Four states per μ cannot resolve gaps of 10⁻³ (notebook 03). As there, each completed run and LQR are also
-# tested on `wide_episodes` other initial states per μ (`sweep.wide_test`, cached in each run folder; LQR's
+# tested on `wide_episodes` other initial states per μ (`wide.wide_test`, cached in each run folder; LQR's
 # under `runs/baselines/`), and paired on them. Per case: the counts over the 9 μ, the per-μ gaps
 # (`figures/04_lqr_paired_wide_case{N}_{profile}.md`) and both pairings side by side.
 
 # %%
-wide_E = sweep.wide_episodes(profile, wide_episodes)
+wide_E = wide.wide_episodes(profile, wide_episodes)
 paired_wide_counts = []
 for case in cases:
-    paired_wide = sweep.paired_wide_test({e: [c for c in configs if c.case == case and c.encoder == e] for e in encoders},
+    paired_wide = wide.paired_wide_test({e: [c for c in configs if c.case == case and c.encoder == e] for e in encoders},
                                          episodes_per_mu=wide_E)[0]
     if paired_wide.empty:  # no completed run of this case yet
         continue
     print(f"case {case}:")
-    print(plots.save_table(sweep.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}{variant}"))
-    paired_wide_counts.append(sweep.paired_counts(paired_wide).assign(case=case))
+    print(plots.save_table(stats.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}{variant}"))
+    paired_wide_counts.append(stats.paired_counts(paired_wide).assign(case=case))
     fig = plots.paired_gap_panels([(paired_final[case], f"case {case}, final test: return − LQR's on the same states"),
                                    (paired_wide, f"case {case}, wide test: {wide_E} other states per μ")])
     plots.save(fig, f"04_lqr_paired_case{case}_{profile}{variant}")
@@ -173,7 +175,7 @@ for case in cases:
     for j, mu in enumerate(heat_mu):
         for i, name in enumerate(names):
             cfg = cc[i] if name != "lqr" else cc[0]
-            r = sweep.rollout(cfg, mu, T_heat, control_from, policy="trained" if name != "lqr" else "lqr")
+            r = rollouts.rollout(cfg, mu, T_heat, control_from, policy="trained" if name != "lqr" else "lqr")
             late = r["rewards"][control_from:].mean() if T_heat > control_from else float("nan")
             plots.spacetime(axes[i, j], r["y"], 22.0, float(r["dt_ctrl"]), vmax=3.5,
                             control_from=control_from * float(r["dt_ctrl"]),

@@ -44,7 +44,7 @@
 # them.
 #
 # Every policy and LQR are tested on the same episodes. So, as in notebook 03, each μ is compared with LQR
-# episode by episode (`sweep.paired_lqr_gaps`): the gap ± its standard error, and whether it is worse /
+# episode by episode (`stats.paired_lqr_gaps`): the gap ± its standard error, and whether it is worse /
 # level / better beyond 2 SE.
 
 # %% tags=["parameters"]
@@ -61,8 +61,8 @@ slurm_partition = None
 slurm_gpus_per_node = 1
 slurm_timeout_min = 600
 force = False
-wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) fresh initial states per μ for the wide test; smoke: 2
-overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
+wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64) states per μ in the wide test; smoke: 2
+overrides = None  # extra TrainConfig fields for every run (dict/JSON), e.g. {"model_actor_steps": 5}; suffixes figures
 
 # %%
 import matplotlib.pyplot as plt
@@ -70,7 +70,9 @@ import numpy as np
 import pandas as pd
 
 from hfrl import plots
+from hfrl.analysis import run_diagnostics, stats, wide
 from hfrl.experiments import sweep
+from hfrl.experiments.notebook_params import notebook_list, notebook_variant
 from hfrl.experiments.paths import figures_dir
 from hfrl.experiments.profiles import make_config, resolve_profile
 from hfrl.experiments.runs import atomic_write
@@ -79,10 +81,10 @@ profile = resolve_profile(profile)
 gs = make_config(profile).gs
 defaults = {"smoke": dict(encoders=["mlp"], seeds=[0]), "cpu": dict(encoders=["mlp", "fourier", "kan"], seeds=[0, 1]),
             "paper": dict(encoders=["mlp", "fourier", "kan"], seeds=[0, 1, 2])}[profile]
-encoders = sweep.notebook_list(encoders, "encoders", defaults["encoders"])
-parts = sweep.notebook_list(parts, "parts")
-seeds = sweep.notebook_list(seeds, "seeds", defaults["seeds"])
-overrides, variant = sweep.notebook_variant(overrides, reserved=("encoder", "seed", "case", "critic", "gs", "agent_kwargs"))
+encoders = notebook_list(encoders, "encoders", defaults["encoders"])
+parts = notebook_list(parts, "parts")
+seeds = notebook_list(seeds, "seeds", defaults["seeds"])
+overrides, variant = notebook_variant(overrides, reserved=("encoder", "seed", "case", "critic", "gs", "agent_kwargs"))
 tag = f"case{case}_{profile}{variant}"  # every figure name of this run of the notebook
 configs = []
 for part in parts:
@@ -107,7 +109,7 @@ table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 # %% [markdown]
 # ## Test returns per variant
 # The test mean per seed (the final test), its mean over seeds, and the paired comparison with LQR, counted over
-# the 9 test μ. As in notebook 03 the counts and the mean gap come from the *wide test* (`sweep.wide_test`:
+# the 9 test μ. As in notebook 03 the counts and the mean gap come from the *wide test* (`wide.wide_test`:
 # 64 fresh initial states per μ, the same for every policy and LQR, cached in each run folder): the final
 # test's 4 states per μ cannot resolve the gaps that are left. The uncontrolled flow and LQR are the
 # reference rows.
@@ -115,11 +117,11 @@ table[["policy", "seed", "status", "wall_s", "final_eval", "test_mean"]]
 # %%
 loaded = [(sweep.policy_label(c), sweep.load_test(c)) for c in configs]  # each run's label and final test
 tests = {name: [t for n, t in loaded if n == name and t is not None] for name in labels}
-paired_final = sweep.paired_lqr_gaps(tests, baselines["lqr"])
-wide_E = sweep.wide_episodes(profile, wide_episodes)
-paired, wide, wide_lqr = sweep.paired_wide_test({name: [c for c in configs if sweep.policy_label(c) == name]
+paired_final = stats.paired_lqr_gaps(tests, baselines["lqr"])
+wide_E = wide.wide_episodes(profile, wide_episodes)
+paired, wide_tests, wide_lqr = wide.paired_wide_test({name: [c for c in configs if sweep.policy_label(c) == name]
                                                  for name in labels}, episodes_per_mu=wide_E)
-summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
+summary = stats.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 if not paired.empty:
     counts = paired.groupby("policy")["vs_lqr"].value_counts().unstack(fill_value=0)
     gaps = paired.groupby("policy")["gap"].mean()
@@ -143,7 +145,7 @@ fig, axes = plt.subplots(1, len(encoders), figsize=(6.5 * len(encoders), 4.2), s
 for ax, e in zip(axes[0], encoders):
     names = [n for n in labels if n == e or n.startswith(f"{e} ") or n.endswith(f" {e} critics")] + \
             (["concat"] if include_concat else [])
-    plots.test_profile(ax, {n: wide[n] for n in names}, {"lqr": wide_lqr}, relative_to=wide_lqr,
+    plots.test_profile(ax, {n: wide_tests[n] for n in names}, {"lqr": wide_lqr}, relative_to=wide_lqr,
                        title=f"{e}: wide-test return − LQR's")
     ax.legend(fontsize=7)
 fig.suptitle(f"Hypernetwork actor vs critics, case {case}, {critic.upper()}, GS {gs}, profile {profile}", y=1.03)
@@ -156,10 +158,10 @@ plots.save(fig, f"06_critic_ablation_{tag}")
 
 # %%
 if not paired.empty:
-    print(plots.save_table(sweep.paired_wide(paired, labels), f"06_lqr_paired_wide_{tag}"))
+    print(plots.save_table(stats.paired_wide(paired, labels), f"06_lqr_paired_wide_{tag}"))
 if not paired_final.empty:
-    print(plots.save_table(sweep.paired_wide(paired_final, labels), f"06_lqr_paired_{tag}"))
-text = sweep.verdict(table, baselines, policy_col="policy", paired=paired)
+    print(plots.save_table(stats.paired_wide(paired_final, labels), f"06_lqr_paired_{tag}"))
+text = stats.verdict(table, baselines, policy_col="policy", paired=paired)
 means = table[table["status"] == "complete"].groupby("policy")["test_mean"].mean()
 for e in encoders:
     full, pc, pa = (means.get(n) for n in (e, f"{e} actor + plain critics", f"plain actor + {e} critics"))
@@ -171,7 +173,7 @@ print(text)
 
 # %% [markdown]
 # ## How close does each variant's actor settle to LQR's action, and can its critics see the rest?
-# As in notebook 03's last section (`sweep.action_value_check`, first seed): at the closed-loop steady state
+# As in notebook 03's last section (`run_diagnostics.action_value_check`, first seed): at the closed-loop steady state
 # a policy reaches at μ, `offset_to_lqr` is the distance of its action from LQR's there. The action is then
 # moved by ε towards LQR's; `true_dQ` is the simulated change of the discounted return, `critic_dQ` the run's
 # own critics' prediction of it. An actor climbs its critic until the critic stops resolving the step, so a
@@ -179,4 +181,4 @@ print(text)
 
 # %%
 first = {n: c for c, (n, t) in zip(configs, loaded) if c.seed == seeds[0] and t is not None}
-print(plots.save_table(sweep.action_value_table(first), f"06_action_value_{tag}", floatfmt="{:.2e}"))
+print(plots.save_table(run_diagnostics.action_value_table(first), f"06_action_value_{tag}", floatfmt="{:.2e}"))

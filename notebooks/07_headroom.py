@@ -27,7 +27,7 @@
 # Notebooks 03 and 06 hold every policy against LQR, the optimal controller of the *linearised* problem. On
 # the nonlinear, saturated problem LQR is not optimal, and the paper gives no optimum to compare with. This
 # notebook computes one from above, for the same initial states: a **planner** that knows the exact model and
-# the initial state (`hfrl.experiments.evaluation.planned_returns`, `hfrl.experiments.sweep.planned_test`). It is not a policy — it sees
+# the initial state (`hfrl.analysis.planner.planned_returns`, `hfrl.analysis.planner.planned_test`). It is not a policy — it sees
 # the whole future of each episode — but it says how much better than LQR *any* controller could do, and so
 # how much of that room each policy takes.
 #
@@ -64,14 +64,16 @@ force = False
 import matplotlib.pyplot as plt
 
 from hfrl import plots
+from hfrl.analysis import planner
 from hfrl.experiments import sweep
+from hfrl.experiments.notebook_params import notebook_list
 from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
-encoders = sweep.notebook_list(encoders, "encoders", ["concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
-seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+encoders = notebook_list(encoders, "encoders", ["concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
+seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 plan = dict(plan_steps=int(plan_steps or (3 if smoke else 40)), iters=int(plan_iters or (2 if smoke else 300)),
             lr=float(plan_lr))
 configs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs)
@@ -93,10 +95,10 @@ table[["policy", "seed", "status", "wall_s", "test_mean"]]
 # of those mean gains.
 
 # %%
-planned = sweep.planned_test(configs[0], "lqr", progress=True, **plan)
+planned = planner.planned_test(configs[0], "lqr", progress=True, **plan)
 loaded = [(c, sweep.load_test(c)) for c in configs]
 tests = {e: [t for c, t in loaded if c.encoder == e and t is not None] for e in encoders}
-head = sweep.headroom_table(planned, tests, lqr)
+head = planner.headroom_table(planned, tests, lqr)
 print(plots.save_table(head, f"07_headroom_case{case}_{profile}", floatfmt="{:.4f}"))
 fig, ax = plt.subplots(figsize=(8, 4.2))
 plots.headroom(ax, head, title=f"gain over LQR on the final test's states, case {case} (policies: seeds {seeds})")
@@ -126,9 +128,9 @@ plots.save(fig, f"07_planned_actions_case{case}_{profile}")
 # %%
 if from_policy:
     first = next(c for c in configs if c.encoder == encoders[0] and c.seed == seeds[0])
-    planned_pi = sweep.planned_test(first, "trained", progress=True, **plan)
+    planned_pi = planner.planned_test(first, "trained", progress=True, **plan)
     # the policy-started planner as a "policy" of the table: its share is of the LQR-started planner's gain
-    both = sweep.headroom_table(planned, {f"planner from {encoders[0]} s{seeds[0]}": [planned_pi]}, lqr)
+    both = planner.headroom_table(planned, {f"planner from {encoders[0]} s{seeds[0]}": [planned_pi]}, lqr)
     print(plots.save_table(both, f"07_headroom_start_case{case}_{profile}", floatfmt="{:.4f}"))
     print(f"from {encoders[0]} s{seeds[0]}'s actions: {planned_pi['mean']:.4f} (the policy's own actions replayed: "
           f"{planned_pi['start_mean']:.4f}); from LQR's: {planned['mean']:.4f}")

@@ -28,7 +28,7 @@
 # asks what the same actor can do when it is handed the *model's* gradient instead — a step the paper does not
 # take, so its results are reported beside, never instead of, the RL results.
 #
-# **The stage** (`hfrl.analysis.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed RL run
+# **The stage** (`hfrl.training.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed RL run
 # (notebook 03's, from the same cache) and take `finetune_iters` Adam steps (lr `finetune_lr`, gradient norm
 # clipped to 1) on the actor's parameters — the actor hypernetwork, or `concat`'s plain actor — to maximise
 # the undiscounted return of the first `finetune_horizon` control steps, differentiated through the env's own
@@ -60,7 +60,7 @@ finetune_lr = 3e-4
 finetune_batch = None  # None → 64 (smoke: 6)
 finetune_late_batch = None  # None → 16 (smoke: 2); 0: the first finetune_horizon steps only
 wide_episodes = None  # None → hfrl.experiments.evaluation.WIDE_EPISODES (64; smoke: 2)
-overrides = None  # extra TrainConfig fields for every run, a dict or its JSON, e.g. {"model_actor_steps": 5}; figures get a suffix
+overrides = None  # extra TrainConfig fields for every run (dict/JSON), e.g. {"model_actor_steps": 5}; suffixes figures
 planner = True  # compare with notebook 07's planner (computed here if notebook 07 has not cached it)
 executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
 workers = 2
@@ -71,25 +71,28 @@ import matplotlib.pyplot as plt
 import pandas as pd
 
 from hfrl import plots
+from hfrl.analysis import stats, wide
+from hfrl.analysis.planner import headroom_table, planned_test
 from hfrl.experiments import runner, runs, sweep
+from hfrl.experiments.notebook_params import notebook_list, notebook_variant
 from hfrl.experiments.paths import figures_dir
 from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
-encoders = sweep.notebook_list(encoders, "encoders", ["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
-seeds = sweep.notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+encoders = notebook_list(encoders, "encoders", ["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
+seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
           finetune_horizon=int(finetune_horizon or (6 if smoke else 60)), finetune_lr=float(finetune_lr),
           finetune_batch=int(finetune_batch or (6 if smoke else 64)),
           finetune_late_batch=int((2 if smoke else 16) if finetune_late_batch is None else finetune_late_batch))
-overrides, variant = sweep.notebook_variant(overrides, reserved=("encoder", "seed", "case", "critic", "gs", *ft))
+overrides, variant = notebook_variant(overrides, reserved=("encoder", "seed", "case", "critic", "gs", *ft))
 tag = f"case{case}_{profile}{variant}"  # every figure name of this run of the notebook
 base_cfgs = sweep.expand_grid(profile, {"encoder": encoders, "seed": seeds}, case=case, critic=critic, gs=gs,
                               **overrides)
 ft_cfgs = [c.replace(**ft) for c in base_cfgs]
-wide_E = sweep.wide_episodes(profile, wide_episodes)
+wide_E = wide.wide_episodes(profile, wide_episodes)
 print(f"profile {profile}: {len(base_cfgs)} RL runs ({encoders} × seeds {seeds}), each fine-tuned with {ft}")
 
 # %% [markdown]
@@ -124,25 +127,25 @@ plots.save(fig, f"08_finetune_curves_{tag}")
 
 # %%
 baselines = sweep.baseline_results(base_cfgs[0])
-summary = sweep.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
+summary = stats.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 print(plots.save_table(summary[["policy", "seeds", "time_s", "test_min", "test_max", "test_mean", "test_sd"]],
                        f"08_table_{tag}", floatfmt="{:.4f}"))
 
 # %% [markdown]
 # ## Per μ against LQR on the wide test
-# As in notebook 03: 64 fresh initial states per μ (`sweep.wide_test`), each policy paired with LQR episode by
+# As in notebook 03: 64 fresh initial states per μ (`wide.wide_test`), each policy paired with LQR episode by
 # episode, the gap averaged over the seeds ± its standard error over the episodes; "worse" / "better" beyond
 # 2 SE. The verdict below is the fine-tuned policies' (named by their encoder there).
 
 # %%
-paired_ft = sweep.paired_wide_test({e: [c for c in ft_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
-paired_rl = sweep.paired_wide_test({e: [c for c in base_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
+paired_ft = wide.paired_wide_test({e: [c for c in ft_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
+paired_rl = wide.paired_wide_test({e: [c for c in base_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
 both = pd.concat([paired_rl.assign(policy=paired_rl["policy"] + " (RL)"),
                   paired_ft.assign(policy=paired_ft["policy"] + " + fine-tune")], ignore_index=True)
 both.attrs = paired_ft.attrs
 order = [f"{e} (RL)" for e in encoders] + [f"{e} + fine-tune" for e in encoders]
-print(plots.save_table(sweep.paired_wide(both, order), f"08_lqr_paired_wide_{tag}"))
-counts = sweep.paired_counts(both)
+print(plots.save_table(stats.paired_wide(both, order), f"08_lqr_paired_wide_{tag}"))
+counts = stats.paired_counts(both)
 print(plots.save_table(counts, f"08_lqr_paired_counts_{tag}", floatfmt="{:.4f}"))
 fig = plots.paired_gap_panels([(paired_rl, f"RL policies: return − LQR's, {wide_E} states per μ"),
                                (paired_ft, f"fine-tuned through the solver: return − LQR's, {wide_E} states per μ")])
@@ -150,7 +153,7 @@ plots.save(fig, f"08_lqr_paired_wide_{tag}")
 
 # %%
 ft_table = sweep.results_table(ft_cfgs)
-text = sweep.verdict(ft_table, baselines, paired=paired_ft)
+text = stats.verdict(ft_table, baselines, paired=paired_ft)
 runs.atomic_write(figures_dir() / f"08_verdict_{tag}.md", text + "\n")
 print(text)
 
@@ -164,10 +167,10 @@ print(text)
 # %%
 if planner:
     plan = dict(plan_steps=3, iters=2) if smoke else dict(plan_steps=40, iters=300)
-    planned = sweep.planned_test(base_cfgs[0], "lqr", progress=True, lr=0.02, **plan)
+    planned = planned_test(base_cfgs[0], "lqr", progress=True, lr=0.02, **plan)
     tests = {f"{e}{stage}": [sweep.load_test(c) for c in cfgs if c.encoder == e]
              for stage, cfgs in (("", base_cfgs), (" + fine-tune", ft_cfgs)) for e in encoders}
-    head = sweep.headroom_table(planned, tests, baselines["lqr"])
+    head = headroom_table(planned, tests, baselines["lqr"])
     print(plots.save_table(head, f"08_headroom_{tag}", floatfmt="{:.4f}"))
     fig, ax = plt.subplots(figsize=(8, 4.2))
     plots.headroom(ax, head[["mu", "planned_gain"] + [f"gain_{e} + fine-tune" for e in encoders]],
