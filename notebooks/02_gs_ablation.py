@@ -77,10 +77,12 @@ fig, axes = plt.subplots(1, 5, figsize=(26, 4.2))
 frames = {f"GS={g}": [sweep.load_metrics(c) for c in configs if c.gs == g] for g in gs_list}
 tests = {f"GS={g}": [sweep.load_test(c) for c in configs if c.gs == g] for g in gs_list}
 plots.curves_by_group(axes[0], frames, y="train_return", ylabel="training return", title="training")
-plots.curves_by_group(axes[1], frames, y="eval_mean", ylabel="evaluation return", title="evaluation (mean of 10 episodes)")
+plots.curves_by_group(axes[1], frames, y="eval_mean", ylabel="evaluation return",
+                      title="evaluation (mean of 10 episodes)")
 plots.hlines_baselines(axes[1], baselines)
 # the same curves without the baselines' scale, where a late drift of 10⁻³ shows
-plots.curves_by_group(axes[2], frames, y="eval_mean", ylabel="evaluation return", title="evaluation, zoomed to the policies")
+plots.curves_by_group(axes[2], frames, y="eval_mean", ylabel="evaluation return",
+                      title="evaluation, zoomed to the policies")
 plots.test_profile(axes[3], tests, baselines, title="test over 9 μ")
 plots.test_profile(axes[4], tests, {"lqr": baselines["lqr"]}, relative_to=baselines["lqr"], title="test return − LQR's")
 for ax in axes:
@@ -94,7 +96,8 @@ plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
 # `paper_time`: H100, one run.
 
 # %%
-summary = stats.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")}, paper=TABLE2)
+summary = stats.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")},
+                              paper=TABLE2)
 print(plots.save_table(summary, f"02_table2_case{case}_{profile}"))
 
 # %% [markdown]
@@ -111,17 +114,18 @@ if not paired.empty:
 
 # %% [markdown]
 # ### The same pairing on 64 fresh initial states per μ (the wide test)
-# The final test's 4 states per μ (`cpu`) give a rough standard error, so "level" above often means "not
-# resolved". As in notebook 03, the wide test (`wide.wide_test`, cached in each run folder; seed
-# `hfrl.experiments.evaluation.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and pairs
-# each GS with LQR on those. The GS = 1 runs are notebook 03's seeds 0 / 1, the same runs as there.
+# The final test's 4 states per μ (`cpu`) give a rough standard error, so "level" above often means "not resolved". As
+# in notebook 03, the wide test (`wide.wide_test`, cached in each run folder; seed
+# `hfrl.experiments.evaluation.WIDE_SEED`, used nowhere else) plays the same 9 μ from 64 other initial states each and
+# pairs each GS with LQR on those. The GS = 1 runs are notebook 03's seeds 0 / 1, the same runs as there.
 
 # %%
 wide_E = wide.wide_episodes(profile, wide_episodes)
 paired_wide, wide_tests, _ = wide.paired_wide_test({f"GS={g}": [c for c in configs if c.gs == g] for g in gs_list},
-                                              episodes_per_mu=wide_E)
+                                                   episodes_per_mu=wide_E)
 if not paired_wide.empty:
-    print(plots.save_table(stats.paired_wide(paired_wide, list(wide_tests)), f"02_lqr_paired_wide_case{case}_{profile}"))
+    print(plots.save_table(stats.paired_wide(paired_wide, list(wide_tests)),
+                           f"02_lqr_paired_wide_case{case}_{profile}"))
     print(stats.paired_counts(paired_wide).to_string(index=False))
     fig = plots.paired_gap_panels([(paired, f"final test: return − LQR's on its {paired.episodes.max()} states per μ"),
                                    (paired_wide, f"wide test: return − LQR's on {wide_E} other states per μ")])
@@ -136,6 +140,7 @@ if not paired_wide.empty:
 t = summary.dropna(subset=["time_s"]).set_index("gs")
 lqr = summary.set_index("policy").loc["lqr", "test_mean"]
 if 2 in t.index and 4 in t.index:
-    print(f"GS=2 takes {100 * (1 - t.loc[2, 'time_s'] / t.loc[4, 'time_s']):.0f} % less wall-clock than GS=4 here (paper: 37 %).")
+    print(f"GS=2 takes {100 * (1 - t.loc[2, 'time_s'] / t.loc[4, 'time_s']):.0f} % less wall-clock than GS=4 here "
+          "(paper: 37 %).")
 for g, r in t.iterrows():
     print(f"GS={int(g)}: final eval {r['final_eval']:.3f}, test mean {r['test_mean']:.3f} (LQR {lqr:.3f})")

@@ -136,12 +136,13 @@ from hfrl.paper import TABLE3
 
 profile = resolve_profile(profile)
 gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
-defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1, 2, 3]), "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
+defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1, 2, 3]),
+            "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
 encoders = notebook_list(encoders, "encoders", ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
 gs_list = notebook_list(gs_list, "gs_list", defaults["gs"])
 seeds = notebook_list(seeds, "seeds", defaults["seeds"])
 overrides, variant = notebook_variant(overrides, reserved=("encoder", "gs", "seed", "case", "critic",
-                                                                  "total_env_steps"))
+                                                            "total_env_steps"))
 fixed = dict(case=case, critic=critic, **overrides)
 if total_env_steps is not None:
     fixed["total_env_steps"] = int(total_env_steps)
@@ -243,7 +244,7 @@ if not paired.empty:
 # %%
 wide_E = wide.wide_episodes(profile, wide_episodes)
 paired_wide, _, wide_lqr = wide.paired_wide_test({e: [c for c in configs if c.encoder == e] for e in encoders},
-                                                  episodes_per_mu=wide_E)
+                                                 episodes_per_mu=wide_E)
 if not paired_wide.empty:
     print(plots.save_table(stats.paired_wide(paired_wide, encoders), f"03_lqr_paired_wide_{tag}"))
     print(stats.paired_counts(paired_wide).to_string(index=False))
@@ -282,7 +283,8 @@ if not paired_ens.empty:
     print(plots.save_table(counts_ens, f"03_ensemble_counts_{tag}", floatfmt="{:.4f}"))
     fig, axes = plt.subplots(1, len(ens_members), figsize=(4 * len(ens_members), 3.8), sharey=True, squeeze=False)
     for ax, e in zip(axes[0], ens_members):
-        plots.paired_gaps(ax, paired_ens[paired_ens.policy.isin([e, f"{e} ensemble"])], title=f"{e}, wide test, GS = {gs0}")
+        plots.paired_gaps(ax, paired_ens[paired_ens.policy.isin([e, f"{e} ensemble"])],
+                          title=f"{e}, wide test, GS = {gs0}")
         ax.legend(fontsize=7)
     plots.save(fig, f"03_ensemble_{tag}")
     gap = dict(zip(counts_ens.policy, counts_ens.mean_gap))
@@ -373,7 +375,7 @@ fp_mus = (0.0, 0.075, 0.15, 0.225)
 fp_steps = dict(settle_steps=8, average_steps=4) if profile == "smoke" else {}
 gamma = first[encoders[0]].gamma
 fpt = run_diagnostics.fixed_point_table(first, mus=fp_mus, baselines={f"lqr γ {gamma:g}": LQR(gamma=gamma).policy_for},
-                              **fp_steps)
+                                        **fp_steps)
 fig, axes = plt.subplots(1, len(fp_mus), figsize=(5 * len(fp_mus), 4), sharey=True)
 plots.fixed_point_modes(axes, fpt, title=f"steady action minus LQR's by actuator mode, seed {seeds[0]}, case {case}")
 plots.save(fig, f"03_fixed_point_{tag}")

@@ -69,7 +69,7 @@ from hfrl.experiments.profiles import make_config, resolve_profile
 profile = resolve_profile(profile)
 gs = int(gs or make_config(profile).gs)
 encoders = notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
-                             "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
+                       "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
 seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 cases = notebook_list(cases, "cases")
 heat_mu = [float(m) for m in notebook_list(heat_mu, "heat_mu")]
@@ -115,7 +115,8 @@ plots.save(fig, f"04_rewards_cases_{profile}{tag}")
 import pandas as pd
 
 summary = pd.concat([stats.summary_table(table[table["case"] == case], ("encoder",),
-                                         baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}).assign(case=case)
+                                         baselines={k: base[case][k] for k in ("uncontrolled", "lqr")}
+                                         ).assign(case=case)
                      for case in cases], ignore_index=True)
 print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_min", "test_max", "test_mean",
                                "test_mean_per_seed"]], f"04_test_by_case_{profile}{tag}", floatfmt="{:.4f}"))
@@ -128,9 +129,11 @@ print(plots.save_table(summary[["case", "policy", "seeds", "final_eval", "test_m
 # mean gap over μ (above 0 = better).
 
 # %%
-paired_final = {case: stats.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs if c.case == case and c.encoder == e]
+paired_final = {case: stats.paired_lqr_gaps({e: [sweep.load_test(c) for c in configs
+                                                  if c.case == case and c.encoder == e]
                                              for e in encoders}, base[case]["lqr"]) for case in cases}
-paired_by_case = pd.concat([stats.paired_counts(p).assign(case=case) for case, p in paired_final.items()], ignore_index=True)
+paired_by_case = pd.concat([stats.paired_counts(p).assign(case=case) for case, p in paired_final.items()],
+                           ignore_index=True)
 print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "better", "n/a", "mean_gap"]],
                        f"04_lqr_paired_by_case_{profile}{tag}", floatfmt="{:.4f}"))
 
@@ -145,12 +148,13 @@ print(plots.save_table(paired_by_case[["case", "policy", "worse", "level", "bett
 wide_E = wide.wide_episodes(profile, wide_episodes)
 paired_wide_counts = []
 for case in cases:
-    paired_wide = wide.paired_wide_test({e: [c for c in configs if c.case == case and c.encoder == e] for e in encoders},
-                                         episodes_per_mu=wide_E)[0]
+    paired_wide = wide.paired_wide_test({e: [c for c in configs if c.case == case and c.encoder == e]
+                                         for e in encoders}, episodes_per_mu=wide_E)[0]
     if paired_wide.empty:  # no completed run of this case yet
         continue
     print(f"case {case}:")
-    print(plots.save_table(stats.paired_wide(paired_wide, encoders), f"04_lqr_paired_wide_case{case}_{profile}{variant}"))
+    print(plots.save_table(stats.paired_wide(paired_wide, encoders),
+                           f"04_lqr_paired_wide_case{case}_{profile}{variant}"))
     paired_wide_counts.append(stats.paired_counts(paired_wide).assign(case=case))
     fig = plots.paired_gap_panels([(paired_final[case], f"case {case}, final test: return − LQR's on the same states"),
                                    (paired_wide, f"case {case}, wide test: {wide_E} other states per μ")])
@@ -170,7 +174,8 @@ if paired_wide_counts:
 for case in cases:
     cc = [c for c in configs if c.case == case and c.seed == seeds[0]]
     names = [c.encoder for c in cc] + ["lqr"]
-    fig, axes = plt.subplots(len(names) + (case > 1), len(heat_mu), figsize=(6 * len(heat_mu), 3.2 * (len(names) + (case > 1))),
+    fig, axes = plt.subplots(len(names) + (case > 1), len(heat_mu),
+                             figsize=(6 * len(heat_mu), 3.2 * (len(names) + (case > 1))),
                              squeeze=False, layout="constrained")
     for j, mu in enumerate(heat_mu):
         for i, name in enumerate(names):

@@ -14,14 +14,14 @@
 # %% [markdown]
 # # 06 — Which hypernetwork loses to `concat`: the actor's or the critics'? (ablation, not in the paper)
 #
-# *Profile note (session 36):* the committed figures and the measured numbers below are the current `cpu`
-# profile's (2-step model return, `model_actor_steps` 2, since session 35; notebook 03). The K = 5 profile of
-# sessions 29–34 is `git show 5ecda6e:README.md`, section "Actor or critics?", and `-p overrides
+# *Profile note (2026-12-22, 8ff4065):* the committed figures and the measured numbers below are the current `cpu`
+# profile's (2-step model return, `model_actor_steps` 2, since 2026-12-22; notebook 03). The K = 5 profile's
+# (2026-12-21/22) is `git show 5ecda6e:README.md`, section "Actor or critics?", and `-p overrides
 # '{"model_actor_steps": 5}'` reruns it (figure names then get the suffix `_model_actor_steps5`); the
-# model-free profile's (session 23) is `git show 25a55be:README.md`.
+# model-free profile's (2026-12-19) is `git show 25a55be:README.md`.
 #
 # `concat` is the same actor and critic sizes as plain MLPs that take μ̃ as an extra input. When this notebook
-# was written (session 9) the hypernetwork policies stayed 0.002–0.006 short of `concat`; on the current `cpu`
+# was written (2026-12-16, d699d00) the hypernetwork policies stayed 0.002–0.006 short of `concat`; on the current `cpu`
 # profile (deeper critics, exploration 0.5, 288k env steps) they are above it, and above LQR on the mean, but
 # not at every μ (notebook 03). Which generated part earns that, and which loses the inner μ? The paper
 # generates the actor *and* both critics with the hypernetwork. This notebook swaps one part at a
@@ -34,12 +34,12 @@
 # Everything else is the same: the profile, seeds, training loop, symmetry and test episodes. If a
 # variant comes out level with `concat`, the part it swapped out carries the difference.
 #
-# Measured on the `cpu` profile (session 36, seeds 0 / 1, wide test; README "Actor or critics?"): both
+# Measured on the `cpu` profile (2026-12-22, 8ff4065; seeds 0 / 1, wide test; README "Actor or critics?"): both
 # generated parts count. The full hypernetworks are nowhere worse than LQR beyond 2 SE; with plain critics the
 # generated actors are worse at 2–3 inner μ, with a plain actor every variant at the four inner μ, whatever
-# encoder generates its critics (`concat`: 5). With the 5-step model return of sessions 29–34 the plain-critic
-# hybrids had kept the inner μ (the generated actor carried the gain), and with the model-free profile of
-# session 23 the generated critics had: the shorter the model return, the more the critics count.
+# encoder generates its critics (`concat`: 5). With the 5-step model return (2026-12-21/22) the plain-critic
+# hybrids had kept the inner μ (the generated actor carried the gain), and with the model-free profile
+# (2026-12-19) the generated critics had: the shorter the model return, the more the critics count.
 # The full hypernetwork and `concat` runs are the ones of notebook 03 (same configs), so the run store reuses
 # them.
 #
@@ -120,7 +120,7 @@ tests = {name: [t for n, t in loaded if n == name and t is not None] for name in
 paired_final = stats.paired_lqr_gaps(tests, baselines["lqr"])
 wide_E = wide.wide_episodes(profile, wide_episodes)
 paired, wide_tests, wide_lqr = wide.paired_wide_test({name: [c for c in configs if sweep.policy_label(c) == name]
-                                                 for name in labels}, episodes_per_mu=wide_E)
+                                                      for name in labels}, episodes_per_mu=wide_E)
 summary = stats.summary_table(table, ("policy",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")})
 if not paired.empty:
     counts = paired.groupby("policy")["vs_lqr"].value_counts().unstack(fill_value=0)

@@ -14,22 +14,22 @@
 # %% [markdown]
 # # 07 — Headroom: how far are LQR and the policies from the optimum?
 #
-# *Profile note (session 36):* case 1's committed figures are the current profile's (notebook 03's runs,
-# `model_actor_steps` 2 since session 35; the K = 5 ones are `git show 5ecda6e:figures/07_…`); cases 2–3 keep
-# K = 5 (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current too. The measured numbers in
-# the prose below are older, as the next note says; README has the current ones.
+# *Profile note (2026-12-22, 4757e4c):* case 1's committed figures are the current profile's (notebook 03's runs,
+# `model_actor_steps` 2 since 2026-12-22; the K = 5 ones are `git show 5ecda6e:figures/07_…`); cases 2–3 keep
+# K = 5 (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current too. The measured
+# numbers in the prose below are older, as the next note says; README has the current ones.
 #
-# *Profile note (session 29):* the measured numbers quoted in this notebook's prose come from the model-free `cpu`
-# profile of session 28 (`model_actor_steps` 0). Since session 29 the profile adds a 5-step model return to the
-# actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the profile;
-# README says which figures were made with which.
+# *Profile note (2026-12-21, 0cb14cc):* the measured numbers quoted in this notebook's prose come from the
+# model-free `cpu` profile of 2026-12-20 (`model_actor_steps` 0). Since 2026-12-21 the profile adds a 5-step model
+# return to the actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the
+# profile; README says which figures were made with which.
 #
 # Notebooks 03 and 06 hold every policy against LQR, the optimal controller of the *linearised* problem. On
 # the nonlinear, saturated problem LQR is not optimal, and the paper gives no optimum to compare with. This
 # notebook computes one from above, for the same initial states: a **planner** that knows the exact model and
-# the initial state (`hfrl.analysis.planner.planned_returns`, `hfrl.analysis.planner.planned_test`). It is not a policy — it sees
-# the whole future of each episode — but it says how much better than LQR *any* controller could do, and so
-# how much of that room each policy takes.
+# the initial state (`hfrl.analysis.planner.planned_returns`, `hfrl.analysis.planner.planned_test`). It is not a
+# policy — it sees the whole future of each episode — but it says how much better than LQR *any* controller could
+# do, and so how much of that room each policy takes.
 #
 # The planner: from each final-test initial state (4 per μ in the `cpu` profile, the states of every run's
 # `test.json`), the first `plan_steps` = 40 control steps' actions (8 each) are optimised by projected Adam

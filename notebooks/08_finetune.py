@@ -14,22 +14,22 @@
 # %% [markdown]
 # # 08 — Closing the gap: fine-tuning the actor through the solver
 #
-# *Profile note (session 36):* the design measurements quoted in this notebook's prose (sessions 25–26) come
-# from the model-free `cpu` profile of session 28 (`model_actor_steps` 0). The profile now adds a model return
-# to the actor's objective (notebook 03): K = 2 steps in case 1 (since session 35), K = 5 in cases 2–3
-# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`). README's tables for all three cases are this notebook's output on
-# that profile's runs (case 1 session 36 on notebook 03's seeds 0 / 1, cases 2–3 session 34). The K = 5 case-1
-# figures are `git show 5ecda6e:figures/08_…`; `-p overrides '{"model_actor_steps": 5}'` reruns that profile
-# (every figure name then gets the suffix `_model_actor_steps5`).
+# *Profile note (2026-12-22, 2c9bd7a):* the design measurements quoted in this notebook's prose (2026-12-20) come from
+# the model-free `cpu` profile of 2026-12-20 (`model_actor_steps` 0). The profile now adds a model return to the actor's
+# objective (notebook 03): K = 2 steps in case 1 (since 2026-12-22), K = 5 in cases 2–3
+# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`). README's tables for all three cases are this notebook's
+# output on that profile's runs (case 1 on notebook 03's seeds 0 / 1, 2026-12-22, 2c9bd7a; cases 2–3 2026-12-22,
+# 704d17f). The K = 5 case-1 figures are `git show 5ecda6e:figures/08_…`; `-p overrides '{"model_actor_steps": 5}'`
+# reruns that profile (every figure name then gets the suffix `_model_actor_steps5`).
 #
 # Notebooks 03 and 07 leave the RL policies level with LQR at the inner μ and far below a planner's optimum
-# everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, session 24) put the loss in the transient
+# everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, 2026-12-20) put the loss in the transient
 # from the chaotic initial state, where the critics' action gradient does not point uphill. This notebook
 # asks what the same actor can do when it is handed the *model's* gradient instead — a step the paper does not
 # take, so its results are reported beside, never instead of, the RL results.
 #
-# **The stage** (`hfrl.training.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed RL run
-# (notebook 03's, from the same cache) and take `finetune_iters` Adam steps (lr `finetune_lr`, gradient norm
+# **The stage** (`hfrl.training.finetune`, `TrainConfig.finetune_*`; off in every profile): start from a completed
+# RL run (notebook 03's, from the same cache) and take `finetune_iters` Adam steps (lr `finetune_lr`, gradient norm
 # clipped to 1) on the actor's parameters — the actor hypernetwork, or `concat`'s plain actor — to maximise
 # the undiscounted return of the first `finetune_horizon` control steps, differentiated through the env's own
 # ETDRK4 solver steps. Every step draws `finetune_batch` fresh initial states (the env's reset) on the
@@ -42,11 +42,11 @@
 # lr 3·10⁻⁴, 64 states per step, plus a *late batch* of 16 states per step (`finetune_late_batch`): the actor
 # first runs them to a random step without gradient, then its return over a window of up to 60 steps after
 # the horizon is added, weighted so that in expectation the objective is the whole 250-step episode's return.
-# Without it the fixed point the policy settles to after step 60 is never optimised (at |μ| ≥ 0.225 it cost
-# the MLP policy 0.0011–0.0018 of return after step 60, session 25). Measured on MLP seed 0 (`docs/what-we-tried.md`,
-# session 26): lr 10⁻⁴ → 3·10⁻⁴ adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
-# (all of it at the outer μ: after step 60 it cuts the loss to LQR at μ = −0.25 from 0.0012 to 0.0004) for
-# about 1.7 × the stage's time.
+# Without it the fixed point the policy settles to after step 60 is never optimised (at |μ| ≥ 0.225 it cost the MLP
+# policy 0.0011–0.0018 of return after step 60; 2026-12-20, e66a4e0). Measured on MLP seed 0 (`docs/what-we-tried.md`;
+# 2026-12-20, c70867b): lr 10⁻⁴ → 3·10⁻⁴ adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
+# (all of it at the outer μ: after step 60 it cuts the loss to LQR at μ = −0.25 from 0.0012 to 0.0004) for about 1.7 ×
+# the stage's time.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -82,7 +82,8 @@ profile = resolve_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
 encoders = notebook_list(encoders, "encoders", ["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"])
-seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
+seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1, 2, 3] if case == 1 else [0, 1],
+                                       "paper": [0, 1, 2, 3, 4]}[profile])
 ft = dict(finetune_iters=int(finetune_iters or (4 if smoke else 200)),
           finetune_horizon=int(finetune_horizon or (6 if smoke else 60)), finetune_lr=float(finetune_lr),
           finetune_batch=int(finetune_batch or (6 if smoke else 64)),
@@ -138,8 +139,10 @@ print(plots.save_table(summary[["policy", "seeds", "time_s", "test_min", "test_m
 # 2 SE. The verdict below is the fine-tuned policies' (named by their encoder there).
 
 # %%
-paired_ft = wide.paired_wide_test({e: [c for c in ft_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
-paired_rl = wide.paired_wide_test({e: [c for c in base_cfgs if c.encoder == e] for e in encoders}, episodes_per_mu=wide_E)[0]
+paired_ft = wide.paired_wide_test({e: [c for c in ft_cfgs if c.encoder == e] for e in encoders},
+                                  episodes_per_mu=wide_E)[0]
+paired_rl = wide.paired_wide_test({e: [c for c in base_cfgs if c.encoder == e] for e in encoders},
+                                  episodes_per_mu=wide_E)[0]
 both = pd.concat([paired_rl.assign(policy=paired_rl["policy"] + " (RL)"),
                   paired_ft.assign(policy=paired_ft["policy"] + " + fine-tune")], ignore_index=True)
 both.attrs = paired_ft.attrs
