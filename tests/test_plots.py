@@ -9,7 +9,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from hfrl import plots
-from hfrl.experiments import sweep  # noqa: E402
+from hfrl.analysis import planner, run_diagnostics, stats  # noqa: E402
 
 
 def _test(mu, vals):
@@ -37,7 +37,7 @@ def test_phase_gap_bars_and_whiskers_come_from_the_phase_table():
     ref = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-1.0, -2.0], [-0.1, -0.2]]}
     pol = {"mu": [0.0, 0.1], "windows": wins, "returns": [[-0.9, -2.3], [-0.3, -0.2]]}
     fig, ax = plt.subplots()
-    plots.phase_gap(ax, sweep.phase_table({"lqr": ref, "mlp": pol}))
+    plots.phase_gap(ax, run_diagnostics.phase_table({"lqr": ref, "mlp": pol}))
     (bars,) = [c for c in ax.containers if isinstance(c, matplotlib.container.BarContainer)]
     np.testing.assert_allclose([b.get_height() for b in bars], [(0.1 - 0.3) / 2, (-0.2 + 0.0) / 2])
     # whiskers span worst–best μ: phase 0–25 differences (+0.1, −0.3), phase 25–250 (−0.2, 0.0)
@@ -51,7 +51,7 @@ def test_handover_gap_draws_the_handover_table():
     h = {"switch_steps": [0, 3, 10], "mu": [0.0, 0.1],
          "returns": [[[-1.0, -1.2], [-2.0, -2.0]], [[-0.9, -1.1], [-2.2, -2.0]], [[-1.0, -1.0], [-2.0, -2.4]]]}
     fig, ax = plt.subplots()
-    plots.handover_gap(ax, sweep.handover_table({"mlp": h}))
+    plots.handover_gap(ax, run_diagnostics.handover_table({"mlp": h}))
     (line,) = [ln for ln in ax.get_lines() if ln.get_label() == "mlp"]
     np.testing.assert_allclose(line.get_xdata(), [3, 10])
     # per-μ means minus k = 0's: k = 3: (+0.1, −0.1) → 0; k = 10: (+0.1, −0.2) → −0.05
@@ -80,7 +80,7 @@ def test_paired_gaps_points_and_whiskers_are_the_paired_frames():
     # 2 μ × 3 episodes, one seed; the paired gap and SE by hand
     lqr = {"test_mu": [0.1, 0.0], "episodes_per_mu": 3, "seed": 5, "returns": [[-1.0, -1.0, -1.0], [-2.0, -2.0, -2.0]]}
     pol = dict(lqr, returns=[[-1.1, -1.0, -0.9], [-2.3, -2.0, -2.0]])
-    paired = sweep.paired_lqr_gaps({"mlp": [pol]}, lqr, z=3.0)
+    paired = stats.paired_lqr_gaps({"mlp": [pol]}, lqr, z=3.0)
     fig, ax = plt.subplots()
     plots.paired_gaps(ax, paired)
     (cont,) = ax.containers
@@ -113,7 +113,7 @@ def test_headroom_and_planned_actions_draw_the_planner_and_the_policies():
     plan-minus-start curve by hand and the start / plan action images stacked around a blank row."""
     base = {"test_mu": [0.1, 0.0], "returns": [[-2.0], [-1.0]]}
     plan = {"mu": [0.1, 0.0], "returns": [[-1.5], [-0.5]]}
-    tab = sweep.headroom_table(plan, {"mlp": [{"returns": [[-2.25], [-0.75]]}]}, base)
+    tab = planner.headroom_table(plan, {"mlp": [{"returns": [[-2.25], [-0.75]]}]}, base)
     fig, ax = plt.subplots()
     plots.headroom(ax, tab)
     lines = [ln for ln in ax.get_lines() if ln.get_label() in ("mlp",) or ln.get_label().startswith("planner")]
@@ -139,8 +139,8 @@ def test_headroom_and_planned_actions_draw_the_planner_and_the_policies():
 
 def test_paired_gap_panels_puts_each_pairing_on_its_own_shared_axis():
     lqr = {"test_mu": [0.1, 0.0], "episodes_per_mu": 3, "seed": 5, "returns": [[-1.0, -1.0, -1.0], [-2.0, -2.0, -2.0]]}
-    a = sweep.paired_lqr_gaps({"mlp": [dict(lqr, returns=[[-1.1, -1.0, -0.9], [-2.3, -2.0, -2.0]])]}, lqr)
-    b = sweep.paired_lqr_gaps({"kan": [dict(lqr, returns=[[-0.5, -0.5, -0.5], [-1.0, -1.0, -1.0]])]}, lqr)
+    a = stats.paired_lqr_gaps({"mlp": [dict(lqr, returns=[[-1.1, -1.0, -0.9], [-2.3, -2.0, -2.0]])]}, lqr)
+    b = stats.paired_lqr_gaps({"kan": [dict(lqr, returns=[[-0.5, -0.5, -0.5], [-1.0, -1.0, -1.0]])]}, lqr)
     fig = plots.paired_gap_panels([(a, "left"), (b, "right")])
     left, right = fig.axes
     assert [ax.get_title() for ax in fig.axes] == ["left", "right"]
