@@ -10,7 +10,7 @@
 ``evaluate`` re-runs the final test protocol (:func:`hfrl.experiments.evaluation.final_test`) on a run's checkpoint and
 rewrites its ``test.json``. ``baselines`` evaluates the classical baselines of :mod:`hfrl.physics.baselines` on the same
 protocol and prints a table of per-μ mean returns. ``compare`` groups finished runs by the overrides they were
-trained with and compares each variant with LQR on the same test episodes (:func:`hfrl.experiments.sweep.compare_runs`).
+trained with and compares each variant with LQR on the same test episodes (:func:`hfrl.analysis.compare.compare_runs`).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 
+from hfrl.analysis.compare import compare_runs
 from hfrl.experiments import evaluation as evaluate
 from hfrl.experiments.profiles import PROFILES, make_config
 from hfrl.experiments.runner import final_test, load_trained, read_finetune_rows, train
@@ -138,8 +139,6 @@ def _positive_int(text: str) -> int:
 
 
 def cmd_compare(args) -> int:
-    from hfrl.experiments.sweep import compare_runs
-
     try:
         if args.wide == 0:  # --wide without a number (E itself must be >= 1)
             args.wide = evaluate.WIDE_EPISODES
