@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Group finished runs (default: every one in the run store) by policy, critic, "
                                    "case, GS and the fields they override in PROFILE, and print per variant the "
                                    "seeds, test means, and at how many test mu it is worse / level / better than "
-                                   "LQR on the same test episodes (hfrl.experiments.sweep.compare_runs).")
+                                   "LQR on the same test episodes (hfrl.analysis.compare.compare_runs).")
     c.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="finished run folders (default: all in the store)")
     c.add_argument("--profile", default="auto", choices=["auto", "smoke", "cpu", "paper"],
                    help="the profile the overrides are read against (default: auto, as train)")
@@ -217,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "folder, seconds per run)")
     c.add_argument("--ensemble", action="store_true",
                    help="with --wide: also pair the mean-action ensemble of each variant's seeds with LQR "
-                        "(hfrl.experiments.sweep.ensemble_wide_test; what the seeds share, without their scatter; cached "
+                        "(hfrl.analysis.wide.ensemble_wide_test; what the seeds share, without their scatter; cached "
                         "under runs/ensembles/)")
     c.add_argument("--csv", metavar="FILE", help="also write the table as CSV to FILE")
     c.set_defaults(func=cmd_compare)

@@ -149,7 +149,7 @@ def phase_gap(ax, table, reference: str = "lqr", title: str = ""):
     """Grouped bars: per episode phase, each policy's return minus the ``reference``'s, averaged over μ (whiskers:
     worst–best μ; above 0 = better than the reference).
 
-    ``table``: :func:`hfrl.experiments.sweep.phase_table` (its ``reference`` rows are left out)."""
+    ``table``: :func:`hfrl.analysis.run_diagnostics.phase_table` (its ``reference`` rows are left out)."""
     col = f"minus_{reference}"
     phase_names = list(dict.fromkeys(table["phase"]))
     labels = [p for p in dict.fromkeys(table["policy"]) if p != reference]
@@ -178,7 +178,7 @@ def paired_gaps(ax, paired, title: str = ""):
     errors (z = ``paired.attrs["z"]``, default 2): a whisker that stays below 0 is "worse", above 0 "better".
     Policies are spread slightly along μ so their whiskers do not overlap.
 
-    ``paired``: :func:`hfrl.experiments.sweep.paired_lqr_gaps`; returns ``ax``."""
+    ``paired``: :func:`hfrl.analysis.stats.paired_lqr_gaps`; returns ``ax``."""
     z = float(paired.attrs.get("z", 2.0))
     labels = list(dict.fromkeys(paired["policy"]))
     mus = sorted(set(paired["mu"]))
@@ -214,7 +214,7 @@ def fixed_point_modes(axes, table, title: str = ""):
     mode (m = 2: the feed-forward against the forcing; m = 4: the alternating pattern), with the policy's steady
     cost per 150 steps against LQR's in the legend.
 
-    ``axes``: a sequence of Axes, one per μ of ``table`` (:func:`hfrl.experiments.sweep.fixed_point_table`);
+    ``axes``: a sequence of Axes, one per μ of ``table`` (:func:`hfrl.analysis.run_diagnostics.fixed_point_table`);
     returns it."""
     modes = sorted(int(c[4:]) for c in table.columns if c.startswith("du_m"))
     mus = list(dict.fromkeys(table["mu"]))
@@ -243,7 +243,7 @@ def handover_gap(ax, table, reference: str = "lqr", title: str = ""):
     the other controller's alone, against k — mean over μ, band worst–best μ (above 0 = the policy's first k
     actions are worth more than the other controller's).
 
-    ``table``: :func:`hfrl.experiments.sweep.handover_table` with the same ``reference``."""
+    ``table``: :func:`hfrl.analysis.run_diagnostics.handover_table` with the same ``reference``."""
     col = f"minus_{reference}"
     for label in dict.fromkeys(table["policy"]):
         rows = table[table["policy"] == label]
@@ -259,9 +259,9 @@ def handover_gap(ax, table, reference: str = "lqr", title: str = ""):
 
 
 def headroom(ax, table, title: str = ""):
-    """Per test μ: the gain above LQR of the planner (:func:`hfrl.experiments.sweep.planned_test`, black) and of each
+    """Per test μ: the gain above LQR of the planner (:func:`hfrl.analysis.planner.planned_test`, black) and of each
     policy (``gain_<policy>`` columns), on the same initial states.
-    ``table``: :func:`hfrl.experiments.sweep.headroom_table` (its ``mean`` row is left out here)."""
+    ``table``: :func:`hfrl.analysis.planner.headroom_table` (its ``mean`` row is left out here)."""
     rows = table[table["mu"] != "mean"]
     mu = rows["mu"].astype(float)
     ax.plot(mu, rows["planned_gain"], "k-o", ms=4, label="planner (open-loop optimum, LQR after it)")
@@ -277,9 +277,9 @@ def headroom(ax, table, title: str = ""):
 
 def finetune_curves(ax, rows_by_label: dict, title: str = "",
                     ylabel: str = "validation return (first H control steps)"):
-    """The fine-tuning stage's validation return (:mod:`hfrl.analysis.finetune`, ``finetune.csv``) over its iterations:
+    """The fine-tuning stage's validation return (:mod:`hfrl.training.finetune`, ``finetune.csv``) over its iterations:
     one line per run, one colour per label. ``rows_by_label``: label → list of runs' row lists
-    (:func:`hfrl.analysis.finetune.read_rows`); ``ylabel``: what the validation return covers (the whole episode for
+    (:func:`hfrl.experiments.runner.read_finetune_rows`); ``ylabel``: what the validation return covers (the whole episode for
     runs with a late batch)."""
     for i, (label, runs_rows) in enumerate(rows_by_label.items()):
         for j, rows in enumerate(r for r in runs_rows if r):
@@ -296,7 +296,7 @@ def planned_actions(axes, planned, mus=(0.0, -0.25), title: str = ""):
     """What the planner does differently from the controller it started from. ``axes[0]``: the cumulative
     return of the plan minus its start's over the control steps, one line per μ (mean over episodes).
     ``axes[1:]``: for each μ of ``mus``, the start's (upper 8 rows) and the plan's (lower 8 rows) actions of the
-    first episode over the planned steps. ``planned``: :func:`hfrl.experiments.sweep.planned_test`."""
+    first episode over the planned steps. ``planned``: :func:`hfrl.analysis.planner.planned_test`."""
     mu_all = [float(m) for m in planned["mu"]]
     d = np.cumsum(np.asarray(planned["step_rewards"]) - np.asarray(planned["start_step_rewards"]), axis=1)
     for i in np.argsort(mu_all):

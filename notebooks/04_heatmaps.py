@@ -16,7 +16,7 @@
 #
 # *Profile note (2026-12-22, 5b8f1ed):* the `cpu` profile adds a model return to the actor's objective (notebook
 # 03): K = 2 steps in case 1 since 2026-12-22 (`model_actor_steps` 2), K = 5 in cases 2–3
-# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`; K = 2 lost 0.006–0.021 of final-test mean there). Every
+# (`hfrl.experiments.profiles.CASE_OVERRIDES`; K = 2 lost 0.006–0.021 of final-test mean there). Every
 # committed figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1, cases 2–3's
 # were trained on 2026-12-22 (4b14ed2 to f66e6bf). The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`;
 # `-p overrides '{"model_actor_steps": 5}'` reruns that profile (every figure name then gets the suffix

@@ -16,7 +16,7 @@
 #
 # *Profile note (2026-12-22, 4757e4c):* case 1's committed figures are the current profile's (notebook 03's runs,
 # `model_actor_steps` 2 since 2026-12-22; the K = 5 ones are `git show 5ecda6e:figures/07_…`); cases 2–3 keep
-# K = 5 (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`), so their figures are current too. The measured
+# K = 5 (`hfrl.experiments.profiles.CASE_OVERRIDES`), so their figures are current too. The measured
 # numbers in the prose below are older, as the next note says; README has the current ones.
 #
 # *Profile note (2026-12-21, 0cb14cc):* the measured numbers quoted in this notebook's prose come from the

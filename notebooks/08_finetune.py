@@ -17,7 +17,7 @@
 # *Profile note (2026-12-22, 2c9bd7a):* the design measurements quoted in this notebook's prose (2026-12-20) come from
 # the model-free `cpu` profile of 2026-12-20 (`model_actor_steps` 0). The profile now adds a model return to the actor's
 # objective (notebook 03): K = 2 steps in case 1 (since 2026-12-22), K = 5 in cases 2–3
-# (`hfrl.experiments.profiles.TRACKING_MODEL_ACTOR_STEPS`). README's tables for all three cases are this notebook's
+# (`hfrl.experiments.profiles.CASE_OVERRIDES`). README's tables for all three cases are this notebook's
 # output on that profile's runs (case 1 on notebook 03's seeds 0 / 1, 2026-12-22, 2c9bd7a; cases 2–3 2026-12-22,
 # 704d17f). The K = 5 case-1 figures are `git show 5ecda6e:figures/08_…`; `-p overrides '{"model_actor_steps": 5}'`
 # reruns that profile (every figure name then gets the suffix `_model_actor_steps5`).

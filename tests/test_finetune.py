@@ -1,4 +1,4 @@
-"""Fine-tuning through the solver (hfrl.analysis.finetune): the objective is the env's own H-step return, a step climbs it,
+"""Fine-tuning through the solver (hfrl.training.finetune): the objective is the env's own H-step return, a step climbs it,
 the stage starts from (and reuses) the run without fine-tuning, and a killed fine-tune resumes exactly."""
 
 import math

@@ -332,7 +332,7 @@ class RunStore:
             atomic_write(self.config_path, json.dumps(meta, indent=2, sort_keys=True))
 
     def wide_test_path(self, episodes_per_mu: int, seed: int) -> Path:
-        """Where :func:`hfrl.experiments.sweep.wide_test` caches the run's test on ``episodes_per_mu`` states per μ."""
+        """Where :func:`hfrl.analysis.wide.wide_test` caches the run's test on ``episodes_per_mu`` states per μ."""
         return self.path / f"wide_test_E{int(episodes_per_mu)}_s{int(seed)}.json"
 
     def clear(self) -> None:

@@ -323,7 +323,7 @@ class KSControlEnv:
         """This env's dynamics as a differentiable model: ``steps`` control steps from the fields ``y`` (B, N) at
         the physical μ ``mu`` (B,) (default: the env's own, B = num_envs), each with the actions ``policy(y)``
         (clipped to [−1, 1] as :meth:`step` does), without touching the env's state (no shadows, resets or
-        time limit). Used by the trainer's model-based actor objective and :mod:`hfrl.analysis.finetune`.
+        time limit). Used by the trainer's model-based actor objective and :mod:`hfrl.training.finetune`.
         Returns (Σ_t γ^t r_t (B,), 1 for the rows that stayed within ``max_abs_y`` and 0 for the others (B,),
         the final fields (B, N), sanitised as :meth:`step` sanitises them)."""
         mu = self.mu if mu is None else mu.to(self.ks.dtype)
