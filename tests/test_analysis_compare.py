@@ -22,14 +22,14 @@ def runs_dir(tmp_path, monkeypatch):
 
 def test_config_delta_lists_the_overrides_of_a_run():
     assert compare.config_delta(make_config("smoke", encoder="kan", gs=3, seed=7, case=2), "smoke") == {}
-    cfg = make_config("smoke", encoder="concat", seed=5, actor_q="target", agent_kwargs={"hidden": 8}, gamma=0.98)
-    assert compare.config_delta(cfg, "smoke") == {"actor_q": "target", "agent_kwargs.hidden": 8, "gamma": 0.98}
+    cfg = make_config("smoke", encoder="concat", seed=5, policy_delay=1, agent_kwargs={"hidden": 8}, gamma=0.98)
+    assert compare.config_delta(cfg, "smoke") == {"policy_delay": 1, "agent_kwargs.hidden": 8, "gamma": 0.98}
 
 
 def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     tiny = dict(TINY, test_episodes=2)
     base = sweep.expand_grid("smoke", {"seed": [0, 1]}, encoder="concat", **tiny)
-    variant = make_config("smoke", encoder="concat", seed=0, actor_q="target", **tiny)
+    variant = make_config("smoke", encoder="concat", seed=0, policy_delay=1, **tiny)
     table = sweep.run_sweep(base + [variant], executor="local", progress=False)
     assert list(table["status"]) == ["complete"] * 3
     cmp = compare.compare_runs(profile="smoke")
@@ -40,8 +40,8 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
         return {frozenset(r["variant"].split(", ")): r for _, r in df.iterrows()}
 
     rows = by_variant(cmp)
-    assert set(rows) == {frozenset(common), frozenset(common | {'actor_q="target"'})}
-    b, v = rows[frozenset(common)], rows[frozenset(common | {'actor_q="target"'})]
+    assert set(rows) == {frozenset(common), frozenset(common | {'policy_delay=1'})}
+    b, v = rows[frozenset(common)], rows[frozenset(common | {'policy_delay=1'})]
     assert b["seeds"] == "0 1" and v["seeds"] == "0"
     assert b["test_mean"] == pytest.approx(float(np.mean(table["test_mean"].iloc[:2])))
     assert v["test_mean"] == pytest.approx(float(table["test_mean"].iloc[2]))
@@ -53,7 +53,7 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     # on the wide test: the same grouping, paired on the wide tests of the runs and of LQR
     cmp_wide = compare.compare_runs(profile="smoke", wide_episodes=3)
     wide_rows = by_variant(cmp_wide)
-    wb, wv = wide_rows[frozenset(common)], wide_rows[frozenset(common | {'actor_q="target"'})]
+    wb, wv = wide_rows[frozenset(common)], wide_rows[frozenset(common | {'policy_delay=1'})]
     w_runs = [wide.wide_test(c, episodes_per_mu=3) for c in base]
     w_lqr = wide.wide_test(base[0], "lqr", episodes_per_mu=3)
     assert wb["episodes"] == 3 and wb["seeds"] == "0 1"
@@ -63,7 +63,7 @@ def test_compare_runs_groups_seeds_by_variant_and_pairs_them_with_lqr(runs_dir):
     assert wb["test_mean"] != b["test_mean"]  # other episodes than the final test's
     # the seeds' mean-action ensemble beside them: the direct ensemble's pairing, nothing for one seed
     ens = by_variant(compare.compare_runs(profile="smoke", wide_episodes=3, ensemble=True))
-    eb, ev = ens[frozenset(common)], ens[frozenset(common | {'actor_q="target"'})]
+    eb, ev = ens[frozenset(common)], ens[frozenset(common | {'policy_delay=1'})]
     want = stats.paired_counts(stats.paired_lqr_gaps({"e": [wide.ensemble_wide_test(base, episodes_per_mu=3)]},
                                                      w_lqr)).iloc[0]
     assert eb["ensemble_mean_gap"] == pytest.approx(want.mean_gap, abs=1e-12)

@@ -170,11 +170,13 @@ def test_config_refuses_symmetry_where_it_does_not_hold():
     make_config("smoke", symmetry="augment", obs_norm=True)  # augmentation alone works on raw samples
     # the cpu profile's symmetry applies to case 1 only; other cases get none unless it is asked for explicitly
     assert make_config("cpu").symmetry == "equivariant" and make_config("cpu", case=2).symmetry == "none"
-    # and so does its μ flip (which also needs uniform sampling); an explicit mu_flip is checked, not dropped
+    # and so does its μ flip (which also needs uniform sampling)
     assert make_config("cpu").mu_flip and not make_config("cpu", case=2).mu_flip
-    assert not make_config("cpu", symmetry="none").mu_flip and not make_config("cpu", sampling="stratified").mu_flip
-    with pytest.raises(ValueError, match="mu_flip"):
-        make_config("cpu", sampling="stratified", mu_flip=True)
+    # turning the group or uniform sampling off alone is refused (what a user sets is what runs), not adjusted
+    for change in (dict(symmetry="none"), dict(sampling="stratified")):
+        with pytest.raises(ValueError, match="mu_flip"):
+            make_config("cpu", **change)
+        assert not make_config("cpu", mu_flip=False, **change).mu_flip
     # the profile's shared start (ρ 0.1) is case 1's too; cases 2-3 get the paper's ρ = 1 unless it is given
     from hfrl.agents import make_hyper_config as hyper_config
     assert make_config("cpu").agent_kwargs["mu_dependent_init"] == 0.1
