@@ -14,12 +14,6 @@ from hfrl.experiments.profiles import make_config
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
 
 
-@pytest.fixture
-def runs_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("HFRL_RUNS_DIR", str(tmp_path / "runs"))
-    return tmp_path / "runs"
-
-
 def test_config_delta_lists_the_overrides_of_a_run():
     assert compare.config_delta(make_config("smoke", encoder="kan", gs=3, seed=7, case=2), "smoke") == {}
     cfg = make_config("smoke", encoder="concat", seed=5, policy_delay=1, agent_kwargs={"hidden": 8}, gamma=0.98)

@@ -9,19 +9,7 @@ from hfrl.analysis import diagnostics
 from hfrl.experiments.evaluation import evaluate_policy
 from hfrl.physics.baselines import LQR, Uncontrolled
 from hfrl.physics.env import KSControlEnv
-
-
-def _capturing(store, action=0.0):
-    def policy_for(env):
-        store.append({"y0": env.ks.to_physical(env.v).clone(), "mu": env.mu.clone(), "staggered": env.staggered,
-                      "t": env.t.clone()})
-
-        def policy(obs):
-            return torch.full((obs.shape[0], 8), action, dtype=obs.dtype, device=obs.device)
-
-        return policy
-
-    return policy_for
+from conftest import capturing
 
 
 def test_phase_returns_split_the_episode_return():
@@ -53,7 +41,7 @@ def test_handover_returns_switch_controllers_at_step_k():
     """Constant action 0.6 for the first k steps, then u = 0: each k's return equals a hand-rolled env loop;
     k = 0 is the second controller alone and k = episode_steps the first alone; bad switch steps are refused."""
     kw = dict(case=1, mu_values=[0.0, 0.15], episodes_per_mu=2, seed=4, episode_steps=30)
-    const = _capturing([], action=0.6)
+    const = capturing([], action=0.6)
     res = diagnostics.handover_returns(const, Uncontrolled().policy_for, [0, 3, 30], **kw)
     assert res["switch_steps"] == [0, 3, 30] and res["mu"] == [0.0, 0.15]
     alone = [evaluate_policy(p, **kw)["returns"] for p in (Uncontrolled().policy_for, const)]

@@ -15,12 +15,6 @@ from hfrl.physics.env import KSControlEnv
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
 
 
-@pytest.fixture
-def runs_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("HFRL_RUNS_DIR", str(tmp_path / "runs"))
-    return tmp_path / "runs"
-
-
 def test_planned_returns_replays_its_start_and_improves_on_it():
     """The planner (planner.planned_returns) starts from LQR's own actions, so with no iterations its replayed
     plan returns what LQR returns; a few projected-Adam steps through the differentiable solver raise every

@@ -13,12 +13,6 @@ from hfrl.physics.baselines import LQR
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
 
 
-@pytest.fixture
-def runs_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("HFRL_RUNS_DIR", str(tmp_path / "runs"))
-    return tmp_path / "runs"
-
-
 def test_phase_breakdown_totals_are_the_final_test_returns(runs_dir):
     """The phase split runs the final test's protocol (same μ, episodes, seed, env settings): its totals are
     exactly the per-μ test means the run wrote, for the trained policy and for LQR's cached baseline."""

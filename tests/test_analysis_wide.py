@@ -13,27 +13,9 @@ from hfrl.experiments.evaluation import evaluate_policy
 from hfrl.experiments.profiles import make_config
 from hfrl.physics.baselines import LQR, Uncontrolled
 from hfrl.physics.env import KSControlEnv
+from conftest import capturing
 
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
-
-
-@pytest.fixture
-def runs_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("HFRL_RUNS_DIR", str(tmp_path / "runs"))
-    return tmp_path / "runs"
-
-
-def _capturing(store, action=0.0):
-    def policy_for(env):
-        store.append({"y0": env.ks.to_physical(env.v).clone(), "mu": env.mu.clone(), "staggered": env.staggered,
-                      "t": env.t.clone()})
-
-        def policy(obs):
-            return torch.full((obs.shape[0], 8), action, dtype=obs.dtype, device=obs.device)
-
-        return policy
-
-    return policy_for
 
 
 def test_mean_policy_averages_the_members_actions():
@@ -41,9 +23,9 @@ def test_mean_policy_averages_the_members_actions():
     u = 0 is half LQR's action at every step, checked against a hand-rolled env loop; one member is that member;
     an empty or non-callable list is refused."""
     kw = dict(case=1, mu_values=[0.0, -0.225], episodes_per_mu=2, seed=6, episode_steps=25)
-    mean = wide.mean_policy([_capturing([], 0.75), _capturing([], -0.25)])
+    mean = wide.mean_policy([capturing([], 0.75), capturing([], -0.25)])
     np.testing.assert_array_equal(evaluate_policy(mean, **kw)["returns"],
-                                  evaluate_policy(_capturing([], 0.25), **kw)["returns"])
+                                  evaluate_policy(capturing([], 0.25), **kw)["returns"])
     half = evaluate_policy(wide.mean_policy([LQR().policy_for, Uncontrolled().policy_for]), **kw)["returns"]
     env = KSControlEnv(num_envs=4, case=1, mu=torch.tensor([0.0, 0.0, -0.225, -0.225]), seed=6, staggered=False,
                        episode_steps=25)

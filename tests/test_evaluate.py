@@ -11,27 +11,15 @@ import hfrl.experiments.evaluation as ev
 from hfrl.experiments.evaluation import evaluate_policy, final_test, periodic_eval, periodic_eval_mu, record_rollout
 from hfrl.physics.baselines import LQR, Uncontrolled
 from hfrl.physics.env import MU_TEST, MU_TRAIN, KSControlEnv
-
-
-def _capturing(store, action=0.0):
-    def policy_for(env):
-        store.append({"y0": env.ks.to_physical(env.v).clone(), "mu": env.mu.clone(), "staggered": env.staggered,
-                      "t": env.t.clone()})
-
-        def policy(obs):
-            return torch.full((obs.shape[0], 8), action, dtype=obs.dtype, device=obs.device)
-
-        return policy
-
-    return policy_for
+from conftest import capturing
 
 
 def test_same_initial_states_for_every_policy_and_mu_major_layout():
     s1, s2, s3 = [], [], []
     kw = dict(mu_values=[0.0, 0.2], episodes_per_mu=3, episode_steps=3)
-    evaluate_policy(_capturing(s1), seed=5, **kw)
-    evaluate_policy(_capturing(s2, action=0.7), seed=5, **kw)
-    evaluate_policy(_capturing(s3), seed=6, **kw)
+    evaluate_policy(capturing(s1), seed=5, **kw)
+    evaluate_policy(capturing(s2, action=0.7), seed=5, **kw)
+    evaluate_policy(capturing(s3), seed=6, **kw)
     assert torch.equal(s1[0]["y0"], s2[0]["y0"])
     assert not torch.allclose(s1[0]["y0"], s3[0]["y0"])
     assert torch.allclose(s1[0]["mu"], torch.tensor([0, 0, 0, 0.2, 0.2, 0.2]))
@@ -169,8 +157,8 @@ def test_evaluate_on_cuda():
     assert lqr["returns"].device.type == "cpu" and lqr["terminated"] == 0
     assert (lqr["returns"] > 0.1 * unc["returns"]).all()
     s1, s2 = [], []
-    evaluate_policy(_capturing(s1), **{**kw, "episode_steps": 2})
-    evaluate_policy(_capturing(s2), **{**kw, "episode_steps": 2})
+    evaluate_policy(capturing(s1), **{**kw, "episode_steps": 2})
+    evaluate_policy(capturing(s2), **{**kw, "episode_steps": 2})
     assert torch.equal(s1[0]["y0"], s2[0]["y0"])
     out = record_rollout(LQR().policy_for, mu=0.0, T_heat=20, control_from=10, device="cuda")
     assert np.all(out["actions"][:10] == 0) and np.isfinite(out["y"]).all()

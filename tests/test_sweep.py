@@ -16,12 +16,6 @@ from hfrl.training.finetune import base_config
 TINY = dict(total_env_steps=8 * 8, eval_every=8 * 8, random_fraction=0.5, final_test=True, rollout_mu=())
 
 
-@pytest.fixture
-def runs_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("HFRL_RUNS_DIR", str(tmp_path / "runs"))
-    return tmp_path / "runs"
-
-
 def test_expand_grid_products_and_validates():
     cfgs = sweep.expand_grid("smoke", {"encoder": ["mlp", "concat"], "gs": [1, 2, 3]}, case=2)
     assert len(cfgs) == 6
