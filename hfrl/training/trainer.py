@@ -50,22 +50,18 @@ import torch
 
 from hfrl.agents import critics as C
 from hfrl.agents import GroupedWeights, batch_groups, build_agent, optimiser_groups, polyak_update
+from hfrl.physics.devices import resolve_device
 from hfrl.physics.env import KSControlEnv
 from hfrl.training.config import TrainConfig
 from hfrl.training.normalizers import RewardScaler, RunningMeanStd
 from hfrl.training.overlap import SecondThread, overlap_blocker, twin_critic_step, twin_forward
+from hfrl.training.policy import make_policy_for
 from hfrl.training.replay import NStepReplay
 from hfrl.training.symmetry import KSSymmetry
 
-__all__ = ["Trainer", "make_policy_for"]
+__all__ = ["Trainer"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 def adamw(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
@@ -88,36 +84,6 @@ def _frozen(params):
     finally:
         for p in ps:
             p.requires_grad_(True)
-
-
-def make_policy_for(agent, obs_rms: Optional[RunningMeanStd], symmetry: Optional[KSSymmetry] = None):
-    """Deterministic ``policy_for(env)`` of :mod:`hfrl.experiments.evaluation`: actor weights generated once for the env's μ̃
-    (regenerated if the env was reset with other μ), applied to the z-scored observation; averaged over
-    ``symmetry``'s group if given (the equivariant policy of :mod:`hfrl.training.symmetry`)."""
-
-    flip = symmetry is not None and symmetry.mu_flip
-
-    def policy_for(env):
-        def cached():  # the env's policy, and with mu_flip the same at −μ̃ (for the μ-flipping elements)
-            return {"mu": env.mu, "pol": agent.policy_for(env.mu_tilde),
-                    "flip": agent.policy_for(-env.mu_tilde) if flip else None}
-
-        state = cached()
-
-        def policy(obs):
-            if env.mu is not state["mu"]:
-                state.update(cached())
-            def pi(y, key="pol"):
-                x = obs_rms.normalize(y) if obs_rms is not None else y
-                return state[key](x.to(next(agent.parameters()).dtype)).to(obs.dtype)
-
-            if symmetry is None:
-                return pi(obs)
-            return symmetry.average(pi, obs, (lambda y: pi(y, "flip")) if flip else None)
-
-        return policy
-
-    return policy_for
 
 
 class Trainer:
