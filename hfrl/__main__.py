@@ -61,7 +61,7 @@ def _table(rows, mus):
 
 def cmd_train(args) -> int:
     kw = _parse_sets(args.set)
-    for name in ("encoder", "critic", "gs", "seed", "case", "device"):
+    for name in ("algorithm", "encoder", "critic", "gs", "seed", "case", "device"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v
@@ -168,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size preset: smoke (<1 min, mechanics only), cpu (sized for ~15 min a run on 2 cores; 12-31 min "
                         "measured, README), paper (Table 4); "
                         "auto = $HFRL_PROFILE, else paper with CUDA and cpu without (default: auto)")
+    t.add_argument("--algorithm", choices=["paper", "extended"], default=None,
+                   help="paper: Algorithm 1 with Table 4's choices; extended: the additions that reach LQR at cpu "
+                        "scale (default: the profile's, smoke paper / cpu extended / paper paper)")
     t.add_argument("--encoder", choices=["mlp", "fourier", "kan", "concat"], default=None,
                    help="hypernetwork encoder (concat = plain MLPs with mu concatenated; default: mlp)")
     t.add_argument("--critic", choices=["tqc", "td3"], default=None,

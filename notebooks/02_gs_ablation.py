@@ -30,6 +30,7 @@
 
 # %% tags=["parameters"]
 profile = "auto"
+algorithm = None  # None → the profile's (smoke / paper: "paper", cpu: "extended"); the other suffixes figures
 case = 1
 encoder = "mlp"
 gs_list = None  # None → profile default (paper: 1, 2, 3, 4, 6, 8)
@@ -46,16 +47,17 @@ import matplotlib.pyplot as plt
 from hfrl import plots
 from hfrl.analysis import stats, wide
 from hfrl.experiments import sweep
-from hfrl.experiments.notebook_params import notebook_list
+from hfrl.experiments.notebook_params import notebook_algorithm, notebook_list
 from hfrl.experiments.profiles import resolve_profile
 from hfrl.paper import TABLE2
 
 profile = resolve_profile(profile)
+algorithm, alg_tag = notebook_algorithm(algorithm, profile)
 defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0, 1]),
             "paper": dict(gs=[1, 2, 3, 4, 6, 8], seeds=[0])}[profile]
 gs_list = notebook_list(gs_list, "gs_list", defaults["gs"])
 seeds = notebook_list(seeds, "seeds", defaults["seeds"])
-fixed = dict(case=case, encoder=encoder)
+fixed = dict(algorithm=algorithm, case=case, encoder=encoder)
 if total_env_steps is not None:
     fixed["total_env_steps"] = int(total_env_steps)
 configs = sweep.expand_grid(profile, {"gs": gs_list, "seed": seeds}, **fixed)
@@ -88,7 +90,7 @@ plots.test_profile(axes[4], tests, {"lqr": baselines["lqr"]}, relative_to=baseli
 for ax in axes:
     ax.legend(fontsize=7)
 fig.suptitle(f"GS ablation, {encoder} encoder, case {case}, profile {profile}", y=1.04)
-plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
+plots.save(fig, f"02_gs_ablation_case{case}_{profile}{alg_tag}")
 
 # %% [markdown]
 # ## Table 2 — ours beside the paper's
@@ -98,7 +100,7 @@ plots.save(fig, f"02_gs_ablation_case{case}_{profile}")
 # %%
 summary = stats.summary_table(table, ("gs",), baselines={k: baselines[k] for k in ("uncontrolled", "lqr")},
                               paper=TABLE2)
-print(plots.save_table(summary, f"02_table2_case{case}_{profile}"))
+print(plots.save_table(summary, f"02_table2_case{case}_{profile}{alg_tag}"))
 
 # %% [markdown]
 # ## Each GS against LQR on the same test episodes
@@ -109,7 +111,7 @@ print(plots.save_table(summary, f"02_table2_case{case}_{profile}"))
 # %%
 paired = stats.paired_lqr_gaps(tests, baselines["lqr"])
 if not paired.empty:
-    print(plots.save_table(stats.paired_wide(paired, list(tests)), f"02_lqr_paired_case{case}_{profile}"))
+    print(plots.save_table(stats.paired_wide(paired, list(tests)), f"02_lqr_paired_case{case}_{profile}{alg_tag}"))
     print(paired.groupby("policy", sort=False)["vs_lqr"].value_counts().unstack(fill_value=0))
 
 # %% [markdown]
@@ -125,11 +127,11 @@ paired_wide, wide_tests, _ = wide.paired_wide_test({f"GS={g}": [c for c in confi
                                                    episodes_per_mu=wide_E)
 if not paired_wide.empty:
     print(plots.save_table(stats.paired_wide(paired_wide, list(wide_tests)),
-                           f"02_lqr_paired_wide_case{case}_{profile}"))
+                           f"02_lqr_paired_wide_case{case}_{profile}{alg_tag}"))
     print(stats.paired_counts(paired_wide).to_string(index=False))
     fig = plots.paired_gap_panels([(paired, f"final test: return − LQR's on its {paired.episodes.max()} states per μ"),
                                    (paired_wide, f"wide test: return − LQR's on {wide_E} other states per μ")])
-    plots.save(fig, f"02_lqr_paired_case{case}_{profile}")
+    plots.save(fig, f"02_lqr_paired_case{case}_{profile}{alg_tag}")
 
 # %% [markdown]
 # ## What we see

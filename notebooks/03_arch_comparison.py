@@ -108,6 +108,7 @@
 
 # %% tags=["parameters"]
 profile = "auto"
+algorithm = None  # None → the profile's (smoke / paper: "paper", cpu: "extended"); the other suffixes figures
 case = 1
 critic = "tqc"
 encoders = None  # None → ["mlp", "fourier", "kan"]
@@ -130,24 +131,25 @@ import matplotlib.pyplot as plt
 from hfrl import plots
 from hfrl.analysis import run_diagnostics, stats, wide
 from hfrl.experiments import sweep
-from hfrl.experiments.notebook_params import notebook_list, notebook_variant
+from hfrl.experiments.notebook_params import notebook_algorithm, notebook_list, notebook_variant
 from hfrl.experiments.profiles import make_config, resolve_profile
 from hfrl.paper import TABLE3
 
 profile = resolve_profile(profile)
+algorithm, alg_tag = notebook_algorithm(algorithm, profile)
 gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
 defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1, 2, 3]),
             "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]
 encoders = notebook_list(encoders, "encoders", ["mlp", "fourier", "kan"]) + (["concat"] if include_concat else [])
 gs_list = notebook_list(gs_list, "gs_list", defaults["gs"])
 seeds = notebook_list(seeds, "seeds", defaults["seeds"])
-overrides, variant = notebook_variant(overrides, reserved=("encoder", "gs", "seed", "case", "critic",
+overrides, variant = notebook_variant(overrides, reserved=("algorithm", "encoder", "gs", "seed", "case", "critic",
                                                             "total_env_steps"))
-fixed = dict(case=case, critic=critic, **overrides)
+fixed = dict(algorithm=algorithm, case=case, critic=critic, **overrides)
 if total_env_steps is not None:
     fixed["total_env_steps"] = int(total_env_steps)
 configs = sweep.expand_grid(profile, {"encoder": encoders, "gs": gs_list, "seed": seeds}, **fixed)
-tag = f"case{case}_{profile}{variant}"  # every figure name of this run of the notebook
+tag = f"case{case}_{profile}{alg_tag}{variant}"  # every figure name of this run of the notebook
 print(f"profile {profile}{variant}: {len(configs)} runs ({encoders} × GS {gs_list} × seeds {seeds}), "
       f"{configs[0].total_env_steps:,} env steps each, {configs[0].num_envs} envs, batch {configs[0].batch_size}")
 

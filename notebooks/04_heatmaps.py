@@ -42,6 +42,7 @@
 
 # %% tags=["parameters"]
 profile = "auto"
+algorithm = None  # None → the profile's (smoke / paper: "paper", cpu: "extended"); the other suffixes figures
 cases = [1, 2, 3]
 encoders = None  # None → profile default
 critic = "tqc"
@@ -63,24 +64,26 @@ import numpy as np
 from hfrl import plots
 from hfrl.analysis import rollouts, stats, wide
 from hfrl.experiments import sweep
-from hfrl.experiments.notebook_params import notebook_list, notebook_variant
+from hfrl.experiments.notebook_params import notebook_algorithm, notebook_list, notebook_variant
 from hfrl.experiments.profiles import make_config, resolve_profile
 
 profile = resolve_profile(profile)
+algorithm, alg_tag = notebook_algorithm(algorithm, profile)
 gs = int(gs or make_config(profile).gs)
 encoders = notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
                        "paper": ["mlp", "fourier", "kan", "concat"]}[profile])
 seeds = notebook_list(seeds, "seeds", {"smoke": [0], "cpu": [0, 1], "paper": [0, 1, 2, 3, 4]}[profile])
 cases = notebook_list(cases, "cases")
 heat_mu = [float(m) for m in notebook_list(heat_mu, "heat_mu")]
-overrides, variant = notebook_variant(overrides, reserved=("case", "encoder", "seed", "gs", "critic"))
+overrides, variant = notebook_variant(overrides, reserved=("algorithm", "case", "encoder", "seed", "gs", "critic"))
+variant = alg_tag + variant  # every figure name carries the algorithm where it is not the profile's
 # every figure name gets the variant's suffix; the tables over all cases also get one when only some cases run,
 # so a partial rerun leaves the full book's files alone
 tag = variant + ("" if sorted(cases) == [1, 2, 3] else "_cases" + "".join(str(c) for c in cases))
 if profile == "smoke":
     T_heat, control_from = 40, 20
-configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, gs=gs, critic=critic,
-                            **overrides)
+configs = sweep.expand_grid(profile, {"case": cases, "encoder": encoders, "seed": seeds}, algorithm=algorithm, gs=gs,
+                            critic=critic, **overrides)
 print(f"profile {profile}: {len(configs)} runs (cases {cases} × {encoders} × seeds {seeds}); heatmaps of seed "
       f"{seeds[0]} at μ = {heat_mu}, T_heat = {T_heat}, control from step {control_from}")
 

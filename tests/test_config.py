@@ -59,9 +59,9 @@ def test_resolve_profile_still_works(monkeypatch):
 
 
 def test_cpu_cases_2_3_read_their_case_table():
-    """The tracking cases take CASE_OVERRIDES' values (no symmetry group, ρ = 1, K = 5) over the profile's case-1
-    values, and an explicit override still wins over both."""
-    from hfrl.experiments.profiles import CASE_OVERRIDES, CPU_AGENT
+    """The tracking cases take the extended algorithm's CASE_OVERRIDES (no symmetry group, ρ = 1, K = 5) over its
+    case-1 values, and an explicit override still wins over both."""
+    from hfrl.experiments.profiles import CASE_OVERRIDES
 
     one = make_config("cpu")
     assert (one.symmetry, one.mu_flip, one.model_actor_steps, one.agent_kwargs["mu_dependent_init"]) == \
@@ -69,8 +69,8 @@ def test_cpu_cases_2_3_read_their_case_table():
     for case in (2, 3):
         c = make_config("cpu", case=case)
         assert (c.symmetry, c.mu_flip, c.model_actor_steps) == ("none", False, 5)
-        assert c.agent_kwargs == CPU_AGENT and "mu_dependent_init" not in c.agent_kwargs
-        assert set(CASE_OVERRIDES["cpu"][case]) == {"symmetry", "mu_flip", "model_actor_steps", "agent_kwargs"}
+        assert c.agent_kwargs == {k: v for k, v in one.agent_kwargs.items() if k != "mu_dependent_init"}
+        assert set(CASE_OVERRIDES["extended"][case]) == {"symmetry", "mu_flip", "model_actor_steps", "agent_kwargs"}
         assert make_config("cpu", case=case, model_actor_steps=0).model_actor_steps == 0
         assert make_config("cpu", case=case, agent_kwargs={"mu_dependent_init": 0.1}).agent_kwargs[
             "mu_dependent_init"] == 0.1
@@ -98,3 +98,44 @@ def test_set_strings_are_parsed_into_the_fields_type():
     assert c.agent_kwargs["hidden"] == 8
     with pytest.raises(ValueError, match=r"TrainConfig\.env_kwargs="):
         make_config("smoke", env_kwargs="notjson")
+
+
+def test_algorithm_is_an_axis_of_its_own_beside_the_profile():
+    """paper = Algorithm 1 with Table 4's choices at any scale; the cpu profile's paper algorithm changes only sizes,
+    budget and execution against the paper profile (what algorithm_differences lists is what extended adds); the
+    label is recorded but is not part of a run's identity, and an explicit field still wins."""
+    from hfrl.experiments.profiles import (ALGORITHM_OVERRIDES, DEFAULT_ALGORITHM, PROFILE_OVERRIDES,
+                                           algorithm_differences)
+    from hfrl.experiments.runs import config_hash
+
+    assert [make_config(p).algorithm for p in PROFILES] == [DEFAULT_ALGORITHM[p] for p in PROFILES]
+    paper_cpu, table4 = make_config("cpu", algorithm="paper").to_dict(), make_config("paper").to_dict()
+    sizes = set(PROFILE_OVERRIDES["cpu"]) - {"agent_kwargs"}
+    assert {k for k in table4 if paper_cpu[k] != table4[k]} <= sizes | {"agent_kwargs", "device"}
+    assert set(paper_cpu["agent_kwargs"]) == set(PROFILE_OVERRIDES["cpu"]["agent_kwargs"])  # widths etc. only
+    diff = algorithm_differences("cpu")
+    ext = ALGORITHM_OVERRIDES["extended"]
+    assert set(diff) == {k for k in ext if k != "agent_kwargs"} | {f"agent_kwargs.{k}" for k in ext["agent_kwargs"]}
+    assert diff["model_actor_steps"] == (0, 2) and diff["symmetry"] == ("none", "equivariant")
+    ext_cfg = make_config("cpu", algorithm="extended")
+    assert ext_cfg == make_config("cpu") and json.loads(ext_cfg.to_json())["algorithm"] == "extended"
+    assert config_hash(ext_cfg.replace(algorithm="paper")) == config_hash(ext_cfg)  # a label, not an identity
+    assert make_config("cpu", algorithm="paper", n_step=1).n_step == 1  # an explicit field wins
+    assert make_config("cpu", algorithm="paper", case=2).model_actor_steps == 0  # no tracking table for paper
+    with pytest.raises(ValueError, match=r"TrainConfig\.algorithm='fast' is invalid"):
+        make_config("cpu", algorithm="fast")
+
+
+@pytest.mark.parametrize("algorithm", ["paper", "extended"])
+def test_cli_trains_either_algorithm_and_records_it(tmp_path, algorithm):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "hfrl", "train", "--profile", "smoke", "--algorithm", algorithm,
+                          "--no-progress", "--set", "agent_kwargs.widths=[4, 8]", "--set", "rollout_mu=[]"],
+                         capture_output=True, text=True, env={**__import__("os").environ,
+                                                              "HFRL_RUNS_DIR": str(tmp_path)}, timeout=300)
+    assert out.returncode == 0, out.stderr
+    run_dir = out.stdout.strip().splitlines()[-1]
+    cfg = json.loads(open(f"{run_dir}/config.json").read())["config"]
+    assert cfg["algorithm"] == algorithm and cfg["symmetry"] == ("equivariant" if algorithm == "extended" else "none")

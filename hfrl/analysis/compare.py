@@ -17,7 +17,7 @@ import pandas as pd
 from hfrl.analysis.stats import paired_counts, paired_lqr_gaps
 from hfrl.analysis.wide import ensemble_wide_test, wide_test
 from hfrl.experiments import runs
-from hfrl.experiments.profiles import make_config
+from hfrl.experiments.profiles import DEFAULT_ALGORITHM, make_config, resolve_profile
 from hfrl.experiments.sweep import baseline_results, policy_label
 from hfrl.training.config import TrainConfig
 
@@ -25,14 +25,16 @@ __all__ = ["config_delta", "compare_runs"]
 
 
 def config_delta(cfg: TrainConfig, profile: str = "auto") -> Dict[str, Any]:
-    """The fields in which ``cfg`` differs from what ``make_config(profile)`` gives for the same encoder, critic,
-    GS, case and seed — the ``--set`` overrides a run was trained with. ``agent_kwargs`` / ``env_kwargs``
-    entries appear as ``"agent_kwargs.key"``; ``device`` and :data:`hfrl.experiments.runs.HASH_EXCLUDE` are left
-    out (the
-    same run on another device, or executed otherwise)."""
-    ref = make_config(profile, encoder=cfg.encoder, critic=cfg.critic, gs=cfg.gs, case=cfg.case,
-                      seed=cfg.seed).to_dict()
+    """The fields in which ``cfg`` differs from what ``make_config(profile)`` gives for the same algorithm, encoder,
+    critic, GS, case and seed — the ``--set`` overrides a run was trained with — led by ``algorithm`` where it is
+    not the profile's default. ``agent_kwargs`` / ``env_kwargs`` entries appear as ``"agent_kwargs.key"``;
+    ``device`` and :data:`hfrl.experiments.runs.HASH_EXCLUDE` are left out (the same run on another device, or
+    executed otherwise)."""
+    ref = make_config(profile, algorithm=cfg.algorithm, encoder=cfg.encoder, critic=cfg.critic, gs=cfg.gs,
+                      case=cfg.case, seed=cfg.seed).to_dict()
     out: Dict[str, Any] = {}
+    if cfg.algorithm != DEFAULT_ALGORITHM[resolve_profile(profile)]:
+        out["algorithm"] = cfg.algorithm
     for k, v in cfg.to_dict().items():
         if k == "device" or k in runs.HASH_EXCLUDE or ref.get(k) == v:
             continue

@@ -9,8 +9,9 @@ import re
 from typing import Any, Mapping, Optional, Sequence
 
 from hfrl.experiments import runs
+from hfrl.experiments.profiles import ALGORITHM_OVERRIDES, DEFAULT_ALGORITHM
 
-__all__ = ["notebook_list", "notebook_variant"]
+__all__ = ["notebook_list", "notebook_variant", "notebook_algorithm"]
 
 
 def notebook_list(value: Any, name: str, default: Optional[Sequence[Any]] = None) -> list:
@@ -74,3 +75,12 @@ def notebook_variant(overrides: Any = None, reserved: Sequence[str] = ()) -> tup
              for k, v in sorted(overrides.items()) if k not in runs.HASH_EXCLUDE]
     return dict(overrides), "".join("_" + part for part in parts)
 
+
+def notebook_algorithm(value: Optional[str], profile: str) -> tuple:
+    """A notebook's ``algorithm`` parameter: None → the profile's default (:data:`DEFAULT_ALGORITHM`). Returns
+    ``(algorithm, suffix)``: the suffix is "" for the profile's default and ``"_<algorithm>-algorithm"`` otherwise,
+    so the figures of the other algorithm never overwrite the default's. Raises ValueError naming ``algorithm``."""
+    algorithm = DEFAULT_ALGORITHM[profile] if value is None else value
+    if algorithm not in ALGORITHM_OVERRIDES:
+        raise ValueError(f"algorithm={algorithm!r} is invalid; allowed: None or one of {tuple(ALGORITHM_OVERRIDES)}")
+    return algorithm, ("" if algorithm == DEFAULT_ALGORITHM[profile] else f"_{algorithm}-algorithm")

@@ -76,7 +76,7 @@ HASH_REMOVED_FIELDS = {"lr_final_fraction": 0.0, "learning_starts": None, "max_g
 
 #: Fields that never change a run's results (how it is executed, checked bit for bit by the tests): not hashed,
 #: and TrainConfig compares them as equal (``field(compare=False)``), so a run resumes or is reused whatever they are.
-HASH_EXCLUDE = ("overlap_updates",)
+HASH_EXCLUDE = ("overlap_updates", "algorithm")
 
 
 #: Bumped when the same config would train differently (so cached runs are not silently reused): 2 = concat's

@@ -205,7 +205,8 @@ def policy_label(cfg: TrainConfig) -> str:
 def run_summary(cfg: TrainConfig) -> Dict[str, Any]:
     """One tidy row for a run: config columns, status, final train/eval returns, test statistics."""
     store = runs.RunStore(runs.run_dir_for(cfg))
-    row: Dict[str, Any] = {"policy": policy_label(cfg), "encoder": cfg.encoder, "critic": cfg.critic, "gs": cfg.gs,
+    row: Dict[str, Any] = {"policy": policy_label(cfg), "encoder": cfg.encoder, "algorithm": cfg.algorithm,
+                           "critic": cfg.critic, "gs": cfg.gs,
                            "seed": cfg.seed, "case": cfg.case, "run_dir": str(store.path)}
     metrics = store.read_metrics() if store.path.exists() else []
     test = store.read_test() if store.is_complete() else None

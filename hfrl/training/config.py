@@ -26,6 +26,7 @@ AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
 SYMMETRIES = ("none", "augment", "equivariant")  # hfrl.training.symmetry
+ALGORITHMS = ("paper", "extended")  # hfrl.experiments.profiles
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,9 @@ class TrainConfig:
     Call :meth:`validate` (``make_config`` does) — bad values raise ValueError naming the field.
     """
 
+    # the label of the algorithm's choices this config was made from (hfrl.experiments.profiles): "paper" (Algorithm
+    # 1 and Table 4) or "extended"; the fields themselves say what runs, so it is not part of a run's identity
+    algorithm: str = field(default="paper", compare=False)
     # ---- environment (§2.1, §2.4)
     case: int = 1
     num_envs: int = 1024
@@ -180,7 +184,8 @@ class TrainConfig:
 
         for name, allowed in (("case", CASES), ("encoder", ENCODERS), ("critic", CRITICS), ("dtype", DTYPES),
                               ("reward_scale", REWARD_SCALES), ("autocast", AUTOCAST), ("sampling", SAMPLING),
-                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES)):
+                              ("compile_agent", COMPILE_MODES), ("symmetry", SYMMETRIES),
+                              ("algorithm", ALGORITHMS)):
             if getattr(self, name) not in allowed:
                 bad(name, f"one of {allowed}")
         if not isinstance(self.mu_grid, tuple) or len(self.mu_grid) == 0 or not all(is_num(m) for m in self.mu_grid):
