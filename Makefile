@@ -23,9 +23,22 @@ setup: $(STAMP)
 test: $(STAMP)
 	HFRL_PROFILE=smoke $(BIN)/python -m pytest -q tests
 
+# `make run`: notebook 03 at the cpu profile, once per algorithm, for RUN_ENCODERS (and `concat`) × RUN_SEEDS, into
+# $(HFRL_RUNS_DIR) with its figures in $(HFRL_RUNS_DIR)/figures (the committed figures/ stay as they are). Each run
+# prints a progress line at every periodic evaluation. The committed figures' full set:
+#   make run RUN_ENCODERS='["mlp", "fourier", "kan"]' RUN_SEEDS='[0, 1, 2, 3]' RUN_FIGURES=figures
+RUN_ENCODERS ?= ["mlp"]
+RUN_SEEDS ?= [0]
+RUN_ALGORITHMS ?= extended paper
+RUN_FIGURES ?= $(HFRL_RUNS_DIR)/figures
 run: $(STAMP)
-	mkdir -p $(HFRL_RUNS_DIR)
-	$(BIN)/papermill $(MAIN_NOTEBOOK) $(HFRL_RUNS_DIR)/$(basename $(notdir $(MAIN_NOTEBOOK))).ipynb
+	mkdir -p $(HFRL_RUNS_DIR) $(RUN_FIGURES)
+	set -e; for a in $(RUN_ALGORITHMS); do \
+	  echo "== notebook 03, $$a algorithm: encoders $(RUN_ENCODERS) + concat, seeds $(RUN_SEEDS)"; \
+	  HFRL_FIGURES_DIR=$(RUN_FIGURES) $(BIN)/papermill --log-output --no-progress-bar \
+	    --stderr-file $(HFRL_RUNS_DIR)/03_$$a.stderr.log $(MAIN_NOTEBOOK) $(HFRL_RUNS_DIR)/03_$$a.ipynb \
+	    -p profile cpu -p algorithm $$a -p encoders '$(RUN_ENCODERS)' -p seeds '$(RUN_SEEDS)'; \
+	done
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_throughput.py

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import csv
 import io
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Union
 
 import torch
 from tqdm.auto import tqdm
@@ -26,7 +27,7 @@ from hfrl.training.config import TrainConfig
 from hfrl.training import finetune
 from hfrl.training.trainer import Trainer
 
-__all__ = ["RunResult", "train", "load_trained", "in_store", "write_results", "periodic_eval", "final_test",
+__all__ = ["RunResult", "train", "progress_line", "load_trained", "in_store", "write_results", "periodic_eval", "final_test",
            "rollouts", "read_finetune_rows"]
 
 
@@ -75,14 +76,26 @@ class RunResult:
         return self.metrics[-1]["eval_mean"] if self.metrics else None
 
 
-def _progress_bar(cfg: TrainConfig, enabled: bool, initial: int):
-    if not enabled:
+def _progress_bar(cfg: TrainConfig, progress, initial: int):
+    if progress is not True:
         return None
     return tqdm(total=cfg.vector_steps * cfg.num_envs, initial=initial, unit="env-step", unit_scale=True,
                 dynamic_ncols=True, desc=f"{cfg.encoder}/{cfg.critic} gs{cfg.gs} s{cfg.seed} c{cfg.case}")
 
 
-def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_evals: Optional[int] = None,
+def progress_line(cfg: TrainConfig, env_steps: int, eval_mean: Optional[float], wall_s: float,
+                  label: str = "") -> str:
+    """One line of a run's progress for a terminal or a log: its label, env steps done, the latest periodic
+    evaluation, elapsed time and the time left at the rate so far."""
+    total = cfg.vector_steps * cfg.num_envs
+    eta = wall_s / env_steps * (total - env_steps) if env_steps else float("nan")
+    ev = "n/a" if eval_mean is None else f"{eval_mean:.3f}"
+    name = f"{cfg.encoder}/{cfg.algorithm} gs{cfg.gs} s{cfg.seed} c{cfg.case}"
+    return (f"{label + ' ' if label else ''}{name}: {env_steps:,}/{total:,} env steps, eval {ev}, "
+            f"{wall_s / 60:.1f} min, ETA {eta / 60:.1f} min")
+
+
+def train(cfg: TrainConfig, run_dir=None, progress: Union[bool, str] = True, stop_after_evals: Optional[int] = None,
           force: bool = False, callback: Optional[Callable[["Trainer", Dict[str, Any]], None]] = None,
           env_hook: Optional[Callable[[KSControlEnv], None]] = None) -> RunResult:
     """Train ``cfg`` (Algorithm 1) with results in ``run_dir`` (default :func:`hfrl.experiments.runs.run_dir_for`).
@@ -95,6 +108,8 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
       (tests raise from it to simulate a kill). ``env_hook(env)`` may modify the training env (tests).
     * ``cfg.finetune_iters`` > 0: the run of the same config without fine-tuning (trained here if not stored),
       then the fine-tuning stage (``stop_after_evals`` then counts its ``finetune.csv`` rows).
+    * ``progress``: True a tqdm bar; False nothing; a string: a :func:`progress_line` on stderr at every periodic
+      evaluation, led by that string (for runs side by side, whose bars would interleave, and for logs).
     """
     cfg = cfg.validate()
     if cfg.finetune_iters:  # the run of the same config without fine-tuning, then the fine-tuning stage
@@ -134,6 +149,9 @@ def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_a
             if tr.step % cfg.eval_every_steps == 0 or tr.step == cfg.vector_steps:
                 row = periodic_eval(tr)
                 last_eval = f"{row['eval_mean']:.3f}"
+                if isinstance(progress, str):
+                    print(progress_line(cfg, tr.env_steps, row["eval_mean"], tr.wall_s, progress), file=sys.stderr,
+                          flush=True)
                 store.write_metrics(tr.metrics)
                 store.save_checkpoint(tr.state_dict())
                 store.refresh_lock()
@@ -224,7 +242,7 @@ def _finetune_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, sto
             start = -float(stage.loss())
         rows = [{"iteration": 0, "wall_s": 0.0, "objective": start, "grad_norm": 0.0, "val_return": stage.validate()}]
     bar = None
-    if progress:
+    if progress is True:
         bar = tqdm(total=cfg.finetune_iters, initial=stage.iteration, unit="it", dynamic_ncols=True,
                    desc=f"fine-tune {cfg.encoder} s{cfg.seed} c{cfg.case}")
     acc, written, t0, wall0 = [], 0, time.perf_counter(), stage.wall_s

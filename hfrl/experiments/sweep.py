@@ -30,7 +30,7 @@ import json
 import multiprocessing as mp
 import traceback
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
 
 import pandas as pd
 import submitit
@@ -67,8 +67,9 @@ def expand_grid(profile: str = "auto", grid: Optional[Mapping[str, Sequence[Any]
 
 
 # ---------------------------------------------------------------------------------------------- one run
-def _run_one(cfg_dict: Dict[str, Any], force: bool = False, progress: bool = False) -> Dict[str, Any]:
-    """Train one config (resuming / reusing its folder). Never raises: failures come back as a record."""
+def _run_one(cfg_dict: Dict[str, Any], force: bool = False, progress: Union[bool, str] = False) -> Dict[str, Any]:
+    """Train one config (resuming / reusing its folder; ``progress`` as :func:`hfrl.experiments.runner.train`'s).
+    Never raises: failures come back as a record."""
     cfg = TrainConfig.from_dict(cfg_dict)
     run_dir = runs.run_dir_for(cfg)
     try:
@@ -126,6 +127,14 @@ def execution_dicts(todo: Sequence[TrainConfig], executor: str, workers: int) ->
     return [{**c.to_dict(), "overlap_updates": False} if side_by_side else c.to_dict() for c in todo]
 
 
+def _run_progress(progress: bool, k: int, n: int, lines: bool = False) -> Union[bool, str]:
+    """What run k of n shows: nothing, a tqdm bar (one run in this process), or progress lines led by "run k/n"
+    (several runs, or runs side by side in other processes, whose bars would interleave)."""
+    if not progress:
+        return False
+    return f"[run {k + 1}/{n}]" if lines or n > 1 else True
+
+
 def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: int = 1,
               slurm: Optional[Mapping[str, Any]] = None, force: bool = False, progress: bool = True,
               profile: Optional[str] = None):
@@ -149,13 +158,15 @@ def run_sweep(configs: Sequence[TrainConfig], executor: str = "local", workers: 
     bar = _bar(len(configs), progress, initial=len(configs) - len(todo))
     dicts = execution_dicts(todo, executor, workers)
     if executor == "local" or (executor == "process" and workers == 1):
-        for d in dicts:
-            r = _run_one(d, force=force, progress=progress and len(todo) == 1)
+        for k, d in enumerate(dicts):
+            r = _run_one(d, force=force, progress=_run_progress(progress, k, len(dicts)))
             records[r["run_dir"]] = r
             _tick(bar, r)
     elif executor == "process":
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            for fut in cf.as_completed([pool.submit(_run_one, d, force) for d in dicts]):
+            jobs = [pool.submit(_run_one, d, force, _run_progress(progress, k, len(dicts), lines=True))
+                    for k, d in enumerate(dicts)]
+            for fut in cf.as_completed(jobs):
                 r = fut.result()
                 records[r["run_dir"]] = r
                 _tick(bar, r)
