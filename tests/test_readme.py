@@ -199,3 +199,25 @@ def test_paper_vs_ours_table_carries_the_files_and_the_papers_numbers():
     names = ("mlp", "fourier", "kan", "concat")
     assert " / ".join(fmt(float(t8[f"{p} + fine-tune"]["test_mean"]), 4) for p in names) in ours
     assert f"{' / '.join(n8[f'{p} + fine-tune']['better'] for p in names)} μ" in ours
+
+
+def test_reproduction_lists_exactly_the_fields_the_extended_algorithm_changes():
+    """docs/reproduction.md's table of the two algorithms' differences at the cpu profile names every field in
+    which the resolved configs differ, and no other, with both values."""
+    from hfrl.experiments.profiles import algorithm_differences
+
+    lines = (ROOT / "docs" / "reproduction.md").read_text().splitlines()
+    start = lines.index("<!-- algorithm differences: cpu, case 1 -->") + 3
+    rows = {}
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[0].strip("`")] = (cells[1], cells[2])
+    from hfrl.agents import HyperConfig
+
+    diff = algorithm_differences("cpu")
+    assert set(rows) == set(diff)
+    for field, values in diff.items():  # an agent_kwargs entry the paper algorithm leaves unset is HyperConfig's default
+        shown = [str(getattr(HyperConfig(), field.split(".", 1)[1]) if v is None else v) for v in values]
+        assert list(rows[field]) == shown, (field, rows[field], shown)
