@@ -219,3 +219,27 @@ def test_vector_env_resolves_the_device_name():
 def test_vector_adapter_refuses_other_envs():
     with pytest.raises(ValueError, match="env must be a KSControlEnv"):
         KSControlVectorEnv(gymnasium.make(ENV_ID))
+
+
+def test_readme_snippet_runs():
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    blocks = [b.split("```", 1)[0] for b in text.split("```python\n")[1:]]
+    (snippet,) = [b for b in blocks if "hfrl/KSControl-v0" in b]
+    assert len(snippet.strip().splitlines()) <= 12
+    scope: dict = {}
+    exec(compile(snippet, "README.md", "exec"), scope)
+    assert scope["obs"].shape == (1024, 64) and scope["info"]["final_obs"].shape == (1024, 64)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_single_env_runs_under_gymnasiums_sync_vector_env(mode):
+    v = gymnasium.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode},
+                           mu=0.0, time_limit=2)
+    v.reset(seed=0)
+    zero = np.zeros((2, 8), dtype=np.float32)
+    v.step(zero)
+    obs, r, term, trunc, info = v.step(zero)
+    assert trunc.all() and not term.any() and obs.shape == (2, 64)
+    if mode is AutoresetMode.SAME_STEP:
+        assert info["_final_obs"].all() and not np.array_equal(info["final_obs"][0], obs[0])
+    v.step(zero)  # the vector env has reset the finished envs, so stepping goes on

@@ -105,7 +105,8 @@ class KSControlGymEnv(gymnasium.Env):
     def _check_mu(mu):
         if mu is None:
             return None
-        if isinstance(mu, bool) or not isinstance(mu, (int, float, np.number)) or not math.isfinite(float(mu)):
+        number = isinstance(mu, (int, float, np.integer, np.floating)) and not isinstance(mu, bool)
+        if not (number and math.isfinite(float(mu))):
             raise ValueError(f"mu must be a finite number or None (None: drawn from the training grid), got {mu!r}")
         return float(mu)
 
