@@ -3,6 +3,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# JupyterLab reads every file in <app dir>/settings/overrides.d/ as default settings (see environment-notes.md)
+LAB_OVERRIDES := $(VENV)/share/jupyter/lab/settings/overrides.d
 # The CPU wheel of torch; override for CUDA (see environment-notes.md), e.g. make TORCH_SPEC="torch==2.13.0" ...
 TORCH_SPEC ?= torch==2.13.0
 HFRL_RUNS_DIR ?= runs
@@ -10,12 +12,14 @@ MAIN_NOTEBOOK ?= notebooks/03_arch_comparison.py
 
 .PHONY: setup test run bench readme-tables clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml jupyterlab/hfrl.json
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (hfrl)" >/dev/null
+	mkdir -p $(LAB_OVERRIDES)
+	cp jupyterlab/hfrl.json $(LAB_OVERRIDES)/hfrl.json
 	touch $(STAMP)
 
 setup: $(STAMP)
