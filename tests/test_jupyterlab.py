@@ -150,6 +150,18 @@ def test_jupytext_lab_extension_still_registers_the_factory_the_setting_names():
     assert any(f'"{FACTORY}"' in Path(p).read_text(errors="replace") for p in sources)
 
 
+def test_package_modules_opened_as_notebooks_are_saved_back_unchanged():
+    # The setting is per file type, so a JupyterLab started at the repo root opens hfrl/*.py as notebooks too
+    # (and autosaves them). jupytext keeps a script without a header header-less; check every module survives.
+    jupytext = pytest.importorskip("jupytext")
+    modules = [p for p in REPO.rglob("*.py")
+               if not p.relative_to(REPO).parts[0].startswith((".", "notebooks", "build"))]
+    assert len(modules) > 20, modules
+    changed = [str(p.relative_to(REPO)) for p in modules
+               if jupytext.writes(jupytext.reads(text := p.read_text(), fmt="py"), fmt="py") != text]
+    assert not changed, f"a read/write round trip through jupytext changes {changed}"
+
+
 # --- a real browser, driven over the Chrome DevTools protocol (websocket-client comes with jupyter_server) ---
 
 
