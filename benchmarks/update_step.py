@@ -40,6 +40,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from hfrl.agents.critics import actor_loss, quantile_huber_loss, smoothed_target_action, tqc_target  # noqa: E402
 from hfrl.agents import build_agent, count_parameters, polyak_update  # noqa: E402
+from hfrl.experiments.profiles import make_config  # noqa: E402
+from hfrl.training.trainer import Trainer  # noqa: E402
 
 SCALES = {"paper": dict(), "cpu": dict(widths=(64, 128, 256))}
 N_UNIQUE = 19
@@ -204,27 +206,32 @@ def time_optimizers(scale, device, steps=3):
     return dict(params=sum(p.numel() for p in params), **out)
 
 
-def run_trainer(scale, batch, steps, device, sampling="uniform", compile_mode="none"):
-    """The real ``hfrl.training.trainer.Trainer.update`` (fused AdamW, target weights once per Polyak step, replay
-    sampling and normalisation included) on a paper-profile trainer whose buffer was filled by its own random
-    phase; reported per update as the mean over whole actor/critic pairs (the two kinds of update differ).
-    ``sampling`` is the TrainConfig field: "stratified" batches arrive grouped by μ̃ (no per-batch grouping);
-    ``compile_mode`` is ``compile_agent`` (the two warm-up updates pay the compile of both losses)."""
-    from hfrl.experiments.profiles import make_config
-    from hfrl.training.trainer import Trainer
+def trainer_update_config(profile, batch, device, num_envs, sampling="uniform", compile_mode="none", **overrides):
+    """The ``profile``'s TrainConfig for timing ``Trainer.update`` at batch ``batch`` with ``num_envs`` envs: its
+    buffer holds just enough n-step windows for ``batch`` when updates start (a small buffer, little memory).
+    ``overrides`` go to :func:`make_config` (e.g. ``agent_kwargs``, ``compile_backend``)."""
+    per_env = -(-batch // num_envs) + 4
+    return make_config(profile, device=device, batch_size=batch, buffer_size=per_env * num_envs, num_envs=num_envs,
+                       sampling=sampling, compile_agent=compile_mode, **overrides)
 
-    envs = 1024
-    per_env = -(-batch // envs) + 4  # just enough capacity for `batch` n-step windows when updates start
-    cfg = make_config("paper", device=device, batch_size=batch, buffer_size=per_env * envs, num_envs=envs,
-                      agent_kwargs=SCALES[scale], sampling=sampling, compile_agent=compile_mode)
+
+def time_trainer_update(cfg, steps, warmup_pairs=1):
+    """Seconds per ``hfrl.training.trainer.Trainer.update`` of ``cfg`` (fused AdamW, target weights once per
+    Polyak step, replay sampling and normalisation included) on a trainer whose buffer was filled by its own
+    random phase; the mean over whole actor/critic pairs (the two kinds of update differ) after
+    ``warmup_pairs`` untimed pairs (CUDA-graph recording). ``fill_s``: building the trainer and its random phase,
+    whose last step runs the first updates (optimiser state, compilation). Returns the trainer too."""
+    t0 = time.perf_counter()
     torch.manual_seed(0)
     tr = Trainer(cfg)
     for _ in range(cfg.learning_starts_steps):  # random-action transitions; the last step runs the first
-        tr.env_step()                            # GS updates (warm-up: optimiser state)
-    sync = _sync_for(device)
+        tr.env_step()                            # GS updates (warm-up: optimiser state, compilation)
+    sync = _sync_for(tr.device)
+    sync()
+    fill_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    tr.update()
-    tr.update()  # one more warm-up pair
+    for _ in range(2 * warmup_pairs):
+        tr.update()
     sync()
     warmup_s = time.perf_counter() - t0
     pairs = max(1, steps // 2)
@@ -233,11 +240,18 @@ def run_trainer(scale, batch, steps, device, sampling="uniform", compile_mode="n
         tr.update()
     sync()
     dt = (time.perf_counter() - t0) / (2 * pairs)
-    peak = _peak_bytes(device)
-    return dict(scale=scale, variant="trainer", sampling=sampling, compile=compile_mode, warmup_s=warmup_s,
-                batch=batch, s_per_step=dt, peak_mem_gb=peak / 1e9,
-                gemm_gflops=gemm_gflops(device), loadavg=os.getloadavg()[0], threads=torch.get_num_threads(),
-                params=count_parameters(tr.agent)["trainable"])
+    return dict(fill_s=fill_s, warmup_s=warmup_s, s_per_step=dt, updates=2 * pairs,
+                peak_mem_gb=_peak_bytes(tr.device) / 1e9, params=count_parameters(tr.agent)["trainable"]), tr
+
+
+def run_trainer(scale, batch, steps, device, sampling="uniform", compile_mode="none"):
+    """The real ``Trainer.update`` on a paper-profile trainer (:func:`time_trainer_update`).
+    ``sampling`` is the TrainConfig field: "stratified" batches arrive grouped by μ̃ (no per-batch grouping);
+    ``compile_mode`` is ``compile_agent`` (the random phase's last step, with the first updates, pays the compile)."""
+    cfg = trainer_update_config("paper", batch, device, 1024, sampling, compile_mode, agent_kwargs=SCALES[scale])
+    t, _ = time_trainer_update(cfg, steps)
+    return dict(scale=scale, variant="trainer", sampling=sampling, compile=compile_mode, batch=batch,
+                gemm_gflops=gemm_gflops(device), loadavg=os.getloadavg()[0], threads=torch.get_num_threads(), **t)
 
 
 def run_one(scale, variant, batch, steps, device, dtype):
