@@ -117,7 +117,7 @@ def run_config(smoke: bool, sets: list[str]) -> TrainConfig:
 
 def child_run(smoke: bool, budget_s: float, sets: list[str]):
     """A paper-profile MLP GS 2 training for ``budget_s`` seconds: calibrate the step time after the first
-    updates, evaluate once, then evaluate every N vector steps so that about ``n_evals`` evaluations fit."""
+    updates, evaluate once, then evaluate every N vector steps so that about five more evaluations fit."""
     t_start = time.perf_counter()
     deadline = t_start + budget_s
     cfg = run_config(smoke, sets)
@@ -144,6 +144,7 @@ def child_run(smoke: bool, budget_s: float, sets: list[str]):
     def evaluate():
         nonlocal eval_s, n_evals
         t0 = time.perf_counter()
+        tr.sync()  # as hfrl.experiments.runner does: no second-thread work in flight while evaluating
         res = evaluation.periodic_eval(tr.policy_for(), cfg.case, n_episodes=cfg.eval_episodes, device=tr.device,
                                        episode_steps=cfg.episode_steps, env_kwargs=tr.env_kwargs, mu_grid=cfg.mu_grid)
         row = tr.eval_row(res)
@@ -420,9 +421,8 @@ def parse_args(argv=None):
     args.sections = secs
     if args.smoke and args.out is None and args.merge is None:
         ap.error("--smoke writes only to --out FILE (never to docs/performance.md)")
-    for f in (args.out,):
-        if f is not None and not f.resolve().parent.is_dir():
-            ap.error(f"--out: folder {f.resolve().parent} does not exist")
+    if args.out is not None and not args.out.resolve().parent.is_dir():
+        ap.error(f"--out: folder {args.out.resolve().parent} does not exist")
     if args.merge is not None and not (args.merge.is_file() and table_rows(args.merge)):
         ap.error(f"--merge: {args.merge} is not a file with a '{HEADING}' table of rows")
     bad = [s for s in args.set if "=" not in s]
