@@ -19,3 +19,12 @@ Layers, each importing only those above it in this list:
 """
 
 __version__ = "0.1.0"
+
+try:  # gymnasium is a dependency, but a bare GPU machine running only the core may lack it
+    import gymnasium
+except ImportError:  # pragma: no cover
+    gymnasium = None
+if gymnasium is not None and "hfrl/KSControl-v0" not in gymnasium.registry:
+    # registered here, without importing the env (and torch) until gymnasium.make builds one
+    gymnasium.register(id="hfrl/KSControl-v0", entry_point="hfrl.physics.gym_env:KSControlGymEnv",
+                       vector_entry_point="hfrl.physics.gym_env:make_vector_env")
