@@ -5,6 +5,9 @@
     python -m hfrl baselines --case 1
     python -m hfrl compare [RUN_DIR ...] [--profile cpu] [--wide [E] [--ensemble]]
 
+Bad input (an option, a ``--set`` value, a run folder's files, a device this machine lacks, a folder that cannot be
+written) is one line ``error: …`` on stderr and exit code 2, with nothing created in the run store.
+
 ``train`` resolves a :class:`hfrl.training.config.TrainConfig` (profile + options), trains it with
 :func:`hfrl.experiments.runner.train` (resuming a killed run, reusing a completed one) and prints the run folder.
 ``evaluate`` re-runs the final test protocol (:func:`hfrl.experiments.evaluation.final_test`) on a run's checkpoint and
@@ -17,26 +20,40 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from hfrl.analysis.compare import compare_runs
 from hfrl.experiments import evaluation as evaluate
 from hfrl.experiments.profiles import PROFILES, make_config
-from hfrl.experiments.runner import final_test, load_trained, read_finetune_rows, train
-from hfrl.experiments.runs import RunLockedError, RunStore, atomic_write
+from hfrl.experiments.runner import check_device_here, final_test, load_trained, read_finetune_rows, train
+from hfrl.experiments.runs import RunFolderError, RunLockedError, RunStore, atomic_write
 from hfrl.physics import baselines
 from hfrl.plots import table_markdown
 
 
+def _error(message) -> int:
+    """One line on stderr, exit code 2 (argparse's code for bad usage)."""
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
 def _parse_sets(items):
+    """``--set`` items as TrainConfig overrides; a malformed one → ValueError naming it."""
     out = {}
     for it in items or ():
         if "=" not in it:
-            raise SystemExit(f"--set expects field=value, got {it!r}")
+            raise ValueError(f"--set expects field=value, got {it!r}")
         k, v = it.split("=", 1)
         k = k.strip()
         if k in ("agent_kwargs", "env_kwargs"):
-            out[k] = json.loads(v)
+            try:
+                out[k] = json.loads(v)
+            except json.JSONDecodeError:
+                raise ValueError(f"--set {k}= expects a JSON object, e.g. {k}='{{\"hidden\": 64}}', or use "
+                                 f"--set {k}.FIELD=VALUE; got {v!r}") from None
+            if not isinstance(out[k], dict):
+                raise ValueError(f"--set {k}= expects a JSON object, e.g. {k}='{{\"hidden\": 64}}'; got {v!r}")
         elif "." in k and k.split(".", 1)[0] in ("agent_kwargs", "env_kwargs"):
             head, sub = k.split(".", 1)
             try:
@@ -60,21 +77,20 @@ def _table(rows, mus):
 
 
 def cmd_train(args) -> int:
-    kw = _parse_sets(args.set)
-    for name in ("encoder", "critic", "gs", "seed", "case", "device"):
-        v = getattr(args, name)
-        if v is not None:
-            kw[name] = v
-    try:
+    try:  # every check before a run folder exists
+        kw = _parse_sets(args.set)
+        for name in ("encoder", "critic", "gs", "seed", "case", "device"):
+            v = getattr(args, name)
+            if v is not None:
+                kw[name] = v
         cfg = make_config(args.profile, **kw)
+        check_device_here(cfg.device)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return _error(e)
     try:
         res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
-    except RunLockedError as e:  # another process trains this config right now
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (RunLockedError, RunFolderError, OSError) as e:  # trained by another process; unusable or unwritable folder
+        return _error(e)
     if res.cached:
         print("completed run with identical config found; reused (use --force to retrain)", file=sys.stderr)
     if res.metrics:
@@ -94,15 +110,27 @@ def cmd_train(args) -> int:
 
 def cmd_evaluate(args) -> int:
     store = RunStore(args.run_dir)
+    if not store.path.is_dir():
+        return _error(f"run folder {args.run_dir} does not exist")
+    if not store.config_path.is_file():
+        return _error(f"{args.run_dir} is not a run folder (no config.json)")
     if not store.is_complete():
         # test.json marks a run complete (train() would then never resume it): only re-test finished runs
-        raise SystemExit(f"{args.run_dir} is not a finished run (no test.json); resume it with `python -m hfrl train`")
-    tr = load_trained(args.run_dir, device=args.device)
+        return _error(f"{args.run_dir} is not a finished run (no test.json); resume it with `python -m hfrl train`")
+    if not os.access(store.path, os.W_OK):  # before the test's minutes of work
+        return _error(f"cannot write {store.test_path}: the run folder is read-only")
+    try:
+        old = store.read_test()
+        tr = load_trained(args.run_dir, device=args.device)  # refuses a config.json edited after training
+    except (ValueError, OSError) as e:  # RunFolderError, a bad --device, an unreadable file
+        return _error(e)
     test = final_test(tr)
-    old = store.read_test() or {}
     if "train_wall_s" in old:
         test["train_wall_s"] = old["train_wall_s"]
-    store.write_test(test)
+    try:
+        store.write_test(test)
+    except OSError as e:  # a read-only run store
+        return _error(e)
     print(_table([(f"{tr.cfg.encoder}/{tr.cfg.critic}", test["per_mu_mean"], test["mean"])], test["test_mu"]))
     print(store.test_path)
     return 0
@@ -111,10 +139,14 @@ def cmd_evaluate(args) -> int:
 def cmd_baselines(args) -> int:
     names = args.only or list(baselines.BASELINES)
     rows, results, mus = [], {}, None
+    unknown = [name for name in names if name not in baselines.BASELINES]
+    if unknown:
+        return _error(f"unknown baseline(s) {unknown}; allowed: {sorted(baselines.BASELINES)}")
+    try:
+        check_device_here(args.device)
+    except ValueError as e:
+        return _error(e)
     for name in names:
-        if name not in baselines.BASELINES:
-            print(f"error: unknown baseline {name!r}; allowed: {sorted(baselines.BASELINES)}", file=sys.stderr)
-            return 2
         b = baselines.BASELINES[name]()
         res = evaluate.final_test(b.policy_for, args.case, episodes_per_mu=args.episodes, device=args.device,
                                   dense_mu=None)
@@ -123,8 +155,10 @@ def cmd_baselines(args) -> int:
         results[name] = res
     print(_table(rows, mus))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        try:
+            atomic_write(args.json, json.dumps(results, indent=2))
+        except OSError as e:
+            return _error(e)
     return 0
 
 
@@ -144,15 +178,17 @@ def cmd_compare(args) -> int:
             args.wide = evaluate.WIDE_EPISODES
         table = compare_runs(args.run_dirs or None, profile=args.profile, z=args.z, wide_episodes=args.wide,
                              ensemble=args.ensemble)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as e:  # a bad run folder or option; a read-only run store (its caches)
+        return _error(e)
     if table.empty:
         print("no finished runs to compare", file=sys.stderr)
         return 1
     print(table_markdown(table, floatfmt="{:.4f}"))
     if args.csv:
-        atomic_write(args.csv, table.to_csv(index=False))
+        try:
+            atomic_write(args.csv, table.to_csv(index=False))
+        except OSError as e:
+            return _error(e)
     return 0
 
 

@@ -46,11 +46,11 @@ import numpy as np
 import torch
 
 from hfrl import plots
-from hfrl.experiments.profiles import resolve_profile
+from hfrl.experiments.paths import notebook_profile
 from hfrl.physics.env import KSControlEnv, MU_TRAIN, measure_throughput
 from hfrl.physics.ks import KuramotoSivashinsky, attractor_statistics, leading_lyapunov_exponent, random_fields, self_convergence
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 size = {
     "smoke": dict(t_map=50.0, stat_batch=4, t_stat=50.0, t_lyap=50.0, tp_steps=5, tp_sizes=(1, 64)),
     "cpu": dict(t_map=150.0, stat_batch=16, t_stat=500.0, t_lyap=400.0, tp_steps=30, tp_sizes=(1, 64, 1024)),

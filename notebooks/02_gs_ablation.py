@@ -47,10 +47,10 @@ from hfrl import plots
 from hfrl.analysis import stats, wide
 from hfrl.experiments import sweep
 from hfrl.experiments.notebook_params import notebook_list
-from hfrl.experiments.profiles import resolve_profile
+from hfrl.experiments.paths import notebook_profile
 from hfrl.paper import TABLE2
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 defaults = {"smoke": dict(gs=[1, 2], seeds=[0]), "cpu": dict(gs=[1, 2, 4], seeds=[0, 1]),
             "paper": dict(gs=[1, 2, 3, 4, 6, 8], seeds=[0])}[profile]
 gs_list = notebook_list(gs_list, "gs_list", defaults["gs"])

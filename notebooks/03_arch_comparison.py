@@ -131,10 +131,11 @@ from hfrl import plots
 from hfrl.analysis import run_diagnostics, stats, wide
 from hfrl.experiments import sweep
 from hfrl.experiments.notebook_params import notebook_list, notebook_variant
-from hfrl.experiments.profiles import make_config, resolve_profile
+from hfrl.experiments.paths import notebook_profile
+from hfrl.experiments.profiles import make_config
 from hfrl.paper import TABLE3
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 gs0 = make_config(profile).gs  # the profile's GS (cpu: 1, smoke/paper: 2)
 defaults = {"smoke": dict(gs=[gs0], seeds=[0]), "cpu": dict(gs=[gs0], seeds=[0, 1, 2, 3]),
             "paper": dict(gs=[2, 4], seeds=[0, 1, 2, 3, 4])}[profile]

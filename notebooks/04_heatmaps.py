@@ -64,9 +64,10 @@ from hfrl import plots
 from hfrl.analysis import rollouts, stats, wide
 from hfrl.experiments import sweep
 from hfrl.experiments.notebook_params import notebook_list, notebook_variant
-from hfrl.experiments.profiles import make_config, resolve_profile
+from hfrl.experiments.paths import notebook_profile
+from hfrl.experiments.profiles import make_config
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 gs = int(gs or make_config(profile).gs)
 encoders = notebook_list(encoders, "encoders", {"smoke": ["mlp", "concat"], "cpu": ["mlp", "fourier", "kan", "concat"],
                        "paper": ["mlp", "fourier", "kan", "concat"]}[profile])

@@ -45,10 +45,9 @@ import torch  # noqa: E402
 
 from hfrl.agents import critics
 import hfrl.agents as hypernet  # noqa: E402
-from hfrl.experiments.paths import figures_dir
-from hfrl.experiments.profiles import resolve_profile  # noqa: E402
+from hfrl.experiments.paths import figures_dir, notebook_profile  # noqa: E402
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 FIG = figures_dir()
 torch.manual_seed(0)
 print("profile:", profile)

@@ -73,11 +73,11 @@ from hfrl import plots
 from hfrl.analysis import run_diagnostics, stats, wide
 from hfrl.experiments import sweep
 from hfrl.experiments.notebook_params import notebook_list, notebook_variant
-from hfrl.experiments.paths import figures_dir
-from hfrl.experiments.profiles import make_config, resolve_profile
+from hfrl.experiments.paths import figures_dir, notebook_profile
+from hfrl.experiments.profiles import make_config
 from hfrl.experiments.runs import atomic_write
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 gs = make_config(profile).gs
 defaults = {"smoke": dict(encoders=["mlp"], seeds=[0]), "cpu": dict(encoders=["mlp", "fourier", "kan"], seeds=[0, 1]),
             "paper": dict(encoders=["mlp", "fourier", "kan"], seeds=[0, 1, 2])}[profile]

@@ -67,9 +67,10 @@ from hfrl import plots
 from hfrl.analysis import planner
 from hfrl.experiments import sweep
 from hfrl.experiments.notebook_params import notebook_list
-from hfrl.experiments.profiles import make_config, resolve_profile
+from hfrl.experiments.paths import notebook_profile
+from hfrl.experiments.profiles import make_config
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
 encoders = notebook_list(encoders, "encoders", ["concat"] if smoke else ["mlp", "fourier", "kan", "concat"])

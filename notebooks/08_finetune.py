@@ -75,10 +75,10 @@ from hfrl.analysis import stats, wide
 from hfrl.analysis.planner import headroom_table, planned_test
 from hfrl.experiments import runner, runs, sweep
 from hfrl.experiments.notebook_params import notebook_list, notebook_variant
-from hfrl.experiments.paths import figures_dir
-from hfrl.experiments.profiles import make_config, resolve_profile
+from hfrl.experiments.paths import figures_dir, notebook_profile
+from hfrl.experiments.profiles import make_config
 
-profile = resolve_profile(profile)
+profile = notebook_profile(profile)
 gs = make_config(profile).gs
 smoke = profile == "smoke"
 encoders = notebook_list(encoders, "encoders", ["mlp", "concat"] if smoke else ["mlp", "fourier", "kan", "concat"])

@@ -41,6 +41,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from hfrl.physics.devices import resolve_device
 from hfrl.physics.env import MU_TEST, MU_TRAIN, KSControlEnv
 
 PolicyFor = Callable[[KSControlEnv], Callable[[torch.Tensor], torch.Tensor]]
@@ -124,13 +125,13 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
     T = check_int("episode_steps", episode_steps)
     seed = check_int("seed", seed, lo=0)
     kw = check_env_kwargs(env_kwargs)
+    dev = resolve_device(device)  # one spelling per device ("cpu:0" is "cpu"), the one its tensors report
     n = len(mus) * E
     mu_env = torch.tensor(mus, dtype=torch.float64).repeat_interleave(E)
-    env = KSControlEnv(num_envs=n, case=case, mu=mu_env, device=device, seed=seed, staggered=False,
+    env = KSControlEnv(num_envs=n, case=case, mu=mu_env, device=dev, seed=seed, staggered=False,
                        episode_steps=T, **kw)
     obs, _ = env.reset(seed=seed)
     policy = policy_for(env)
-    dev = env.device
     ret = torch.zeros(n, dtype=torch.float64, device=dev)
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     length = torch.zeros(n, dtype=torch.long, device=dev)
@@ -139,7 +140,7 @@ def evaluate_policy(policy_for: PolicyFor, *, case: int = 1, mu_values: Sequence
         for _ in range(T):
             actions = policy(obs)
             obs, r, term, _, _ = env.step(actions)
-            r = torch.where(alive, r.to(torch.float64), torch.zeros_like(ret))
+            r = torch.where(alive, r.to(dev, torch.float64), torch.zeros_like(ret))
             ret = ret + r
             if keep_rewards:
                 steps.append(r)
@@ -235,16 +236,17 @@ def record_rollout(policy_for: PolicyFor, case: int = 1, mu: float = 0.0, T_heat
     if len(mu_f) != 1:
         raise ValueError(f"mu must be a single number, got {mu!r}")
     kw = check_env_kwargs(env_kwargs)
-    env = KSControlEnv(num_envs=1, case=case, mu=mu_f[0], device=device, seed=seed, staggered=False, episode_steps=T,
+    dev = resolve_device(device)
+    env = KSControlEnv(num_envs=1, case=case, mu=mu_f[0], device=dev, seed=seed, staggered=False, episode_steps=T,
                        **kw)
     obs, _ = env.reset(seed=seed)
     policy = policy_for(env)
-    zero = torch.zeros(1, env.n_actuators, dtype=env.ks.dtype, device=env.device)
+    zero = torch.zeros(1, env.n_actuators, dtype=env.ks.dtype, device=dev)
     ys, us, rews, terms = [obs], [], [], []
     with torch.no_grad():
         for k in range(T):
             a = zero if k < c0 else policy(obs)
-            a = a.to(env.ks.dtype)
+            a = a.to(dev, env.ks.dtype)
             obs, r, term, _, info = env.step(a)
             ys.append(info["final_obs"])
             us.append(torch.where(torch.isfinite(a), a.clamp(-1, 1), torch.zeros_like(a)))

@@ -21,12 +21,13 @@ import torch
 from tqdm.auto import tqdm
 
 from hfrl.experiments import evaluation, runs
+from hfrl.physics.devices import resolve_device
 from hfrl.physics.env import KSControlEnv
 from hfrl.training.config import TrainConfig
 from hfrl.training import finetune
 from hfrl.training.trainer import Trainer
 
-__all__ = ["RunResult", "train", "load_trained", "in_store", "write_results", "periodic_eval", "final_test",
+__all__ = ["RunResult", "train", "load_trained", "in_store", "check_device_here", "write_results", "periodic_eval", "final_test",
            "rollouts", "read_finetune_rows"]
 
 
@@ -75,6 +76,19 @@ class RunResult:
         return self.metrics[-1]["eval_mean"] if self.metrics else None
 
 
+def check_device_here(device: str) -> None:
+    """ValueError naming ``device`` unless this machine has it (a config may name a GPU that only the cluster
+    node it is sent to has; a run started here must find it before its folder is made)."""
+    d = resolve_device(device)
+    if d.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if d.index is not None and d.index >= n:
+            raise ValueError(f"device={device!r} is not on this machine: it has {n} CUDA device(s); allowed: "
+                             + ("'cpu'" if n == 0 else f"'cpu', 'cuda', 'cuda:0' … 'cuda:{n - 1}', 'auto'"))
+        if n == 0:
+            raise ValueError(f"device={device!r} is not on this machine (no CUDA device); allowed: 'cpu', 'auto'")
+
+
 def _progress_bar(cfg: TrainConfig, enabled: bool, initial: int):
     if not enabled:
         return None
@@ -97,6 +111,7 @@ def train(cfg: TrainConfig, run_dir=None, progress: bool = True, stop_after_eval
       then the fine-tuning stage (``stop_after_evals`` then counts its ``finetune.csv`` rows).
     """
     cfg = cfg.validate()
+    check_device_here(cfg.device)
     if cfg.finetune_iters:  # the run of the same config without fine-tuning, then the fine-tuning stage
         if callback is not None or env_hook is not None:
             raise ValueError("callback and env_hook apply to RL training; pass them for finetune_iters=0")
@@ -113,8 +128,9 @@ def _train_locked(store: runs.RunStore, cfg: TrainConfig, progress: bool, stop_a
     ck = store.load_checkpoint(map_location=tr.device)
     if ck is not None and ck.get("buffer") is None:
         # (retraining would overwrite its metrics.csv; resuming is impossible without the buffer)
-        raise ValueError(f"{store.path} holds a final checkpoint (no replay buffer) but no test.json: training "
-                         f"finished but writing its results was interrupted; pass force=True (--force) to retrain")
+        raise runs.RunFolderError(f"{store.path} holds a final checkpoint (no replay buffer) but no test.json: "
+                                  f"training finished but writing its results was interrupted; pass force=True "
+                                  f"(--force) to retrain")
     if ck is not None:
         tr.load_state_dict(ck)
         tr.metrics = store.read_metrics()[: tr.n_evals]
@@ -156,7 +172,8 @@ def in_store(cfg: TrainConfig, run_dir, force: bool, body: Callable[[runs.RunSto
 
     ``body`` runs with the folder locked for this process (:meth:`hfrl.experiments.runs.RunStore.lock`;
     :class:`hfrl.experiments.runs.RunLockedError` if another process is training it) and, with ``force``, cleared first;
-    the lock is released when it returns or raises."""
+    the lock is released when it returns or raises, and a folder this call created is removed again if ``body``
+    raised before writing anything but config.json."""
     store = runs.RunStore(run_dir if run_dir is not None else runs.run_dir_for(cfg))
 
     def stored():
@@ -164,6 +181,7 @@ def in_store(cfg: TrainConfig, run_dir, force: bool, body: Callable[[runs.RunSto
 
     if not force and store.is_complete_for(cfg):
         return stored()
+    created, failed = not store.path.exists(), False
     store.lock()
     try:
         if force:
@@ -171,8 +189,13 @@ def in_store(cfg: TrainConfig, run_dir, force: bool, body: Callable[[runs.RunSto
         elif store.is_complete_for(cfg):  # finished by another process between the check and the lock
             return stored()
         return body(store)
+    except BaseException:
+        failed = True
+        raise
     finally:
         store.unlock()
+        if failed and created:  # failed before its first checkpoint (e.g. building the envs): leave no folder
+            store.discard_unstarted()
 
 
 def write_results(tr: Trainer, store: runs.RunStore, **extra) -> Dict[str, Any]:
@@ -188,18 +211,28 @@ def write_results(tr: Trainer, store: runs.RunStore, **extra) -> Dict[str, Any]:
 
 def load_trained(run_dir, device: Optional[str] = None) -> Trainer:
     """A Trainer holding a run's final (or latest) agent and obs normaliser, for re-evaluation (no replay
-    buffer is allocated: it cannot continue training)."""
+    buffer is allocated: it cannot continue training), on ``device`` (default: the run's).
+
+    The run's config.json must be the config its checkpoint was trained with
+    (:meth:`hfrl.experiments.runs.RunStore.read_intact_config`): a config edited after training, or a folder
+    written under another results version, → :class:`hfrl.experiments.runs.RunFolderError`; a missing folder,
+    config.json or checkpoint → FileNotFoundError."""
     store = runs.RunStore(run_dir)
-    cfg = store.read_config()
-    if cfg is None:
+    if not store.path.is_dir():
+        raise FileNotFoundError(f"run folder {run_dir} does not exist")
+    if not store.config_path.is_file():
         raise FileNotFoundError(f"{run_dir} has no config.json (not a run folder)")
-    if device is not None:
-        cfg = cfg.replace(device=device)
-    tr = Trainer(cfg, replay=False)
-    ck = store.load_checkpoint(map_location=tr.device)
+    ck = store.load_checkpoint(map_location="cpu")  # the agent's tensors move to the device in load_state_dict
     if ck is None:
         raise FileNotFoundError(f"{run_dir} has no checkpoint.pt")
-    ck["config"] = cfg.to_dict()
+    if not isinstance(ck, dict) or not isinstance(ck.get("config"), dict):
+        raise runs.RunFolderError(f"{store.checkpoint_path} is no hfrl checkpoint (no config in it)")
+    cfg = store.read_intact_config(ck["config"])
+    if device is not None:
+        check_device_here(device)
+        cfg = cfg.replace(device=device)
+    tr = Trainer(cfg, replay=False)
+    ck["config"] = cfg.to_dict()  # the checkpoint's config, on the device asked for
     tr.load_state_dict(ck, weights_only=True)
     return tr
 

@@ -2,8 +2,10 @@
 
 Layout of ``<runs root>/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/``:
 
-* ``config.json`` — ``{"config": TrainConfig.to_dict(), "hash", "hfrl_version", "git_commit", "torch_version",
-  "device_name", "created"}``. The hash covers the config only, so the same config maps to the same folder.
+* ``config.json`` — ``{"config": TrainConfig.to_dict(), "hash", "results_version", "hfrl_version", "git_commit",
+  "torch_version", "device_name", "created"}``. The hash covers the config only, so the same config maps to the
+  same folder (the device by its kind: ``cpu:0`` is ``cpu``, ``cuda:1`` is ``cuda``; see :func:`hash_fields`).
+  :meth:`RunStore.read_intact_config` refuses a folder whose config.json was edited after training.
 * ``metrics.csv`` — one row per periodic evaluation (:data:`METRIC_FIELDS`).
 * ``checkpoint.pt`` — everything for an exact resume (see :mod:`hfrl.training.trainer`), written after every eval.
 * ``test.json`` — the final test (:func:`hfrl.experiments.evaluation.final_test`); its presence marks a completed run.
@@ -12,7 +14,7 @@ Layout of ``<runs root>/<encoder>-<critic>_gs<GS>_s<seed>_c<case>_<hash>/``:
   asked to train the same config (another notebook, sweep worker or shell) is refused with
   :class:`RunLockedError` instead of writing the same files at the same time.
 
-The root is ``<repo root>/runs`` unless the environment variable ``HFRL_RUNS_DIR`` is set. Every file is
+The root (:func:`hfrl.experiments.paths.runs_root`) is ``<repo root>/runs`` unless the environment variable ``HFRL_RUNS_DIR`` is set. Every file is
 written to a temporary file in the same folder and moved into place with :func:`os.replace`, so a killed
 process never leaves a half-written file. Checkpoints hold only tensors, dicts/lists/tuples of them and
 primitive values; they are loaded with ``torch.load(..., weights_only=True)`` and a file that needs
@@ -27,6 +29,7 @@ import io
 import json
 import os
 import pickle
+import re
 import socket
 import subprocess
 import tempfile
@@ -38,13 +41,12 @@ import numpy as np
 import torch
 
 from hfrl import __version__
-from hfrl.experiments.paths import repo_root
+from hfrl.experiments.paths import RUNS_ENV_VAR, repo_root, runs_root
+from hfrl.physics.devices import resolve_device
 from hfrl.training.config import TrainConfig
 
-__all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "config_hash", "run_name", "run_dir_for", "atomic_write",
-           "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError", "LOCK_STALE_S"]
-
-RUNS_ENV_VAR = "HFRL_RUNS_DIR"
+__all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "hash_fields", "config_hash", "run_name", "run_dir_for", "atomic_write",
+           "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError", "RunFolderError", "LOCK_STALE_S"]
 
 #: A run folder's ``.lock`` written on another host counts as stale (its job ended without removing it, e.g. a
 #: SLURM job killed at its time limit and requeued elsewhere) once it is this many seconds old: the trainer
@@ -54,12 +56,6 @@ LOCK_STALE_S = 3600.0
 METRIC_FIELDS = ("n_eval", "env_steps", "vector_steps", "grad_steps", "wall_s", "train_return", "train_episodes",
                  "eval_mean", "eval_min", "eval_max", "eval_std", "eval_terminated", "critic_loss", "actor_loss",
                  "q_mean", "reward_scale", "actor_lr", "critic_lr")
-
-
-def runs_root() -> Path:
-    """``$HFRL_RUNS_DIR`` if set (relative paths are taken from the current directory), else ``<repo>/runs``."""
-    env = os.environ.get(RUNS_ENV_VAR, "")
-    return Path(env).resolve() if env else repo_root() / "runs"
 
 
 #: Fields added to TrainConfig after runs were first stored: they enter the hash only when they differ from
@@ -85,19 +81,36 @@ HASH_EXCLUDE = ("overlap_updates",)
 RESULTS_VERSION = 3
 
 
-def config_hash(cfg: TrainConfig, length: int = 10) -> str:
-    """SHA-256 of the canonical JSON of the resolved config and :data:`RESULTS_VERSION` (first ``length``
-    hex digits)."""
+def hashed_device(device: str) -> str:
+    """The device as a run's identity sees it: its kind (``cpu:0`` → ``cpu``, ``cuda:1`` → ``cuda``), as every
+    device of a kind computes the same results; ``"auto"`` as given (the paper profile's, hashed so since the
+    first stored run). Every spelling a stored config can have hashes as before except ``cpu:N``/``cuda:N``."""
+    return device if device == "auto" else resolve_device(device).type
+
+
+def hash_fields(cfg: TrainConfig, results_version: int = RESULTS_VERSION) -> Dict[str, Any]:
+    """What :func:`config_hash` hashes: ``cfg.to_dict()`` with the device by its kind (:func:`hashed_device`),
+    :data:`HASH_REMOVED_FIELDS` added, :data:`HASH_IF_NON_DEFAULT` fields at their default and
+    :data:`HASH_EXCLUDE` left out, and ``results_version`` (from version 2 on). Two configs with the same
+    fields are the same run."""
     d = cfg.to_dict()
+    d["device"] = hashed_device(cfg.device)
     d.update(HASH_REMOVED_FIELDS)
-    d["results_version"] = RESULTS_VERSION
+    if results_version >= 2:
+        d["results_version"] = results_version
     defaults = TrainConfig()
     for name in HASH_IF_NON_DEFAULT:
         if d.get(name) == getattr(defaults, name):
             d.pop(name, None)
     for name in HASH_EXCLUDE:
         d.pop(name, None)
-    text = json.dumps(d, sort_keys=True, separators=(",", ":"))
+    return d
+
+
+def config_hash(cfg: TrainConfig, length: int = 10, results_version: int = RESULTS_VERSION) -> str:
+    """SHA-256 of the canonical JSON of :func:`hash_fields` (first ``length`` hex digits); ``results_version``
+    gives the hash an earlier hfrl gave the same config (:meth:`RunStore.read_intact_config` names it)."""
+    text = json.dumps(hash_fields(cfg, results_version), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 
@@ -110,10 +123,14 @@ def run_dir_for(cfg: TrainConfig) -> Path:
 
 
 def atomic_write(path: Path, data) -> None:
-    """Write bytes or str to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    """Write bytes or str to ``path`` via a temporary file in the same folder and ``os.replace``. A folder that
+    cannot be written (read-only, missing permissions) → OSError naming ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:  # the temporary file's name would only confuse
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror}") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
@@ -156,15 +173,21 @@ def save_checkpoint(path: Path, obj: Dict[str, Any]) -> None:
 
 
 def load_checkpoint(path: Path, map_location="cpu") -> Dict[str, Any]:
-    """``torch.load(path, weights_only=True)``; a file that needs arbitrary unpickling → ValueError."""
+    """``torch.load(path, weights_only=True)``; a file that needs arbitrary unpickling, or an empty or truncated
+    one → :class:`RunFolderError`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
-        raise ValueError(f"refusing to load checkpoint {path}: it contains objects other than tensors and "
-                         f"primitive values (weights_only=True load failed: {str(e).splitlines()[0]})") from e
+        raise RunFolderError(f"refusing to load checkpoint {path}: it contains objects other than tensors and "
+                             f"primitive values (weights_only=True load failed: {str(e).splitlines()[0]})") from e
+    except (EOFError, RuntimeError) as e:  # EOFError: an empty file; RuntimeError: a truncated zip archive
+        size = path.stat().st_size
+        raise RunFolderError(f"checkpoint {path} ({size} bytes) is empty or truncated ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else 'no data'}); resume from another copy or "
+                             f"retrain the run (`python -m hfrl train ... --force`)") from None
 
 
 def _git_commit() -> Optional[str]:
@@ -176,7 +199,7 @@ def _git_commit() -> Optional[str]:
 
 
 def _device_name(device: str) -> str:
-    d = torch.device(device)
+    d = resolve_device(device)  # "auto" is no torch device name
     if d.type == "cuda" and torch.cuda.is_available():
         return torch.cuda.get_device_name(d)
     return f"{d.type} ({os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads)"
@@ -190,6 +213,10 @@ def _fmt(v) -> str:
 
 class RunLockedError(RuntimeError):
     """The run folder is being trained by another process (its ``.lock`` names the host and pid)."""
+
+
+class RunFolderError(ValueError):
+    """A run folder's files cannot be used: unreadable, edited after training, or written by another hfrl."""
 
 
 def _pid_alive(pid: int) -> bool:
@@ -300,17 +327,71 @@ class RunStore:
 
     # ---------------------------------------------------------------- config
     def _read_meta(self) -> Optional[Dict[str, Any]]:
-        return json.loads(self.config_path.read_text()) if self.config_path.is_file() else None
+        """config.json as a dict, None if there is none; a file that is not hfrl's JSON → RunFolderError naming it."""
+        if not self.config_path.is_file():
+            return None
+        try:
+            meta = json.loads(self.config_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise RunFolderError(f"{self.config_path} is not valid JSON ({e}); restore it or delete the run "
+                                 f"folder") from None
+        if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+            raise RunFolderError(f"{self.config_path} holds no \"config\" object (not written by hfrl); restore it "
+                                 f"or delete the run folder")
+        return meta
+
+    def _config_of(self, meta: Dict[str, Any]) -> TrainConfig:
+        try:
+            return TrainConfig.from_dict(meta["config"]).validate()
+        except (TypeError, ValueError) as e:
+            raise RunFolderError(f"{self.config_path} holds no valid TrainConfig: {e}") from None
 
     def read_config(self) -> Optional[TrainConfig]:
         meta = self._read_meta()
-        return None if meta is None else TrainConfig.from_dict(meta["config"])
+        return None if meta is None else self._config_of(meta)
+
+    def read_intact_config(self, checkpoint_config: Dict[str, Any]) -> TrainConfig:
+        """config.json's config, checked against the folder: it must equal ``checkpoint_config`` (the config
+        stored in the run's checkpoint; only the device may be spelled differently) and hash to the stored hash
+        and to the folder name's. :class:`RunFolderError` saying which fields were edited after training, or which
+        results version of hfrl wrote the folder; FileNotFoundError without a folder or config.json."""
+        if not self.path.is_dir():
+            raise FileNotFoundError(f"run folder {self.path} does not exist")
+        meta = self._read_meta()
+        if meta is None:
+            raise FileNotFoundError(f"{self.path} has no config.json (not a run folder)")
+        cfg = self._config_of(meta)
+        try:
+            trained = hash_fields(TrainConfig.from_dict(checkpoint_config))
+        except (TypeError, ValueError) as e:
+            raise RunFolderError(f"{self.checkpoint_path} holds no valid TrainConfig: {e}") from None
+        now = hash_fields(cfg)
+        edited = [f"{k} (config.json {now.get(k, 'default')!r}, checkpoint {trained.get(k, 'default')!r})"
+                  for k in sorted(set(now) | set(trained)) if now.get(k) != trained.get(k)]
+        if edited:
+            raise RunFolderError(f"{self.config_path} was edited after training: {'; '.join(edited)} differ from "
+                                 f"the config in {self.checkpoint_path.name}; restore config.json, or train the "
+                                 f"edited config with `python -m hfrl train`")
+        stored, h = meta.get("hash"), config_hash(cfg)
+        m = re.search(r"_([0-9a-f]{10})$", self.path.name)
+        if stored == h and (m is None or m.group(1) == h):
+            return cfg
+        older = [v for v in range(1, RESULTS_VERSION) if config_hash(cfg, results_version=v) == stored]
+        version = meta.get("results_version", older[0] if older else None)
+        if version is not None and version != RESULTS_VERSION:
+            raise RunFolderError(f"{self.path} was written by hfrl {meta.get('hfrl_version', '(version unknown)')} "
+                                 f"under results version {version}; this hfrl is results version "
+                                 f"{RESULTS_VERSION}, which trains the same config differently: retrain it "
+                                 f"(`python -m hfrl train ... --force`) or evaluate it with the hfrl that wrote it")
+        folder = f" and the folder name {m.group(1)}" if m is not None and m.group(1) != h else ""
+        raise RunFolderError(f"{self.path}: its config hashes to {h}, but config.json records hash {stored!r}{folder}; "
+                             f"the folder was not written for this config: retrain it with `python -m hfrl train`")
 
     def _mismatch(self, meta: Dict[str, Any], cfg: TrainConfig) -> Optional[str]:
         """Why the run described by ``meta`` (config.json) is not a run of ``cfg``; None if it is — same
-        config and the same hash, i.e. written under this :data:`RESULTS_VERSION`."""
-        old = TrainConfig.from_dict(meta["config"])
-        if old != cfg:
+        config (:func:`hash_fields`) and the same hash, i.e. written under this :data:`RESULTS_VERSION`."""
+        old = self._config_of(meta)
+        if hash_fields(old) != hash_fields(cfg):
             return f"belongs to a different config (hash {config_hash(old)} != {config_hash(cfg)})"
         if meta.get("hash") != config_hash(cfg):
             return (f"was written by an hfrl whose results differ for the same config (stored hash "
@@ -323,10 +404,11 @@ class RunStore:
         meta = self._read_meta()
         why = None if meta is None else self._mismatch(meta, cfg)
         if why is not None:
-            raise ValueError(f"run folder {self.path} {why}; use another run_dir or force=True")
+            raise RunFolderError(f"run folder {self.path} {why}; use another run_dir or force=True")
         self.path.mkdir(parents=True, exist_ok=True)
         if meta is None:
-            meta = {"config": cfg.to_dict(), "hash": config_hash(cfg), "hfrl_version": _version(),
+            meta = {"config": cfg.to_dict(), "hash": config_hash(cfg), "results_version": RESULTS_VERSION,
+                    "hfrl_version": _version(),
                     "git_commit": _git_commit(), "torch_version": torch.__version__,
                     "device_name": _device_name(cfg.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
             atomic_write(self.config_path, json.dumps(meta, indent=2, sort_keys=True))
@@ -334,6 +416,15 @@ class RunStore:
     def wide_test_path(self, episodes_per_mu: int, seed: int) -> Path:
         """Where :func:`hfrl.analysis.wide.wide_test` caches the run's test on ``episodes_per_mu`` states per μ."""
         return self.path / f"wide_test_E{int(episodes_per_mu)}_s{int(seed)}.json"
+
+    def discard_unstarted(self) -> None:
+        """Remove the folder if it holds nothing but config.json (and no lock): what a run that failed before
+        its first checkpoint leaves behind."""
+        if not self.path.is_dir() or self.lock_holder() is not None:
+            return
+        if {p.name for p in self.path.iterdir()} <= {"config.json"}:
+            self.config_path.unlink(missing_ok=True)
+            self.path.rmdir()
 
     def clear(self) -> None:
         """Remove results (for force=True); the folder itself stays."""
@@ -384,7 +475,17 @@ class RunStore:
         atomic_write(self.test_path, json.dumps(test, indent=2))
 
     def read_test(self) -> Optional[Dict[str, Any]]:
-        return json.loads(self.test_path.read_text()) if self.test_path.is_file() else None
+        """test.json as a dict (None if there is none); a file that is not a JSON object → RunFolderError."""
+        if not self.test_path.is_file():
+            return None
+        try:
+            test = json.loads(self.test_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise RunFolderError(f"{self.test_path} is not valid JSON ({e}); re-test the run with "
+                                 f"`python -m hfrl evaluate`") from None
+        if not isinstance(test, dict):
+            raise RunFolderError(f"{self.test_path} holds no JSON object; re-test the run with `python -m hfrl evaluate`")
+        return test
 
     def write_rollout(self, name: str, arrays: Dict[str, Any]) -> Path:
         buf = io.BytesIO()

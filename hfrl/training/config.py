@@ -1,20 +1,27 @@
 """The training configuration: :class:`TrainConfig`, whose defaults are the paper's Table 4 (Algorithm 1, §2.4–2.5).
 
 The profiles that change it for a machine (``smoke``, ``cpu``, ``paper``) live in :mod:`hfrl.experiments.profiles`.
-Importing this module costs no torch import.
+:meth:`TrainConfig.validate` checks ``agent_kwargs`` against :class:`hfrl.agents.HyperConfig`, ``env_kwargs`` against
+:class:`hfrl.physics.env.KSControlEnv`'s keyword arguments and ``device`` with
+:func:`hfrl.physics.devices.resolve_device`, so a bad value is refused before a run folder exists.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
+from hfrl.agents import make_hyper_config
+from hfrl.physics.devices import resolve_device
+from hfrl.physics.env import KSControlEnv
+
 __all__ = ["TrainConfig", "ENCODERS", "CRITICS", "CASES", "MU_TRAIN", "MU_TEST"]
 
-#: Values duplicated from hfrl.physics.env / hfrl.agents.hyperconfig so that importing the config costs no torch import.
+#: Values duplicated from hfrl.physics.env / hfrl.agents.hyperconfig (tests check that they agree).
 ENCODERS = ("mlp", "fourier", "kan", "concat")
 CRITICS = ("tqc", "td3")
 CASES = (1, 2, 3)
@@ -26,6 +33,12 @@ AUTOCAST = ("none", "bf16")
 SAMPLING = ("uniform", "stratified")
 COMPILE_MODES = ("none", "default", "reduce-overhead", "max-autotune")
 SYMMETRIES = ("none", "augment", "equivariant")  # hfrl.training.symmetry
+#: Largest seed: torch.manual_seed takes seeds below 2⁶⁴, and the trainer also seeds with seed + 1_000_003.
+SEED_MAX = 2**63 - 1
+#: KSControlEnv arguments a run sets from its own fields (and every evaluation from its protocol).
+_ENV_OWN = {"num_envs", "case", "mu", "device", "seed", "dtype", "compile", "episode_steps", "time_limit",
+            "burn_in", "staggered", "mu_grid"}
+_ENV_ALLOWED = tuple(sorted(set(inspect.signature(KSControlEnv).parameters) - _ENV_OWN))
 
 
 @dataclass(frozen=True)
@@ -192,6 +205,8 @@ class TrainConfig:
         for name in ("burn_in", "top_drop", "num_threads", "seed"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, "an int >= 0")
+        if self.seed > SEED_MAX:
+            bad("seed", f"an int in [0, 2**63 - 1 = {SEED_MAX}] (what torch.manual_seed accepts)")
         if not isinstance(self.rollout_mu, tuple) or not all(is_num(m) for m in self.rollout_mu):
             bad("rollout_mu", "a tuple of finite numbers (may be empty)")
         if not is_int(self.rollout_steps) or self.rollout_steps < 1:
@@ -243,13 +258,24 @@ class TrainConfig:
             bad("top_drop", f"an int in [0, 2·n_quantiles) = [0, {2 * self.n_quantiles})")
         if not isinstance(self.env_kwargs, dict) or not isinstance(self.agent_kwargs, dict):
             bad("env_kwargs" if not isinstance(self.env_kwargs, dict) else "agent_kwargs", "a dict")
-        own = {"episode_steps", "time_limit", "burn_in", "staggered", "mu_grid"} & set(self.env_kwargs)
+        own = _ENV_OWN & set(self.env_kwargs)
         if own:  # the run sets these itself (its fields), and every evaluation must run full episodes
-            bad("env_kwargs", f"KSControlEnv arguments other than {sorted(own)}")
+            bad("env_kwargs", f"KSControlEnv arguments other than {sorted(own)} (the run's own fields set them)")
+        unknown = sorted(set(self.env_kwargs) - set(_ENV_ALLOWED))
+        if unknown:
+            bad("env_kwargs", f"keyword arguments of KSControlEnv, not {unknown}: {', '.join(_ENV_ALLOWED)}")
         if "n_quantiles" in self.agent_kwargs:
             bad("agent_kwargs", "HyperConfig overrides other than n_quantiles (set TrainConfig.n_quantiles)")
+        try:  # names and values, as build_agent will take them (HyperConfig needs no torch)
+            make_hyper_config(self.encoder, self.critic, n_quantiles=self.n_quantiles, **self.agent_kwargs)
+        except (TypeError, ValueError) as e:
+            bad("agent_kwargs", f"HyperConfig overrides with valid values ({e})")
         if not isinstance(self.device, str) or not self.device:
-            bad("device", "a torch device string such as 'cpu' or 'cuda'")
+            bad("device", "a torch device string such as 'cpu', 'cuda', 'cuda:N' or 'auto'")
+        try:
+            resolve_device(self.device)
+        except ValueError:
+            bad("device", "a torch device string such as 'cpu', 'cuda', 'cuda:N' or 'auto'")
         # buffer and batch consistency
         if self.capacity_per_env < self.n_step + 1:
             bad("buffer_size", f"at least num_envs·(n_step+1) = {self.num_envs * (self.n_step + 1)} transitions")

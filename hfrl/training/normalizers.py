@@ -19,6 +19,8 @@ from typing import Dict
 
 import torch
 
+from hfrl.physics.devices import resolve_device
+
 __all__ = ["RunningMeanStd", "RewardScaler"]
 
 
@@ -30,7 +32,7 @@ class RunningMeanStd:
             raise ValueError(f"eps must be > 0, got {eps}")
         if clip <= 0:
             raise ValueError(f"clip must be > 0, got {clip}")
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # "cpu:0" → "cpu", as its tensors report it
         self.shape = tuple(shape) if not isinstance(shape, int) else (shape,)
         self.mean = torch.zeros(self.shape, dtype=torch.float64, device=self.device)
         self.var = torch.ones(self.shape, dtype=torch.float64, device=self.device)
@@ -83,7 +85,7 @@ class RewardScaler:
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         self.mode, self.gamma = mode, float(gamma)
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # "cpu:0" → "cpu", as its tensors report it
         self.rms = RunningMeanStd((), device=device, eps=eps)
         self.ret = torch.zeros(num_envs, dtype=torch.float64, device=self.device)
 

@@ -25,6 +25,7 @@ from typing import Dict, Optional
 import torch
 
 from hfrl.agents.critics import nstep_returns
+from hfrl.physics.devices import resolve_device
 
 __all__ = ["NStepReplay"]
 
@@ -47,7 +48,7 @@ class NStepReplay:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         self.capacity, self.num_envs, self.n_step, self.gamma = capacity_per_env, num_envs, n_step, float(gamma)
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # "cpu:0" → "cpu", as its tensors report it
         if check_every is None:
             check_every = 1 if self.device.type == "cpu" else 64
         if not isinstance(check_every, int) or check_every < 1:

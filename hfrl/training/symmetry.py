@@ -41,6 +41,7 @@ from typing import Callable, Optional
 
 import torch
 
+from hfrl.physics.devices import resolve_device
 from hfrl.training.config import SYMMETRIES  # the TrainConfig.symmetry values
 
 __all__ = ["SYMMETRIES", "KSSymmetry"]
@@ -64,7 +65,7 @@ class KSSymmetry:
         if not isinstance(mu_flip, bool):
             raise ValueError(f"mu_flip must be True or False, got {mu_flip!r}")
         self.n_grid, self.n_actuators, self.mu_flip = n_grid, n_actuators, mu_flip
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # "cpu:0" → "cpu", as its tensors report it
         self.elements = self.ELEMENTS + (self.FLIP_ELEMENTS if mu_flip else ())
         obs_idx, act_idx, sign = [], [], []
         j, i = torch.arange(n_grid), torch.arange(n_actuators)

@@ -485,7 +485,9 @@ class Trainer:
         self.sync()
         if sd.get("format") != 1:
             raise ValueError(f"unknown checkpoint format {sd.get('format')!r}; allowed: 1")
-        if TrainConfig.from_dict(sd["config"]) != self.cfg:
+        old = TrainConfig.from_dict(sd["config"])
+        # the same run on another device of its kind (cpu:0 for cpu, cuda:1 for cuda) computes the same results
+        if old.replace(device=self.cfg.device) != self.cfg or resolve_device(old.device).type != self.device.type:
             raise ValueError("checkpoint was written for a different TrainConfig")
         self.agent.load_state_dict(sd["agent"])
         self.target.load_state_dict(sd["target"])
