@@ -755,3 +755,14 @@ def test_an_error_in_the_overlapped_critic_step_reaches_the_caller(monkeypatch):
     monkeypatch.setattr(Trainer, "_critic_step", broken)
     with pytest.raises(RuntimeError, match="critic step failed"):
         train(_cfg(encoder="mlp", overlap_updates=True, final_test=False), run_dir=None, progress=False)
+
+
+def test_a_run_trained_on_cpu_0_is_resumed_and_reused_as_the_cpu_run():
+    a = train(_cfg(encoder="concat", final_test=False, device="cpu:0"), progress=False, stop_after_evals=1)
+    assert not a.completed and a.trainer.device == a.trainer.obs.device == torch.zeros(1).device
+    b = train(_cfg(encoder="concat", final_test=False), progress=False)  # the CLI's default device
+    assert b.run_dir == a.run_dir and b.completed and not b.cached and b.metrics[0] == a.metrics[0]
+    c = train(_cfg(encoder="concat", final_test=False, device="cpu:0"), progress=False)
+    assert c.cached and c.run_dir == a.run_dir and c.metrics == b.metrics
+    tr = load_trained(a.run_dir, device="cpu:0")
+    assert tr.device == next(tr.agent.parameters()).device
