@@ -89,7 +89,7 @@ def cmd_train(args) -> int:
         return _error(e)
     try:
         res = train(cfg, run_dir=args.run_dir, progress=not args.no_progress, force=args.force)
-    except (RunLockedError, RunFolderError, OSError) as e:  # trained by another process; unusable or unwritable folder
+    except (RunLockedError, RunFolderError, OSError) as e:  # trained elsewhere now; an unusable or unwritable folder
         return _error(e)
     if res.cached:
         print("completed run with identical config found; reused (use --force to retrain)", file=sys.stderr)

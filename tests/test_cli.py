@@ -99,3 +99,10 @@ def test_train_with_finetune_trains_its_base_then_reports_the_stage(tmp_path):
     assert len(list((tmp_path / "runs").iterdir())) == 2  # the fine-tuned run and its base
     ev = _run(["evaluate", str(run_dir)], tmp_path)
     assert ev.returncode == 0, ev.stderr
+
+
+def test_bad_input_is_one_line_and_exit_code_2_for_the_process(tmp_path):
+    for args in (["train", "--profile", "smoke", "--set", "env_kwargs=notjson"], ["evaluate", str(tmp_path / "gone")]):
+        r = _run(args, tmp_path)
+        assert r.returncode == 2 and r.stderr.startswith("error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert not (tmp_path / "runs").exists()

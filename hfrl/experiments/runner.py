@@ -27,8 +27,8 @@ from hfrl.training.config import TrainConfig
 from hfrl.training import finetune
 from hfrl.training.trainer import Trainer
 
-__all__ = ["RunResult", "train", "load_trained", "in_store", "check_device_here", "write_results", "periodic_eval", "final_test",
-           "rollouts", "read_finetune_rows"]
+__all__ = ["RunResult", "train", "load_trained", "in_store", "check_device_here", "write_results", "periodic_eval",
+           "final_test", "rollouts", "read_finetune_rows"]
 
 
 def periodic_eval(tr: Trainer) -> Dict[str, Any]:

@@ -45,8 +45,9 @@ from hfrl.experiments.paths import RUNS_ENV_VAR, repo_root, runs_root
 from hfrl.physics.devices import resolve_device
 from hfrl.training.config import TrainConfig
 
-__all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "hash_fields", "config_hash", "run_name", "run_dir_for", "atomic_write",
-           "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError", "RunFolderError", "LOCK_STALE_S"]
+__all__ = ["RUNS_ENV_VAR", "METRIC_FIELDS", "runs_root", "hash_fields", "config_hash", "run_name", "run_dir_for",
+           "atomic_write", "save_checkpoint", "load_checkpoint", "RunStore", "RunLockedError", "RunFolderError",
+           "LOCK_STALE_S"]
 
 #: A run folder's ``.lock`` written on another host counts as stale (its job ended without removing it, e.g. a
 #: SLURM job killed at its time limit and requeued elsewhere) once it is this many seconds old: the trainer
@@ -484,7 +485,8 @@ class RunStore:
             raise RunFolderError(f"{self.test_path} is not valid JSON ({e}); re-test the run with "
                                  f"`python -m hfrl evaluate`") from None
         if not isinstance(test, dict):
-            raise RunFolderError(f"{self.test_path} holds no JSON object; re-test the run with `python -m hfrl evaluate`")
+            raise RunFolderError(f"{self.test_path} holds no JSON object; re-test the run with "
+                                 f"`python -m hfrl evaluate`")
         return test
 
     def write_rollout(self, name: str, arrays: Dict[str, Any]) -> Path:
