@@ -43,10 +43,10 @@ def test_policy_label_names_the_plain_part():
 
 def test_local_sweep_trains_then_reuses_cache_and_isolates_failures(runs_dir):
     good = sweep.expand_grid("smoke", {"seed": [0, 1]}, encoder="concat", **TINY)
-    bad = make_config("smoke", encoder="concat", env_kwargs={"no_such_env_option": 1}, **TINY)  # fails at run time
+    bad = make_config("smoke", encoder="concat", env_kwargs={"substeps": 0}, **TINY)  # fails at run time
     table = sweep.run_sweep(good + [bad], executor="local", progress=False)
     assert list(table["status"]) == ["complete", "complete", "failed"]
-    assert "no_such_env_option" in table["error"].iloc[2]
+    assert "substeps must be a positive integer" in table["error"].iloc[2]
     assert os.path.exists(table["log"].iloc[2])
     assert table["test_mean"].iloc[:2].notna().all()
     # second call: nothing is retrained (checkpoints untouched) and the table is the same
