@@ -1,11 +1,13 @@
 """Control-environment checks (hfrl.physics.env): reward by hand, actuators, termination/reset, soak, seeding."""
 
 import math
+import warnings
 
+import numpy as np
 import pytest
 import torch
 
-from hfrl.physics.env import MU_TRAIN, KSControlEnv, periodic_gaussian_actuators
+from hfrl.physics.env import MU_EVAL_RANGE, MU_TRAIN, KSControlEnv, periodic_gaussian_actuators
 
 
 def test_reward_matches_hand_computation():
@@ -182,7 +184,8 @@ def test_nan_action_does_not_corrupt_state():
 
 
 def test_reset_with_explosive_forcing_never_returns_non_finite_values():
-    env = KSControlEnv(num_envs=3, mu=[0.0, 1000.0, -1000.0], seed=0)
+    with pytest.warns(UserWarning, match="outside"):
+        env = KSControlEnv(num_envs=3, mu=[0.0, 1000.0, -1000.0], seed=0)
     obs, info = env.reset()
     assert torch.isfinite(obs).all() and torch.isfinite(env.shadow).all()
     obs, r, term, trunc, info = env.step(torch.zeros(3, 8))
@@ -216,3 +219,112 @@ def test_model_rollout_is_the_envs_own_dynamics_and_leaves_the_env_alone():
     torch.testing.assert_close(ret.detach(), sum(rs), rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(ret_d, rs[0] + 0.5 * rs[1] + 0.25 * rs[2], rtol=1e-9, atol=1e-12)
     assert torch.equal(ok, torch.ones(3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("mu", [3000.0, 1e6])
+def test_no_non_finite_value_leaves_step_at_extreme_mu(mu):
+    """At μ = 3000 and 1e6 the shadow initial states blow up during their burn-in; the same-step auto-reset must not
+    swap a NaN state in (it did: NaN observations from the first step at μ = 3000). Every step terminates and
+    resets with finite values, for zero, extreme (±1) and far-out-of-range (clipped) actions."""
+    with pytest.warns(UserWarning, match="outside"):
+        env = KSControlEnv(num_envs=6, mu=[mu, -mu, mu, -mu, 0.0, 0.1], seed=0, shadow_blocks=2)
+    obs, _ = env.reset()
+    assert torch.isfinite(obs).all()
+    acts = [torch.zeros(6, 8), torch.ones(6, 8), -torch.ones(6, 8), torch.full((6, 8), 1e30),
+            torch.tensor([[1.0, -1.0] * 4] * 6)]
+    for k in range(60):
+        obs, r, term, trunc, info = env.step(acts[k % len(acts)])
+        for name, t in (("obs", obs), ("reward", r), ("final_obs", info["final_obs"]),
+                        ("episode_return", info["episode_return"]), ("mu_tilde", info["mu_tilde"])):
+            assert torch.isfinite(t).all(), (k, name)
+        assert bool(term[:4].all()), k  # the extreme-μ envs blow up at once, every step
+        assert not term[4:].any()
+        assert torch.isfinite(env.v).all() and torch.isfinite(env.shadow).all()
+        assert (obs.abs() <= env.max_abs_y).all()
+
+
+def test_mu_beyond_the_dtype_is_refused_and_mu_outside_the_eval_range_warns_once():
+    with pytest.raises(ValueError, match="mu.*largest finite"):
+        KSControlEnv(num_envs=2, mu=1e39)  # finite in float64, inf in the env's float32
+    env = KSControlEnv(num_envs=2, mu=0.1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset()
+        env.reset(mu=list(MU_EVAL_RANGE))  # the range's ends are inside it
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        env.reset(mu=5.0)
+        env.reset(mu=[0.0, -7.0])
+        env.reset()
+    assert len(w) == 1 and "mu=5" in str(w[0].message) and "[-0.3, 0.3]" in str(w[0].message)
+    assert w[0].filename == __file__  # attributed to the caller's line
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        KSControlEnv(num_envs=2, mu=[0.0, -0.31])  # once per env instance: a new env warns again
+    assert len(w) == 1 and "mu=-0.31" in str(w[0].message)
+
+
+def test_eval_range_is_the_dense_sweeps_range():
+    from hfrl.experiments.evaluation import DENSE_MU
+
+    assert (float(np.min(DENSE_MU)), float(np.max(DENSE_MU))) == MU_EVAL_RANGE
+
+
+def test_bad_mu_in_reset_leaves_the_env_as_it_was():
+    """A refused ``reset(mu=...)`` used to be stored before it was checked, so every later plain ``reset()`` raised."""
+    env = KSControlEnv(num_envs=4, mu=0.05, seed=3)
+    o1, _ = env.reset(seed=3)
+    for bad in ([0.1, 0.2], "abc", [0.1, "x", 0.2, 0.3], True, [float("nan")] * 4):
+        with pytest.raises(ValueError, match="mu"):
+            env.reset(seed=11, mu=bad)
+    o2, info = env.reset(seed=3)  # the constructor's μ, and the refused calls did not reseed or move anything
+    assert torch.equal(o1, o2) and torch.allclose(info["mu"], torch.full((4,), 0.05))
+
+
+@pytest.mark.parametrize("n", [np.int64(4), np.int32(4), torch.tensor(4).item()])
+def test_integer_types_are_accepted(n):
+    env = KSControlEnv(num_envs=n, case=np.int64(2), substeps=np.int16(4), seed=np.int64(1), time_limit=np.int64(250))
+    assert type(env.num_envs) is int and env.num_envs == 4
+    obs, _ = env.reset(seed=np.int64(1))
+    ref = KSControlEnv(num_envs=4, case=2, seed=1)
+    assert torch.equal(obs, ref.reset(seed=1)[0])
+
+
+@pytest.mark.parametrize("bad", [True, False, 4.0, "4", 0, -2, None])
+def test_bad_num_envs_is_one_clear_value_error(bad):
+    with pytest.raises(ValueError, match=r"num_envs must be a positive integer.*got"):
+        KSControlEnv(num_envs=bad)
+
+
+@pytest.mark.parametrize("mu", ["abc", True, [0.1, True], [0.1, "a"], {"a": 1}, object(), torch.tensor([True, False]),
+                                 [0.1, 0.2, 0.3]])
+def test_bad_mu_is_one_clear_value_error(mu):
+    with pytest.raises(ValueError, match=r"^mu must"):
+        KSControlEnv(num_envs=2, mu=mu)
+
+
+@pytest.mark.parametrize("mu", [0.1, np.float32(0.1), np.int64(0), [0.1, -0.1], (0.1, -0.1), np.array([0.1, -0.1]),
+                                torch.tensor([0.1, -0.1]), torch.tensor(0.1), [np.float64(0.1), 0]])
+def test_mu_forms(mu):
+    env = KSControlEnv(num_envs=2, mu=mu)
+    _, info = env.reset()
+    want = torch.as_tensor(np.broadcast_to(np.asarray(mu if not isinstance(mu, torch.Tensor) else mu.numpy(),
+                                                      dtype=np.float64), (2,)).copy())
+    assert torch.allclose(info["mu"].double(), want, atol=1e-7)
+
+
+@pytest.mark.parametrize("env_dev, act_dev", [("cpu:0", "cpu"), ("cpu", "cpu:0"), (torch.device("cpu", 0), "cpu")])
+def test_device_spellings_are_one_device(env_dev, act_dev):
+    """An env on "cpu:0" refused zero actions made on "cpu" ("actions must be on the env's device cpu:0, got cpu");
+    on CUDA the same happened for "cuda" against tensors on "cuda:0". Both spellings now step the same env."""
+    env = KSControlEnv(num_envs=4, device=env_dev, seed=0)
+    ref = KSControlEnv(num_envs=4, device="cpu", seed=0)
+    assert env.device == torch.device("cpu") and env.ks.device == torch.device("cpu")
+    o, _ = env.reset()
+    assert torch.equal(o, ref.reset()[0])
+    a = torch.full((4, 8), 0.5, device=act_dev)
+    o, r, *_ = env.step(a)
+    o_ref, r_ref, *_ = ref.step(a)
+    assert torch.equal(o, o_ref) and torch.equal(r, r_ref)
+    with pytest.raises(ValueError, match="device"):
+        KSControlEnv(num_envs=2, device="gpu")

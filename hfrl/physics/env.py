@@ -19,7 +19,13 @@ Controlled PDE (periodic on [0, L), L = 22):
 * Termination: non-finite values or max|y| > ``max_abs_y`` (30; the L = 22 attractor has
   max|y| ≈ 3.1). The reward of such a step and ``info["final_obs"]`` are computed from the field with
   non-finite entries replaced and values clipped to ±max_abs_y (a large, finite penalty); the env is
-  reset in the same step. No non-finite number ever leaves :meth:`step`.
+  reset in the same step. No non-finite number ever leaves :meth:`step`, for any finite μ: a shadow initial
+  state (below) that blows up during its burn-in restarts from a fresh random field, as a blown-up reset
+  falls back to its un-burned start (so at extreme μ, e.g. 3000, every step terminates and resets, with
+  finite values). ``reset`` refuses only μ that the env's dtype cannot hold (|μ| > 3.4e38 in float32).
+* μ outside :data:`MU_EVAL_RANGE` = [−0.3, 0.3] (the evaluation protocol's dense sweep) warns once per env
+  instance (a Python ``UserWarning`` naming the range; Python's default filter may also drop an identical
+  repeat from the same line of code).
 * Cases: 1 = zero reference, k = 0 mode zeroed; 2 = four-mode cosine reference
   y_ref = Σ_{m=1}^{4} a_m cos(2πm x/L) (zero mean); 3 = the same plus a mean ``ref_mean`` with the k = 0
   mode pinned to it. The paper gives no amplitudes; defaults a = (0.4, 0.3, 0.2, 0.1), mean 0.5, chosen
@@ -48,16 +54,23 @@ non-finite actions are replaced by 0 before stepping, so the state is never corr
 from __future__ import annotations
 
 import math
+import numbers
 import time
+import warnings
 from typing import Sequence
 
+import numpy as np
 import torch
 
+from hfrl.physics.devices import resolve_device
 from hfrl.physics.ks import KuramotoSivashinsky, random_spectral
 
 MU_TRAIN: tuple[float, ...] = tuple(round(-0.225 + 0.025 * k, 4) for k in range(19))
 MU_TEST: tuple[float, ...] = (-0.225, -0.15, -0.075, 0.0, 0.075, 0.15, 0.225, 0.1125, -0.25)
 MU_SCALE: float = 10.0 / 0.225
+#: the μ range the evaluation protocol covers (its dense generalisation sweep, hfrl.experiments.evaluation);
+#: a μ outside it warns once per env instance
+MU_EVAL_RANGE: tuple[float, float] = (-0.3, 0.3)
 CASES = (1, 2, 3)
 
 
@@ -78,14 +91,44 @@ def reference_field(x: torch.Tensor, L: float, case: int, amplitudes: Sequence[f
     return y + (mean if case == 3 else 0.0)
 
 
-def _as_mu(mu, num_envs: int, name: str = "mu") -> torch.Tensor:
-    t = torch.as_tensor(mu, dtype=torch.float64).flatten().cpu()
+def _is_int(val) -> bool:
+    """An integer of any integral type (``np.int64`` included), but not a bool."""
+    return isinstance(val, numbers.Integral) and not isinstance(val, (bool, np.bool_))
+
+
+def _as_mu(mu, num_envs: int, name: str = "mu", dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``mu`` (a real number, a sequence/array of real numbers, or a real tensor; one value or ``num_envs``
+    values) as a (num_envs,) float64 CPU tensor, or one ValueError naming ``name`` and what is allowed.
+    Values must be finite and representable in ``dtype`` (|μ| ≤ its largest finite value)."""
+    allowed = (f"allowed: a real number, or a sequence/array/tensor of num_envs={num_envs} real numbers "
+               f"(one value is repeated)")
+    if isinstance(mu, (bool, np.bool_, str, bytes)) or (isinstance(mu, torch.Tensor) and mu.dtype == torch.bool):
+        raise ValueError(f"{name} must be real numbers, got {mu!r}; {allowed}")
+    if isinstance(mu, torch.Tensor):
+        if mu.is_complex():
+            raise ValueError(f"{name} must be real numbers, got a {mu.dtype} tensor; {allowed}")
+        t = mu.detach().to(device="cpu", dtype=torch.float64).flatten()
+    elif isinstance(mu, numbers.Real):
+        t = torch.tensor([float(mu)], dtype=torch.float64)
+    else:
+        try:
+            vals = list(np.asarray(mu).flatten()) if isinstance(mu, np.ndarray) else list(mu)
+        except TypeError:
+            raise ValueError(f"{name} must be real numbers, got {type(mu).__name__}; {allowed}") from None
+        bad = [v for v in vals if not isinstance(v, numbers.Real) or isinstance(v, (bool, np.bool_))]
+        if bad:
+            raise ValueError(f"{name} must be real numbers, got {bad[0]!r}; {allowed}")
+        t = torch.tensor([float(v) for v in vals], dtype=torch.float64)
     if t.numel() == 1:
         t = t.expand(num_envs).clone()
     if t.numel() != num_envs:
         raise ValueError(f"{name} must be a scalar or have num_envs={num_envs} values, got {t.numel()}")
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} must be finite, got non-finite values")
+    big = torch.finfo(dtype).max
+    if bool((t.abs() > big).any()):
+        raise ValueError(f"{name} must have |{name}| <= {big:.3g} (the largest finite {dtype}), got "
+                         f"{t.abs().max().item():.3g}")
     return t
 
 
@@ -124,26 +167,32 @@ class KSControlEnv:
         check_actions_every: int | None = None,
         compile: bool = False,
     ):
-        if not (isinstance(num_envs, int) and num_envs >= 1):
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if case not in CASES:
+        if not (_is_int(num_envs) and num_envs >= 1):
+            raise ValueError(f"num_envs must be a positive integer (any integral type, not bool), got {num_envs!r}")
+        num_envs = int(num_envs)
+        if not (_is_int(case) and case in CASES):
             raise ValueError(f"case must be one of {CASES}, got {case!r}")
+        case = int(case)
         for name, val in (("substeps", substeps), ("episode_steps", episode_steps), ("n_actuators", n_actuators)):
-            if not (isinstance(val, int) and val >= 1):
+            if not (_is_int(val) and val >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {val!r}")
-        if not (isinstance(burn_in, int) and burn_in >= 0):
+        substeps, episode_steps, n_actuators = int(substeps), int(episode_steps), int(n_actuators)
+        if not (_is_int(burn_in) and burn_in >= 0):
             raise ValueError(f"burn_in must be a non-negative integer, got {burn_in!r}")
+        burn_in = int(burn_in)
         if time_limit is None:
             time_limit = episode_steps
-        if not (isinstance(time_limit, int) and not isinstance(time_limit, bool) and 1 <= time_limit <= episode_steps):
+        if not (_is_int(time_limit) and 1 <= time_limit <= episode_steps):
             raise ValueError(f"time_limit must be None or an integer in [1, episode_steps={episode_steps}], "
                              f"got {time_limit!r}")
+        time_limit = int(time_limit)
         if shadow_blocks is None:
             # 8; with a shorter time limit as few as still give a shadow its full burn-in within one episode
             shadow_blocks = (8 if time_limit == episode_steps
                              else max(1, min(8, time_limit * substeps // max(burn_in, 1))))
-        if not (isinstance(shadow_blocks, int) and shadow_blocks >= 1):
+        if not (_is_int(shadow_blocks) and shadow_blocks >= 1):
             raise ValueError(f"shadow_blocks must be a positive integer, got {shadow_blocks!r}")
+        shadow_blocks = int(shadow_blocks)
         for name, val in (("alpha", alpha), ("max_abs_y", max_abs_y), ("actuator_sigma", actuator_sigma),
                           ("init_mean_square", init_mean_square), ("mu_scale", mu_scale)):
             if not (math.isfinite(val) and val > 0):
@@ -151,7 +200,7 @@ class KSControlEnv:
         if len(mu_grid) == 0:
             raise ValueError("mu_grid must contain at least one value")
         self.num_envs, self.case = num_envs, case
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # "cpu:0" → cpu, "cuda" → cuda:<current>: what tensors report
         self.ks = KuramotoSivashinsky(L=L, N=N, dt=dt, dtype=dtype, device=self.device, backend=backend,
                                       compile=compile)
         self.N, self.L, self.dx = N, float(L), float(L) / N
@@ -176,7 +225,8 @@ class KSControlEnv:
 
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0 if seed is None else int(seed))
-        self._mu_request = mu
+        self._mu_warned = False
+        self._mu_request = None if mu is None else self._checked_mu(mu)
         self.mu = torch.zeros(num_envs, **opts)
         self.v = torch.zeros(num_envs, N, **opts)
         self.t = torch.zeros(num_envs, dtype=torch.long, device=self.device)
@@ -189,9 +239,9 @@ class KSControlEnv:
         self.shadow_age = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         if check_actions_every is None:
             check_actions_every = 1 if self.device.type == "cpu" else 64
-        if not (isinstance(check_actions_every, int) and check_actions_every >= 1):
+        if not (_is_int(check_actions_every) and check_actions_every >= 1):
             raise ValueError(f"check_actions_every must be a positive integer, got {check_actions_every!r}")
-        self.check_actions_every = check_actions_every
+        self.check_actions_every = int(check_actions_every)
         self._bad_actions = torch.zeros((), dtype=torch.bool, device=self.device)
         self._step_count = 0
         self._needs_reset = True
@@ -201,6 +251,20 @@ class KSControlEnv:
     def mu_tilde(self) -> torch.Tensor:
         """μ̃ = μ · mu_scale, the hypernetwork input (B,)."""
         return self.mu * self.mu_scale
+
+    def _checked_mu(self, mu) -> torch.Tensor:
+        """``mu`` validated (:func:`_as_mu`) as (num_envs,) float64; warns (once per env instance) where it leaves
+        :data:`MU_EVAL_RANGE`."""
+        t = _as_mu(mu, self.num_envs, "mu", self.ks.dtype)
+        lo, hi = MU_EVAL_RANGE
+        out = (t < lo - 1e-9) | (t > hi + 1e-9)
+        if bool(out.any()) and not self._mu_warned:
+            self._mu_warned = True
+            far = t[out][t[out].abs().argmax()].item()
+            warnings.warn(f"mu={far:g} is outside [{lo:g}, {hi:g}], the range the evaluation protocol covers "
+                          f"(training grid [{min(MU_TRAIN):g}, {max(MU_TRAIN):g}]); the env runs, but no policy "
+                          f"was trained or tested there", UserWarning, stacklevel=3)
+        return t
 
     def default_mu(self) -> torch.Tensor:
         """The training grid repeated so every value gets ⌊B/19⌋ or ⌈B/19⌉ envs."""
@@ -241,11 +305,14 @@ class KSControlEnv:
     def reset(self, seed: int | None = None, mu=None, options: dict | None = None):
         """Reset all envs. ``mu``: scalar, (num_envs,) values, or None (keep the constructor's choice;
         default: the training grid). Returns (obs (B, N), info)."""
+        # checked first, stored after: a bad mu (or seed) leaves the env as it was
+        mu_req = self._mu_request if mu is None else self._checked_mu(mu)
         if seed is not None:
+            if not _is_int(seed):
+                raise ValueError(f"seed must be None or an integer, got {seed!r}")
             self.generator.manual_seed(int(seed))
-        if mu is not None:
-            self._mu_request = mu
-        mu_t = self.default_mu() if self._mu_request is None else _as_mu(self._mu_request, self.num_envs)
+        self._mu_request = mu_req
+        mu_t = self.default_mu() if self._mu_request is None else self._mu_request
         self.mu = mu_t.to(dtype=self.ks.dtype, device=self.device)
         self.v = self._fresh_states(self.mu)
         self.shadow = self._fresh_states(self.mu)
@@ -269,7 +336,7 @@ class KSControlEnv:
             raise ValueError(f"actions must have shape {shape} (num_envs, n_actuators), got {tuple(actions.shape)}")
         if not actions.is_floating_point():
             raise ValueError(f"actions must be a floating-point tensor, got dtype {actions.dtype}")
-        if actions.device != self.device:
+        if actions.device != self.device:  # both resolved: "cpu"/"cpu:0", "cuda"/"cuda:0" compare equal
             raise ValueError(f"actions must be on the env's device {self.device}, got {actions.device}")
         return actions
 
@@ -287,13 +354,18 @@ class KSControlEnv:
         u = torch.where(finite_u, u.clamp(-1.0, 1.0), torch.zeros_like(u))
         # One block of shadow initial states rides along in the same batched solve (μ forcing only).
         blk = self._blocks[self._step_count % len(self._blocks)]
+        fresh = self._random_spectral(self.num_envs)  # new shadows for the envs that finish (same draws as ever)
         vs = self.ks.step_spectral(torch.cat([self.v, self.shadow[blk]]),
                                    torch.cat([self.forcing_spectral(self.mu, u), self.forcing_spectral(self.mu[blk])]),
                                    self.substeps, mean=self.mean)
         v = vs[: self.num_envs]
         shadow, age = self.shadow, self.shadow_age
-        shadow[blk] = vs[self.num_envs:]
-        age[blk] += self.substeps
+        # A shadow that blew up on its ride (only for extreme μ) restarts from a fresh random field, as reset falls
+        # back to the un-burned start: so a swapped-in shadow is always finite and within max_abs_y.
+        new = vs[self.num_envs:]
+        ok = self.ks.to_physical(new).abs().amax(-1) <= self.max_abs_y  # False for NaN too
+        shadow[blk] = torch.where(ok[:, None], new, fresh[blk])
+        age[blk] = torch.where(ok, age[blk] + self.substeps, torch.zeros_like(age[blk]))
         y = self.ks.to_physical(v)
         # NaN fails every comparison, so this also flags non-finite fields.
         terminated = ~(y.abs().amax(-1) <= self.max_abs_y)
@@ -313,7 +385,7 @@ class KSControlEnv:
         info["burn_in"] = torch.where(done, age, torch.zeros_like(age))
         v = torch.where(d, shadow, v)
         obs = self.ks.to_physical(v)  # equals y_clean wherever the env did not finish
-        self.shadow = torch.where(d, self._random_spectral(self.num_envs), shadow)
+        self.shadow = torch.where(d, fresh, shadow)
         self.shadow_age = torch.where(done, torch.zeros_like(age), age)
         self.v, self.t = v, torch.where(done, torch.zeros_like(t), t)
         self.episode_return = torch.where(done, zero, ep_ret)

@@ -35,6 +35,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from hfrl.physics.devices import resolve_device
 from hfrl.physics.etdrk4 import etdrk4_coefficients
 
 _DTYPES = (torch.float32, torch.float64)
@@ -54,7 +55,7 @@ class KuramotoSivashinsky:
     L, N : domain length and number of grid points (N even, ≥ 8).
     dt : solver time step (paper default 0.05; the env holds each action for 4 steps → 0.2).
     dtype : torch.float32 or torch.float64 (coefficients are always computed in float64 first).
-    device : any torch device.
+    device : any torch device name (resolved by :func:`hfrl.physics.devices.resolve_device`).
     backend : "auto" | "fft" | "matmul" (see module docstring).
     n_contour : contour points for the ETDRK4 coefficients (paper: 32).
     compile : torch.compile the matmul back-end's step loop (see docs/performance.md for when it pays).
@@ -81,7 +82,7 @@ class KuramotoSivashinsky:
             raise ValueError(f"backend must be 'auto', 'fft' or 'matmul', got {backend!r}")
         self.L, self.N, self.dt = float(L), N, float(dt)
         self.dtype = _check_dtype(dtype)
-        self.device = torch.device(device)
+        self.device = resolve_device(device)  # the form tensors made there report ("cpu:0" → cpu, "cuda" → cuda:0)
         self.backend = ("matmul" if N <= 256 else "fft") if backend == "auto" else backend
         self.nk = N // 2  # retained modes n = 0 … N/2−1
         self.M = 3 * N // 2  # 3/2-rule padded grid
