@@ -7,6 +7,11 @@ a plain per-environment numpy loop (complex rFFT ETDRK4, one env at a time) as t
 docs/performance.md it was installed aside, ``pip install --target /tmp/exg exponax`` and ``PYTHONPATH=/tmp/exg``.
 
     .venv/bin/python benchmarks/env_throughput.py [--device cpu|cuda] [--sizes 1 64 1024 16384] [--compile] [--peers]
+        [--backends matmul split]
+
+With ``--peers`` every size prints, per solver back-end (``matmul``, the default and the committed runs' bits;
+``split``, the opt-in radix-2 split of the padded transforms, half the GEMM work, last-bit changes), the env and the
+bare solver with env / bare and, where exponax is installed, env / exponax and bare / exponax.
 """
 
 from __future__ import annotations
@@ -68,13 +73,13 @@ def numpy_loop_throughput(n_envs: int = 8, n_ctrl: int = 50, N: int = 64, L: flo
     return n_envs * n_ctrl / (time.perf_counter() - t)
 
 
-def solver_throughput(B: int, n_ctrl: int = 20, device="cpu"):
+def solver_throughput(B: int, n_ctrl: int = 20, device="cpu", **ks_kwargs):
     """hfrl's bare solver on exponax's terms: ``KuramotoSivashinsky.step_spectral``, unforced, 4 steps of
     dt = 0.05 per control step, no env bookkeeping (no actuators, reward, resets or shadow states) — the
     like-for-like row beside the exponax peer."""
     from hfrl.physics.ks import KuramotoSivashinsky, random_spectral
 
-    ks = KuramotoSivashinsky(22.0, 64, 0.05, device=device)
+    ks = KuramotoSivashinsky(22.0, 64, 0.05, device=device, **ks_kwargs)
     v = random_spectral(ks, B, generator=torch.Generator(device=ks.device).manual_seed(0))
     sync = torch.cuda.synchronize if ks.device.type == "cuda" else (lambda: None)
     v = ks.step_spectral(v, n_steps=4)
@@ -145,6 +150,8 @@ def main():
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd solver")
     p.add_argument("--peers", action="store_true",
                    help="also time exponax and controlgym (each if installed) in the same run")
+    p.add_argument("--backends", nargs="+", default=["matmul", "split"],
+                   help="solver back-ends timed with --peers (matmul: the default; split: opt-in, last-bit changes)")
     a = p.parse_args()
     name = (torch.cuda.get_device_name(a.device) if a.device.startswith("cuda")
             else platform.processor() or platform.machine())
@@ -159,12 +166,15 @@ def main():
             rc = measure_throughput(B, steps, a.device, compile=True)
             print(f"  with torch.compile'd solver:  {rc:>12,.0f} control-steps/s   ({rc / r:.2f}x eager)")
         if a.peers:
-            rs = solver_throughput(B, device=a.device)
-            print(f"  hfrl bare solver (no env):     {rs:>12,.0f} control-steps/s")
             rx = exponax_throughput(B)
             print(f"  peer exponax (vmap, 2/3 rule): " + ("not installed" if rx is None else
-                  f"{rx:>12,.0f} control-steps/s   (hfrl env / exponax {r / rx:.2f}, "
-                  f"bare solver / exponax {rs / rx:.2f})"))
+                  f"{rx:>12,.0f} control-steps/s"))
+            for be in a.backends:
+                re_ = r if be == "matmul" else measure_throughput(B, steps, a.device, backend=be)
+                rs = solver_throughput(B, device=a.device, backend=be)
+                vs = "" if rx is None else f"   env / exponax {re_ / rx:.2f}, bare / exponax {rs / rx:.2f}"
+                print(f"  backend {be:>6}: env {re_:>10,.0f}, bare solver (no env) {rs:>10,.0f} control-steps/s; "
+                      f"env / bare {re_ / rs:.2f}{vs}")
     if a.peers:
         rc = controlgym_throughput()
         if rc is None:

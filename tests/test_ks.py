@@ -13,7 +13,7 @@ from scipy.integrate import solve_ivp
 
 from hfrl.physics.env import periodic_gaussian_actuators
 from hfrl.physics.etdrk4 import etdrk4_coefficients
-from hfrl.physics.ks import KuramotoSivashinsky, leading_lyapunov_exponent, random_fields
+from hfrl.physics.ks import KuramotoSivashinsky, leading_lyapunov_exponent, random_fields, random_spectral
 
 L, N = 22.0, 64
 
@@ -48,7 +48,7 @@ def _reference_solution(y0, f, T):
     return r[: N // 2] + 1j * r[N // 2:]
 
 
-@pytest.mark.parametrize("backend", ["matmul", "fft"])
+@pytest.mark.parametrize("backend", ["matmul", "fft", "split"])
 def test_fourth_order_convergence_with_forcing(backend):
     x = np.arange(N) * L / N
     y0 = np.cos(2 * np.pi * x / L) * (1 + np.sin(2 * np.pi * x / L)) + 0.5 * np.sin(6 * np.pi * x / L + 1)
@@ -77,6 +77,25 @@ def test_backends_agree_float64():
     f = 0.2 * torch.cos(4 * math.pi * k1.x / L)
     a, b = k1.step(y0, f, 200, mean=0.0), k2.step(y0, f, 200, mean=0.0)
     assert (a - b).abs().max() < 1e-11
+    k3 = KuramotoSivashinsky(dtype=torch.float64, backend="split")  # the radix-2 split of the padded transforms
+    for mean in (0.0, None, torch.linspace(-0.5, 0.5, 5, dtype=torch.float64)):
+        a, c = k1.step(y0, f, 200, mean=mean), k3.step(y0, f, 200, mean=mean)
+        assert (a - c).abs().max() < 1e-11
+
+
+@pytest.mark.parametrize("backend", ["matmul", "split"])
+def test_row_blocking_is_bit_for_bit_the_unblocked_solve(backend):
+    """Cache blocking (``chunk_rows``) steps blocks of rows one after another; every op is row-wise, so float32
+    results must be identical, not just close, to one solve of the whole batch (the committed runs' bits)."""
+    whole = KuramotoSivashinsky(backend=backend, chunk_rows=None)
+    blocked = KuramotoSivashinsky(backend=backend, chunk_rows=64)
+    assert blocked._row_blocks(300) == [(0, 75), (75, 150), (150, 225), (225, 300)]  # 64 ≤ size < 128
+    v = random_spectral(whole, 300, generator=torch.Generator().manual_seed(4))
+    f = 0.1 * torch.randn(300, N, generator=torch.Generator().manual_seed(5))
+    for mean in (0.0, None, torch.linspace(0, 1, 300)):
+        assert torch.equal(whole.step_spectral(v, f, 12, mean=mean), blocked.step_spectral(v, f, 12, mean=mean))
+    with pytest.raises(ValueError, match="chunk_rows"):
+        KuramotoSivashinsky(chunk_rows=8)
 
 
 def test_float32_tracks_float64():

@@ -47,6 +47,15 @@ def _check_dtype(dtype: torch.dtype) -> torch.dtype:
     return dtype
 
 
+def _rows(t, i: int, j: int, like: torch.Tensor):
+    """Rows i:j of a per-row tensor (one with ``like``'s number of rows); anything else (a scalar, a broadcast
+    row, None) as it is."""
+    if isinstance(t, torch.Tensor) and t.ndim >= 1 and t.shape[0] == like.shape[0] and (t.ndim == like.ndim or
+                                                                                      t.ndim == 1):
+        return t[i:j]
+    return t
+
+
 class KuramotoSivashinsky:
     """ETDRK4 stepper for the (forced) KS equation on a batch of periodic fields.
 
@@ -71,15 +80,20 @@ class KuramotoSivashinsky:
         backend: str = "auto",
         n_contour: int = 32,
         compile: bool = False,
+        chunk_rows: int | None = 1024,
     ):
+        if not (chunk_rows is None or (isinstance(chunk_rows, int) and not isinstance(chunk_rows, bool)
+                                       and chunk_rows >= 64)):
+            raise ValueError(f"chunk_rows must be None or an integer >= 64, got {chunk_rows!r}")
+        self.chunk_rows = chunk_rows
         if not (isinstance(L, (int, float)) and math.isfinite(L) and L > 0):
             raise ValueError(f"L must be a positive finite domain length, got {L!r}")
         if not (isinstance(N, int) and N >= 8 and N % 2 == 0):
             raise ValueError(f"N must be an even integer >= 8, got {N!r}")
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite time step, got {dt!r}")
-        if backend not in ("auto", "fft", "matmul"):
-            raise ValueError(f"backend must be 'auto', 'fft' or 'matmul', got {backend!r}")
+        if backend not in ("auto", "fft", "matmul", "split"):
+            raise ValueError(f"backend must be 'auto', 'fft', 'matmul' or 'split', got {backend!r}")
         self.L, self.N, self.dt = float(L), N, float(dt)
         self.dtype = _check_dtype(dtype)
         self.device = resolve_device(device)  # the form tensors made there report ("cpu:0" → cpu, "cuda" → cuda:0)
@@ -116,8 +130,31 @@ class KuramotoSivashinsky:
         self._NL_f3 = (nl * c64.f3).to(**opts)
         self._f_total = (c64.f1 + 4 * c64.f2 + c64.f3).to(**opts)  # weight of a constant forcing
         self._half_k = (0.5 * torch.from_numpy(k)).to(**opts)
+        self._split_setup(S_M, nl, c64)
         # Optional torch.compile of the matmul step (fuses the element-wise ops; shapes are fixed per call site).
         self._loop = torch.compile(self._loop_matmul, dynamic=False) if compile else self._loop_matmul
+
+    def _split_setup(self, S_M: torch.Tensor, nl: torch.Tensor, c64) -> None:
+        """Matrices of the ``"split"`` back-end: one radix-2 step of the padded transforms in real arithmetic.
+
+        On the M = 3N/2 grid, x_{j+M/2} = x_j + L/2, so an even mode n takes the same value at j and j + M/2 and
+        an odd one the opposite: y_j = E_j + O_j, y_{j+M/2} = E_j − O_j (E from the even modes, O from the odd
+        ones, j < M/2). The square's even-mode coefficients then need only y_j² + y_{j+M/2}² = 2(E² + O²), the
+        odd ones y_j² − y_{j+M/2}² = 4EO: half the GEMM work of ``"matmul"``, the same 3/2 de-aliasing."""
+        nk, h = self.nk, self.M // 2
+        n = np.arange(2 * nk) % nk  # mode of each layout column
+        self._even = torch.from_numpy(np.flatnonzero(n % 2 == 0))
+        self._odd = torch.from_numpy(np.flatnonzero(n % 2 == 1))
+        self._perm = torch.cat([self._even, self._odd])
+        self._iperm = torch.argsort(self._perm)
+        e, o = self._even, self._odd
+        opts = dict(dtype=self.dtype, device=self.device)
+        self._S_e, self._S_o = S_M[e, :h].to(**opts), S_M[o, :h].to(**opts)
+        A_e, A_o = 2.0 * nl[:h][:, e], 4.0 * nl[:h][:, o]  # (M/2, N/2) each, −½∂_x folded in
+        w = {"Q": c64.Q, "Q2": 2 * c64.Q, "f1": c64.f1, "2f2": 2 * c64.f2, "f3": c64.f3}
+        self._split_w = {k: ((A_e * c[e]).to(**opts), (A_o * c[o]).to(**opts)) for k, c in w.items()}
+        self._split_E2 = (self.coef.E2[e.to(self.device)], self.coef.E2[o.to(self.device)])
+        self._split_E = (self.coef.E[e.to(self.device)], self.coef.E[o.to(self.device)])
 
     # ------------------------------------------------------------------ transforms
     def _synthesis(self, M: int) -> torch.Tensor:
@@ -154,14 +191,14 @@ class KuramotoSivashinsky:
     def to_spectral(self, y: torch.Tensor) -> torch.Tensor:
         """Physical grid values (…, N) → real spectral layout (…, N) (Nyquist content dropped)."""
         y = self._check_field(y, "y")
-        if self.backend == "matmul":
+        if self.backend in ("matmul", "split"):
             return y @ self._A_N
         c = torch.fft.rfft(y, norm="forward")[..., : self.nk]
         return torch.cat([c.real, c.imag], dim=-1)
 
     def to_physical(self, v: torch.Tensor) -> torch.Tensor:
         """Real spectral layout (…, N) → physical grid values (…, N)."""
-        if self.backend == "matmul":
+        if self.backend in ("matmul", "split"):
             return v @ self._S_N
         return self._synth_fft(v, self.N)
 
@@ -173,7 +210,7 @@ class KuramotoSivashinsky:
 
     def nonlinear(self, v: torch.Tensor) -> torch.Tensor:
         """−½∂_x(y²) in the spectral layout, de-aliased by the 3/2 rule (forcing excluded)."""
-        if self.backend == "matmul":
+        if self.backend in ("matmul", "split"):
             w = v @ self._S_M
             return (w * w) @ self._NL
         w = self._synth_fft(v, self.M)
@@ -219,6 +256,8 @@ class KuramotoSivashinsky:
             f_hat[..., 0] = 0.0
         if self.backend == "matmul":
             return self._step_matmul(v, f_hat, n_steps, mean)
+        if self.backend == "split":
+            return self._step_split(v, f_hat, n_steps, mean)
         for _ in range(n_steps):
             Nv = self.nonlinear(v) if f_hat is None else self.nonlinear(v) + f_hat
             a = co.E2 * v + co.Q * Nv
@@ -243,7 +282,23 @@ class KuramotoSivashinsky:
         else:
             f_hat = f_hat.reshape(-1, self.N) if f_hat.ndim > 1 else f_hat
             Qf, Ff = co.Q * f_hat, self._f_total * f_hat
-        return self._loop(v, Qf, Ff, n_steps, mean).reshape(shape)
+        blocks = self._row_blocks(v.shape[0])
+        if len(blocks) == 1:
+            return self._loop(v, Qf, Ff, n_steps, mean).reshape(shape)
+        # Cache blocking: all n_steps for one block of rows at a time, so the ~15 intermediates stay in cache
+        # instead of streaming B·N-sized tensors through memory 20 times a step. Every op is row-wise, and MKL's
+        # GEMM gives a row the same bits in any block of >= 12 rows, so the result is bit for bit the unblocked one.
+        out = torch.empty_like(v)
+        for i, j in blocks:
+            out[i:j] = self._loop(v[i:j], _rows(Qf, i, j, v), _rows(Ff, i, j, v), n_steps, _rows(mean, i, j, v))
+        return out.reshape(shape)
+
+    def _row_blocks(self, rows: int) -> list[tuple[int, int]]:
+        """Row blocks of between ``chunk_rows`` and 2·``chunk_rows`` rows (one block if ``chunk_rows`` is None)."""
+        c = self.chunk_rows
+        n = 1 if c is None else max(1, rows // c)
+        cuts = [round(k * rows / n) for k in range(n + 1)]
+        return list(zip(cuts[:-1], cuts[1:]))
 
     def _loop_matmul(self, v: torch.Tensor, Qf: torch.Tensor, Ff: torch.Tensor, n_steps: int, mean) -> torch.Tensor:
         co = self.coef
@@ -263,6 +318,54 @@ class KuramotoSivashinsky:
             v = torch.addmm(w, sc, F3)
             v = self._pin(v, mean)
         return v
+
+    def _step_split(self, v: torch.Tensor, f_hat, n_steps: int, mean) -> torch.Tensor:
+        """The ETDRK4 step of ``"matmul"`` with the radix-2 split transforms (:meth:`_split_setup`): the state is
+        carried as its even-mode and odd-mode halves (each (B, N/2), contiguous) and reassembled at the end."""
+        shape = v.shape
+        v = v.reshape(-1, self.N)
+        e, o = self._even.to(v.device), self._odd.to(v.device)
+        ve, vo = v[:, e], v[:, o]
+        if f_hat is None:
+            z = torch.zeros((), dtype=self.dtype, device=self.device)
+            Qf = Ff = (z, z)
+        else:
+            f = f_hat.reshape(-1, self.N) if f_hat.ndim > 1 else f_hat
+            Q, F = self.coef.Q * f, self._f_total * f
+            Qf, Ff = (Q[..., e], Q[..., o]), (F[..., e], F[..., o])
+        out_e, out_o = torch.empty_like(ve), torch.empty_like(vo)
+        for i, j in self._row_blocks(ve.shape[0]):  # cache blocking, as in _step_matmul
+            out_e[i:j], out_o[i:j] = self._loop_split(ve[i:j], vo[i:j], tuple(_rows(t, i, j, ve) for t in Qf),
+                                                      tuple(_rows(t, i, j, ve) for t in Ff), n_steps,
+                                                      _rows(mean, i, j, ve))
+        return torch.cat([out_e, out_o], dim=-1)[:, self._iperm.to(v.device)].reshape(shape)
+
+    def _loop_split(self, ve, vo, Qf, Ff, n_steps: int, mean):
+        Se, So = self._S_e, self._S_o
+        W = self._split_w
+        (E2e, E2o), (Ee, Eo) = self._split_E2, self._split_E
+
+        def sq(xe, xo):  # the even/odd parts of the squared field on the padded grid (factors 2, 4 folded in W)
+            ye, yo = xe @ Se, xo @ So
+            return torch.addcmul(ye * ye, yo, yo), ye.mul_(yo)
+
+        for _ in range(n_steps):
+            pv, mv = sq(ve, vo)
+            be, bo = torch.addcmul(Qf[0], E2e, ve), torch.addcmul(Qf[1], E2o, vo)
+            ae, ao = torch.addmm(be.expand_as(ve), pv, W["Q"][0]), torch.addmm(bo.expand_as(vo), mv, W["Q"][1])
+            pa, ma = sq(ae, ao)
+            bbe, bbo = torch.addmm(be.expand_as(ve), pa, W["Q"][0]), torch.addmm(bo.expand_as(vo), ma, W["Q"][1])
+            pb, mb = sq(bbe, bbo)
+            ce = torch.addmm(torch.addcmul(Qf[0], E2e, ae).expand_as(ve), torch.add(pb, pv, alpha=-0.5), W["Q2"][0])
+            co = torch.addmm(torch.addcmul(Qf[1], E2o, ao).expand_as(vo), torch.add(mb, mv, alpha=-0.5), W["Q2"][1])
+            pc, mc = sq(ce, co)
+            we = torch.addmm(torch.addmm(torch.addcmul(Ff[0], Ee, ve).expand_as(ve), pv, W["f1"][0]), pa.add_(pb),
+                             W["2f2"][0])
+            wo = torch.addmm(torch.addmm(torch.addcmul(Ff[1], Eo, vo).expand_as(vo), mv, W["f1"][1]), ma.add_(mb),
+                             W["2f2"][1])
+            ve, vo = torch.addmm(we, pc, W["f3"][0]), torch.addmm(wo, mc, W["f3"][1])
+            ve = self._pin(ve, mean)  # the k = 0 mode is the first even column
+        return ve, vo
 
     def step(self, y: torch.Tensor, forcing=None, n_steps: int = 1, mean=None) -> torch.Tensor:
         """Advance physical fields ``y`` (B, N) by ``n_steps`` solver steps; returns physical fields.
