@@ -172,6 +172,8 @@ def main():
             for be in a.backends:
                 re_ = r if be == "matmul" else measure_throughput(B, steps, a.device, backend=be)
                 rs = solver_throughput(B, device=a.device, backend=be)
+                if be == "matmul":
+                    print(f"  hfrl bare solver (no env):     {rs:>12,.0f} control-steps/s")
                 vs = "" if rx is None else f"   env / exponax {re_ / rx:.2f}, bare / exponax {rs / rx:.2f}"
                 print(f"  backend {be:>6}: env {re_:>10,.0f}, bare solver (no env) {rs:>10,.0f} control-steps/s; "
                       f"env / bare {re_ / rs:.2f}{vs}")
