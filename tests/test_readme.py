@@ -45,8 +45,9 @@ def test_every_notebook_has_a_results_page_and_every_page_is_checked():
 
 def test_documents_agree_with_the_figure_files():
     assert readme_tables.check_all() == []
-    # copied blocks at all (a check of nothing would pass too): the README's headline and the notebooks' pages
-    assert len(_blocks(README)) >= 1
+    # checked blocks at all (a check of nothing would pass too): the README's headline table is derived from the
+    # files (test_paper_vs_ours_table_…), the notebooks' pages copy them
+    assert "<!-- derived from figures/03_table3_case1_cpu.md" in README.read_text(encoding="utf-8")
     assert sum(len(_blocks(p)) for p in RESULTS.glob("*.md")) >= 20
     for name in ("02_gs_ablation", "03_arch_comparison", "04_heatmaps", "06_critic_ablation", "07_headroom",
                  "08_finetune"):
@@ -169,37 +170,41 @@ def test_finetune_cases_2_3_table_is_the_csv_files():
 
 
 def test_paper_vs_ours_table_carries_the_files_and_the_papers_numbers():
-    """The headline table is written by hand; its numbers must still be the files' and hfrl.paper's."""
+    """The headline table is written by hand; its numbers must still be the files' and hfrl.paper's, for both our
+    algorithms."""
     from hfrl.paper import TABLE3
 
     _, body = _table_after("<!-- derived from figures/03_table3_case1_cpu.md")
-    rows = {r[0]: (r[1], r[2]) for r in body}
+    rows = {r[0]: (r[1], r[2], r[3]) for r in body}
 
     def fmt(v, d):  # README's tables of prose use the minus sign, not the hyphen
         return f"{v:.{d}f}".replace("-", "−")
 
-    t3 = {r["policy"]: r for r in _csv("03_table3_case1_cpu.csv")}
+    tables = [{r["policy"]: r for r in _csv(name)}
+              for name in ("03_table3_case1_cpu_paper-algorithm.csv", "03_table3_case1_cpu.csv")]
     t8 = {r["policy"]: r for r in _csv("08_table_case1_cpu.csv")}
     n8 = {r["policy"]: r for r in _csv("08_lqr_paired_counts_case1_cpu.csv")}
     enc = ("mlp", "fourier", "kan")
-    paper, ours = next(v for k, v in rows.items() if k.startswith("final eval, MLP / Fourier / KAN"))
-    assert paper == " / ".join(fmt(TABLE3[(e, 2)][3], 2) for e in enc)
-    assert ours == " / ".join(fmt(float(t3[f"{e}-tqc"]["final_eval"]), 2) for e in enc)
+    row = next(v for k, v in rows.items() if k.startswith("final eval, MLP / Fourier / KAN"))
+    assert row[0] == " / ".join(fmt(TABLE3[(e, 2)][3], 2) for e in enc)
+    for col, t3 in enumerate(tables, start=1):
+        assert row[col] == " / ".join(fmt(float(t3[f"{e}-tqc"]["final_eval"]), 2) for e in enc)
+        for e, name in zip(enc, ("MLP", "Fourier", "KAN")):
+            r = t3[f"{e}-tqc"]
+            assert rows[f"test range, {name}"][col] == f"[{fmt(float(r['test_min']), 2)}, {fmt(float(r['test_max']), 2)}]"
+        assert rows["test mean, MLP / Fourier / KAN"][col].startswith(
+            " / ".join(fmt(float(t3[f"{e}-tqc"]["test_mean"]), 4) for e in enc) + " ")
+        assert rows["LQR / uncontrolled / concat"][col].startswith(
+            f"{fmt(float(t3['lqr']['test_mean']), 4)} / {fmt(float(t3['uncontrolled']['test_mean']), 2)}"
+            f" / {fmt(float(t3['concat-tqc']['test_mean']), 4)} ")
     for e, name in zip(enc, ("MLP", "Fourier", "KAN")):
-        paper, ours = rows[f"test range, {name}"]
-        assert paper == f"[{fmt(TABLE3[(e, 2)][5], 2)}, {fmt(TABLE3[(e, 2)][6], 2)}]", name
-        r = t3[f"{e}-tqc"]
-        assert ours == f"[{fmt(float(r['test_min']), 2)}, {fmt(float(r['test_max']), 2)}]", name
-    _, ours = rows["test mean, MLP / Fourier / KAN"]
-    assert ours.startswith(" / ".join(fmt(float(t3[f"{e}-tqc"]["test_mean"]), 4) for e in enc) + " ")
-    _, ours = rows["LQR / uncontrolled / concat"]
-    assert ours.startswith(f"{fmt(float(t3['lqr']['test_mean']), 4)} / {fmt(float(t3['uncontrolled']['test_mean']), 2)}"
-                           f" / {fmt(float(t3['concat-tqc']['test_mean']), 4)} ")
-    _, ours = next(v for k, v in rows.items() if k.startswith("beyond the paper: fine-tuned"))
+        assert rows[f"test range, {name}"][0] == f"[{fmt(TABLE3[(e, 2)][5], 2)}, {fmt(TABLE3[(e, 2)][6], 2)}]"
+    times = " / ".join(f"{float(tables[0][f'{e}-tqc']['time_s']) / 60 / 2:.1f}" for e in enc)
+    assert rows["training time per run"][1].startswith(times + " min")
+    ours = next(v for k, v in rows.items() if k.startswith("beyond the paper: fine-tuned"))[2]
     names = ("mlp", "fourier", "kan", "concat")
     assert " / ".join(fmt(float(t8[f"{p} + fine-tune"]["test_mean"]), 4) for p in names) in ours
     assert f"{' / '.join(n8[f'{p} + fine-tune']['better'] for p in names)} μ" in ours
-
 
 def test_reproduction_lists_exactly_the_fields_the_extended_algorithm_changes():
     """docs/reproduction.md's table of the two algorithms' differences at the cpu profile names every field in
