@@ -39,7 +39,7 @@ run: $(STAMP)
 	mkdir -p $(HFRL_RUNS_DIR) $(RUN_FIGURES)
 	set -e; for a in $(RUN_ALGORITHMS); do \
 	  echo "== notebook 03, $$a algorithm: encoders $(RUN_ENCODERS) + concat, seeds $(RUN_SEEDS)"; \
-	  HFRL_FIGURES_DIR=$(RUN_FIGURES) $(BIN)/papermill --log-output --no-progress-bar \
+	  HFRL_FIGURES_DIR=$(RUN_FIGURES) $(BIN)/papermill --no-progress-bar \
 	    --stderr-file $(HFRL_RUNS_DIR)/03_$$a.stderr.log $(MAIN_NOTEBOOK) $(HFRL_RUNS_DIR)/03_$$a.ipynb \
 	    -p profile cpu -p algorithm $$a -p encoders '$(RUN_ENCODERS)' -p seeds '$(RUN_SEEDS)'; \
 	done
