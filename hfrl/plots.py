@@ -17,6 +17,7 @@ matplotlib.use("Agg", force=False)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hfrl.analysis.stats import mean_ci  # noqa: E402
 from hfrl.experiments.paths import figures_dir  # noqa: E402
 from hfrl.experiments.runs import atomic_write  # noqa: E402
 
@@ -62,8 +63,6 @@ def curves_by_group(ax, frames: dict, y: str = "eval_mean", x: str = "env_steps"
 
     ``frames``: {label: [metrics DataFrame per seed]} (as returned by :func:`hfrl.experiments.sweep.load_metrics`).
     Seeds are aligned on the shared evaluation points (every run of a group has the same schedule)."""
-    from hfrl.analysis.stats import mean_ci
-
     for label, dfs in frames.items():
         dfs = [d for d in dfs if len(d)]
         if not dfs:

@@ -2,7 +2,7 @@
 
 Each notebook is converted with jupytext to ``build/nb/<name>.ipynb`` (gitignored; not ``_build/``, which
 nbmake skips) and executed by ``python -m pytest --nbmake`` in a subprocess with cwd = repo root and a
-300 s limit (see ``hfrl.nbio.execute_notebook_smoke``). A failing cell fails the test. The harness itself
+300 s limit (see ``hfrl.experiments.notebook_smoke.execute_notebook_smoke``). A failing cell fails the test. The harness itself
 is checked on throw-away notebooks in ``tmp_path``: one that passes, one with a broken cell.
 """
 
@@ -15,7 +15,7 @@ import pytest
 
 from hfrl.experiments.paths import figures_dir, repo_root
 from hfrl.experiments.profiles import PROFILES, resolve_profile
-from hfrl.nbio import execute_notebook_smoke
+from hfrl.experiments.notebook_smoke import execute_notebook_smoke
 
 REPO = repo_root()
 BUILD_DIR = REPO / "build" / "nb"
