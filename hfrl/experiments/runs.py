@@ -163,6 +163,14 @@ def _this_process() -> str:
     return f"{socket.gethostname()} {os.getpid()}"
 
 
+def _read_json(path: Path, remedy: str) -> Any:
+    """The JSON in ``path``; a file that is not JSON → RunFolderError naming it and ``remedy``."""
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RunFolderError(f"{path} is not valid JSON ({e}); {remedy}") from None
+
+
 class RunStore:
     """Files of one run folder (see module docstring)."""
 
@@ -259,11 +267,7 @@ class RunStore:
         """config.json as a dict, None if there is none; a file that is not hfrl's JSON → RunFolderError naming it."""
         if not self.config_path.is_file():
             return None
-        try:
-            meta = json.loads(self.config_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise RunFolderError(f"{self.config_path} is not valid JSON ({e}); restore it or delete the run "
-                                 f"folder") from None
+        meta = _read_json(self.config_path, "restore it or delete the run folder")
         if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
             raise RunFolderError(f"{self.config_path} holds no \"config\" object (not written by hfrl); restore it "
                                  f"or delete the run folder")
@@ -407,11 +411,7 @@ class RunStore:
         """test.json as a dict (None if there is none); a file that is not a JSON object → RunFolderError."""
         if not self.test_path.is_file():
             return None
-        try:
-            test = json.loads(self.test_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise RunFolderError(f"{self.test_path} is not valid JSON ({e}); re-test the run with "
-                                 f"`python -m hfrl evaluate`") from None
+        test = _read_json(self.test_path, "re-test the run with `python -m hfrl evaluate`")
         if not isinstance(test, dict):
             raise RunFolderError(f"{self.test_path} holds no JSON object; re-test the run with "
                                  f"`python -m hfrl evaluate`")
