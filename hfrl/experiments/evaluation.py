@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from hfrl.physics.devices import resolve_device
-from hfrl.physics.env import MU_TEST, MU_TRAIN, KSControlEnv
+from hfrl.physics.env import MU_EVAL_RANGE, MU_TEST, MU_TRAIN, KSControlEnv
 
 PolicyFor = Callable[[KSControlEnv], Callable[[torch.Tensor], torch.Tensor]]
 
@@ -58,7 +58,7 @@ ROLLOUT_SEED: int = 777
 WIDE_SEED: int = 20252
 WIDE_EPISODES: int = 64
 #: dense sweep of the generalisation curve
-DENSE_MU: np.ndarray = np.linspace(-0.3, 0.3, 25)
+DENSE_MU: np.ndarray = np.linspace(*MU_EVAL_RANGE, 25)  # the range beyond which the env warns
 #: number of periodic-evaluation episodes (paper: 10)
 N_EVAL_EPISODES: int = 10
 
