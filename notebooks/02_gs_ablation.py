@@ -14,11 +14,10 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# *Profile note (2026-12-22, 8a5ff0d):* the committed figures `figures/02_*_case1_cpu.*` are the current `cpu`
-# profile's, whose actor objective adds a 2-step model return (`model_actor_steps` 2, not in the paper; notebook
-# 03), on two seeds per GS (the K = 5 profile of 2026-12-21/22 had one: `git show
-# 5f913db:figures/02_table2_case1_cpu.md` and siblings; the model-free profile's are `git show
-# 8a7434b:figures/02_table2_case1_cpu.md`).
+# The committed figures come in three sets: `figures/02_*_case1_cpu.*` the extended algorithm at cpu scale (two
+# seeds per GS), `figures/02_*_case1_cpu_paper-algorithm.*` the paper's algorithm at the same scale (two seeds per
+# GS), and `figures/02_*_case1_paper.*` the paper's algorithm at the paper's scale (GS 2, one seed, trained on two
+# CPU cores). `docs/results/02_gs_ablation.md` says which command made each.
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
 # paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but

@@ -22,89 +22,27 @@
 # to their input, i.e. no hypernetwork — trained by the same loop. That is the ablation that says
 # whether the hypernetwork earns its parameters here.
 #
-# Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses
-# completed runs and resumes interrupted ones. Profiles: `paper` = the paper's protocol (3 encoders ×
-# GS {2, 4} × 5 seeds, 7.5·10⁶ env steps, B = 32,768, 1024 envs; meant for a GPU node or SLURM via
-# `executor = "slurm"`); `cpu` = 4 seeds, GS = 1, B = 256, 2.88·10⁵ env steps, small hypernetworks, two runs
-# at a time on two cores (what `make run` shows; wall-clock times are therefore per run with one core each).
-# Four seeds, not two (since 2026-12-18, 4e1d4f8): the seeds of one policy span 0.0014–0.0016 in the test mean,
-# while a change of the profile moved one seed by 0.006 (2026-12-18, 4d1d297), so two seeds cannot separate
-# differences of 0.001–0.002, the size of everything left between the policies and LQR; `smoke` = CI.
+# **Scale** (`profile`): `paper` is the paper's protocol (3 encoders × GS {2, 4} × 5 seeds, 7.5·10⁶ env steps,
+# B = 32,768, 1024 envs; meant for a GPU node, or SLURM with `executor = "slurm"`); `cpu` is 4 seeds, GS 1, B 256,
+# 64 envs, 2.88·10⁵ env steps and small hypernetworks, sized for 2 CPU cores; `smoke` only checks the mechanics (CI).
 #
-# The `cpu` profile departs from Table 4 in measured places (docs/what-we-tried.md; `hfrl/config.py` lists
-# each with its figure). The critics see 10 × the raw reward (`reward_scale="none"`, `reward_gain=10`)
-# instead of the reward divided by the running return std (≈ 0.5 × raw here), which left the values of
-# controlled states inside the critic's optimiser noise. GS 1 with B 256 over twice the env steps replaces
-# GS 2 with B 1024 (runs with the latter drifted late). TQC drops 2 of the 50 pooled atoms, not 5 (a run with
-# 5 collapsed at the end). The generated networks use SiLU hidden layers (`hidden_act`), not ReLU. Last,
-# 1-step returns, no normalisation, no weight decay, τ = 0.005 and exploration noise 0.1: each of these was
-# within seed noise alone, but together they took the mlp hypernetwork from −0.88 (3 seeds, old profile)
-# to ≈ −0.56. Finally the actor output is tanh, not softsign (`actor_out`): softsign reaches ±0.99 only at
-# an input of ±99, so those policies never saturated the actuators in the first control steps, where LQR
-# does; with tanh, and the paper's target hidden width 256 instead of 128, the mlp hypernetwork reached
-# −0.508 / −0.495 (seeds 0 / 1) against −0.548 / −0.536.
-# Three more followed (2026-12-16, 6583905), all aimed at the last gap to LQR (the steady state, where the critics could
-# not resolve what one action changes; the last section of this notebook measures it). The quantile-Huber threshold κ is
-# 0.01 instead of 1 (`kappa`): with κ = 1 the large TD errors of the chaotic states drove the critic updates and the
-# near-target errors of ≈ 10⁻³ barely moved them. The KS problem of case 1 has a 4-element symmetry group at fixed μ
-# (half-domain shift; reflection y(x) → −y(−x) after a quarter shift); `symmetry="equivariant"` augments every replay
-# sample with a random element and averages the actor over the group, so the policy is exactly equivariant
-# (`hfrl/symmetry.py`, checked against the solver). And the exploration noise is larger (`explore_noise`), which gives
-# the critics larger action contrasts to fit. On `concat` (4 seeds) κ took the test mean from −0.524 to −0.498, the
-# symmetry to −0.491, exploration 0.3 (instead of 0.1) to −0.485. More exploration (0.5, or FastTD3-style per-env noise
-# scales `explore_noise_min`) helped `concat` a little more but not the hypernetworks (one-layer critics), so the
-# profile kept 0.3 (README; 2026-12-16, 189a089) until 2026-12-18, below.
-# Two more aimed at the hypernetworks (2026-12-16, 617037c). `mu_flip`: the other four elements of the symmetry group
-# (quarter-domain shift, plain reflection, …) map the problem at μ to the one at −μ, so every transition also trains the
-# policy at −μ and the actor is averaged over all 8 elements (π(g·y; −μ) = g·π(y; μ)). `agent_kwargs.mu_dependent_init =
-# 0.1`: the W heads' biases start as one shared fan-in-correct network and the μ-dependent part at a tenth of its usual
-# scale, so every μ starts from nearly the same network, as `concat` does (with the paper's init the networks of μ =
-# ±0.225 start with cosine ≈ −0.5). Together they took seed 0 from −0.4904 to −0.4866 (MLP) and from −0.4930 to −0.4873
-# (KAN).
-# Every policy here trains with the same hyperparameters, as the paper's encoders do. More optimisation per sample
-# favours the hypernetworks: GS 4 (notebook 02) or twice the lr (6·10⁻⁴, README; 2026-12-17, dd82a1a) brings the MLP
-# hypernetwork level with `concat` or closer to LQR, while `concat` gets worse at either. So the profile keeps Table 4's
-# lr, 3·10⁻⁴, and GS 1.
-# Every critic is deeper since 2026-12-18 (1da6e87): two hidden layers of 256 (`agent_kwargs.critic_hidden_layers = 2`),
-# generated or plain, where Table 5's critics have one. This departs from the paper's critic and from its parameter
-# counts (the `paper` profile keeps one layer). On the wide test below (64 fresh states per μ, four seeds) it took the
-# mean gap to LQR from −0.0062 / −0.0073 / −0.0067 (MLP / Fourier / KAN, one layer) to +0.0002 / −0.0001 / +0.0005,
-# level with LQR on the mean, and `concat`'s from −0.0045 to −0.0039; on the final test's 4 states `concat` got worse
-# (−0.4846 → −0.4865) and the hypernetworks better (≈ −0.487 → −0.481). They are still worse than LQR beyond 2 SE at 3–4
-# of the 9 μ, by ≈ 0.001 at the inner μ. A hypernetwork run takes ≈ 17–25 min instead of ≈ 10 (two side by side,
-# depending on the machine).
-# Since 2026-12-18 (0bc75af) the exploration noise is 0.5 (`explore_noise`; 0.3 before). With the deeper critics
-# it took the wide-test mean gap of the MLP hypernetwork from +0.0002 to +0.0015 and of Fourier / KAN by about as
-# much (four seeds each, docs/what-we-tried.md); 0.7, three-layer critics, batch 512, 3-step returns and less
-# target smoothing did not go further (2026-12-18, de859c2).
-# Since 2026-12-18 (c1b5500) a run is 288,000 env steps (`total_env_steps`; 384,000 before): the cosine schedule anneals
-# sooner, a hypernetwork run takes 12–14 min instead of 18–23 (two side by side; the target is ≤ 15 min per run), and
-# the wide-test mean gaps to LQR moved +0.0015 → +0.0012 (MLP), +0.0009 → +0.0004 (Fourier), +0.0013 → +0.0011 (KAN),
-# −0.0010 → −0.0004 (`concat`), four seeds each: the hypernetworks lost some of their lead at the outer μ and none at
-# the inner ones. 1.5 × the steps was clearly worse (docs/what-we-tried.md; 2026-12-18, 11677cb).
-# Since 2026-12-21 (0cb14cc) the actor's objective has a K-step model return (`model_actor_steps`; K = 5 at first, K = 2
-# since 2026-12-22, 464508a; the 2026-12-20 and 2026-12-22 entries of docs/what-we-tried.md). It is not in the paper,
-# whose Algorithm 1 is model-free, and it is the one departure that uses the solver in training. From each sampled state
-# the actor rolls the env's own solver K control steps forward under π and maximises the discounted rewards on the way
-# plus γ^K Q at the end. The gradient goes through the solver, so the first steps' action gradient is the model's, not
-# the critics'. The critics' action gradient is poorest in the transient from a chaotic state, which is where the
-# policies lost to LQR. Critics, replay and updates are unchanged. Over four seeds on the wide test K = 5 took the mean
-# gap to LQR from +0.0012 / +0.0004 / +0.0011 (MLP / Fourier / KAN) to +0.0031 / +0.0028 / +0.0038, and `concat`'s from
-# −0.0004 to −0.0014. K = 2 runs 1.30 × faster (each model step is one more pass of the 8-image group-averaged actor),
-# which brings a run to ≈ 14–15 min on the 2-core development machine (the target is ≤ 15). Over four seeds MLP and
-# Fourier kept most of their gaps (+0.0029, +0.0026) and KAN gave up part of its lead (+0.0038 → +0.0029), none of them
-# worse than LQR beyond 2 SE at any μ.
-# `-p overrides '{"model_actor_steps": 5}'` reruns the K = 5 profile.
-# A run trained alone uses both cores (`overlap_updates`, 2026-12-23, 93be2dd): the critic step and half of the twin
-# critics' passes run on a second thread, bit for bit the same training, 1.25–1.33 × faster. With `workers` ≥ 2 the runs
-# go side by side, one core each.
-# The paper columns of the table are its GS 2 runs where it has no run at our GS.
+# **Method** (`algorithm`): `paper` is Algorithm 1 with Table 4's choices; `extended` adds what brought the
+# policies level with LQR at cpu scale — the case-1 symmetry group (replay augmentation and a group-averaged actor,
+# also across μ → −μ), a 2-step model return through the solver in the actor's objective, two-layer critics,
+# tanh/SiLU, κ = 0.01, more exploration and a few more. `docs/reproduction.md` lists the 16 fields in which the two
+# differ, each with its measured reason, and `docs/experiments.md` the history of each. The default is `extended`
+# at the `cpu` profile and `paper` otherwise; the other one adds `_paper-algorithm` or `_extended-algorithm` to
+# every figure name, so both sets sit side by side in `figures/`.
 #
-# `overrides` runs the whole comparison under a variant of the profile: extra `TrainConfig` fields for every
-# run (e.g. `papermill … -p profile cpu -p overrides '{"model_actor_steps": 0}'` for the model-free profile of
-# 2026-12-20, 83e14e0). Its runs are other folders of the store, its figures get the variant as a suffix
-# (`figures/03_*_case1_cpu_model_actor_steps0.*`), and the prose of this notebook still describes the profile's
-# own runs; the computed sentences follow the variant.
+# Runs are cached in the run store (`runs/`, or `$HFRL_RUNS_DIR`): re-running this notebook reuses completed
+# runs and resumes interrupted ones. With `workers` ≥ 2 runs go side by side, one core each; a run alone puts
+# the critic step on a second thread (`overlap_updates`, bit for bit the same training). Four seeds at cpu scale
+# because one policy's seeds span 0.0014–0.0016 in the test mean, the size of the differences left between the
+# extended policies and LQR. The paper columns of the table are its GS 2 runs where it has no run at our GS.
+#
+# `overrides` adds `TrainConfig` fields to every run (e.g. `-p overrides '{"model_actor_steps": 0}'`, the
+# extended algorithm without the model return). Its runs are other folders of the store and its figures get the
+# variant as a suffix (`figures/03_*_case1_cpu_model_actor_steps0.*`); the computed sentences follow the variant.
 
 # %% tags=["parameters"]
 profile = "auto"
@@ -117,7 +55,7 @@ gs_list = None  # None → profile default
 seeds = None  # None → profile default
 total_env_steps = None  # None → profile default
 executor = "auto"  # "auto" | "local" | "process" | "submitit-local" | "slurm"
-workers = 2  # used by executor="process" (auto picks it for the cpu profile: one torch thread per run)
+workers = 2  # runs side by side with executor "process" (auto picks it for the cpu profile: one torch thread per run)
 slurm_partition = None
 slurm_gpus_per_node = 1
 slurm_timeout_min = 600
@@ -301,13 +239,13 @@ if not paired_ens.empty:
 # per μ are easier states), split into the transient from the chaotic initial state (control steps 0–25), its
 # decay (25–100) and the regulated steady state (100–250). Bars: each policy's return in that phase minus LQR's,
 # averaged over the 9 test μ (whiskers: min–max over μ); above 0 = better than LQR. In the `cpu` profile's runs
-# (README) the tanh-output policies, which saturate the actuators as LQR does, gain on it in the transient; what
+# (docs/results/03_arch_comparison.md) the tanh-output policies, which saturate the actuators as LQR does, gain on it in the transient; what
 # is left is the decay and the steady state, where LQR holds the exact optimal offset of its linear model and a
 # learned policy settles slightly off it.
 
 # %%
 first = {e: next(c for c in configs if c.encoder == e and c.gs == gs0) for e in encoders}
-# on the wide test's states: the final test's 4 per μ are easy ones (README) and cannot resolve what is left
+# on the wide test's states: the final test's 4 per μ are easy ones (docs/results/03) and cannot resolve what is left
 diag = dict(states="wide", episodes_per_mu=wide_E)
 phases = {e: run_diagnostics.phase_breakdown(c, **diag) for e, c in first.items()}
 phases["lqr"] = run_diagnostics.phase_breakdown(configs[0], policy="lqr", **diag)
@@ -349,7 +287,7 @@ for _, r in best.iterrows():
 # is what the run's own critics predict for the same change (mean over both critics' quantiles). Both are in
 # the critics' reward units. With ε > 0 the true dQ is positive whenever LQR's action is the better one. Where
 # the critic's dQ is much smaller, or has the other sign, the actor, which climbs the critic, cannot find
-# LQR's action. This is the measurement behind README's diagnosis.
+# LQR's action. This is the measurement behind the diagnosis in docs/results/03_arch_comparison.md.
 
 # %%
 # the smoke profile only checks that the cell runs: a short settle and horizon keep CI's notebook run fast

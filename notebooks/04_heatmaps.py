@@ -14,13 +14,10 @@
 # %% [markdown]
 # # 04 — Stabilisation and tracking: reward curves and spacetime heatmaps (paper §3.3)
 #
-# *Profile note (2026-12-22, 5b8f1ed):* the `cpu` profile adds a model return to the actor's objective (notebook
-# 03): K = 2 steps in case 1 since 2026-12-22 (`model_actor_steps` 2), K = 5 in cases 2–3
-# (`hfrl.experiments.profiles.CASE_OVERRIDES`; K = 2 lost 0.006–0.021 of final-test mean there). Every
-# committed figure of this notebook is that profile's: case 1's runs are notebook 03's seeds 0 / 1, cases 2–3's
-# were trained on 2026-12-22 (4b14ed2 to f66e6bf). The K = 5 case-1 figures are `git show 5ecda6e:figures/04_…`;
-# `-p overrides '{"model_actor_steps": 5}'` reruns that profile (every figure name then gets the suffix
-# `_model_actor_steps5`; cases 2–3 have K = 5 anyway, so their runs are reused).
+# The committed figures are the `cpu` profile's with both algorithms (`figures/04_*_cpu.*` extended,
+# `figures/04_*_cpu_paper-algorithm.*` the paper's), seeds 0 / 1 for every case; case 1's runs are notebook 03's.
+# The extended algorithm's actor objective has a 2-step model return in case 1 and a 5-step one in cases 2–3
+# (`hfrl.experiments.profiles.CASE_OVERRIDES`: 2 steps lost 0.006–0.021 of final-test mean there).
 # `-p cases 2,3` runs a subset; its all-case tables and reward plot are then suffixed (`_cases23`) so that they
 # do not overwrite the full book's files. A rerun trains whatever is missing, so its computed output always
 # follows the current profile.
@@ -35,10 +32,10 @@
 # reference profile beside cases 2–3. Case-1 runs are shared with notebook 03 (same configs → same cached
 # runs).
 #
-# The `cpu` profile's case-1 extras do not carry over to the tracking cases: the equivariant symmetry and the
+# The extended algorithm's case-1 extras do not carry over to the tracking cases: the equivariant symmetry and the
 # μ flip do not hold with a reference, and the shared start of the generated networks
-# (`agent_kwargs.mu_dependent_init` 0.1) cost every encoder 0.009–0.098 of test mean in cases 2–3 (2026-12-17,
-# a210ca6), so `make_config` gives cases 2–3 the paper's ρ = 1 unless it is set explicitly.
+# (`agent_kwargs.mu_dependent_init` 0.1) cost every encoder 0.009–0.098 of test mean in cases 2–3
+# (docs/experiments.md), so cases 2–3 keep the paper's ρ = 1 unless it is set explicitly.
 
 # %% tags=["parameters"]
 profile = "auto"

@@ -15,7 +15,7 @@
 # # 05 — Networks: hypernetwork encoders, parameter counts and initialisation
 #
 # This notebook reproduces the network side of *hyperFastRL* (§2.3 "Hypernetwork and its Variants",
-# Appendix A and Appendix B) from the live models in `hfrl.agents.hypernet`:
+# Appendix A and Appendix B) from the live models in `hfrl.agents`:
 #
 # 1. **Table 5** — trainable / non-trainable parameters of the three hypernetwork agents (MLP, Fourier, KAN),
 #    ours beside the paper's;

@@ -14,15 +14,9 @@
 # %% [markdown]
 # # 07 — Headroom: how far are LQR and the policies from the optimum?
 #
-# *Profile note (2026-12-22, 4757e4c):* case 1's committed figures are the current profile's (notebook 03's runs,
-# `model_actor_steps` 2 since 2026-12-22; the K = 5 ones are `git show 5ecda6e:figures/07_…`); cases 2–3 keep
-# K = 5 (`hfrl.experiments.profiles.CASE_OVERRIDES`), so their figures are current too. The measured
-# numbers in the prose below are older, as the next note says; README has the current ones.
-#
-# *Profile note (2026-12-21, 0cb14cc):* the measured numbers quoted in this notebook's prose come from the
-# model-free `cpu` profile of 2026-12-20 (`model_actor_steps` 0). Since 2026-12-21 the profile adds a 5-step model
-# return to the actor's objective (notebook 03), so a rerun trains new runs and its computed output follows the
-# profile; README says which figures were made with which.
+# The committed figures are the `cpu` profile's (extended algorithm; case 1 on notebook 03's runs). Numbers quoted
+# in the prose below were measured without the model return (`model_actor_steps` 0) and say how the method
+# works; the computed output and `docs/results/07_headroom.md` give the current ones.
 #
 # Notebooks 03 and 06 hold every policy against LQR, the optimal controller of the *linearised* problem. On
 # the nonlinear, saturated problem LQR is not optimal, and the paper gives no optimum to compare with. This
@@ -40,7 +34,7 @@
 # from the start and the optimum it finds is local: its gain over LQR is a lower bound on the true headroom.
 # The best plan per episode is replayed open-loop in the evaluation env itself, so every return in the table
 # is the env's own, on the same float path as the policies' and LQR's. Choices (40 planned steps, 300
-# iterations, lr 0.02, LQR's actions as the start) are parameters below and in README's reproduction notes.
+# iterations, lr 0.02, LQR's actions as the start) are parameters below and in docs/reproduction.md.
 #
 # A second planner starts from the actions of one trained policy (the first encoder, seed 0) instead: if it
 # ends higher than the LQR-started one, the local optimum depends on the start and the headroom is larger

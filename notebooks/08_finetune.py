@@ -14,16 +14,12 @@
 # %% [markdown]
 # # 08 — Closing the gap: fine-tuning the actor through the solver
 #
-# *Profile note (2026-12-22, 2c9bd7a):* the design measurements quoted in this notebook's prose (2026-12-20) come from
-# the model-free `cpu` profile of 2026-12-20 (`model_actor_steps` 0). The profile now adds a model return to the actor's
-# objective (notebook 03): K = 2 steps in case 1 (since 2026-12-22), K = 5 in cases 2–3
-# (`hfrl.experiments.profiles.CASE_OVERRIDES`). README's tables for all three cases are this notebook's
-# output on that profile's runs (case 1 on notebook 03's seeds 0 / 1, 2026-12-22, 2c9bd7a; cases 2–3 2026-12-22,
-# 704d17f). The K = 5 case-1 figures are `git show 5ecda6e:figures/08_…`; `-p overrides '{"model_actor_steps": 5}'`
-# reruns that profile (every figure name then gets the suffix `_model_actor_steps5`).
+# The committed figures are the `cpu` profile's (extended algorithm; case 1 on notebook 03's seeds, cases 2–3 on
+# notebook 04's). The design measurements quoted in the prose were taken without the model return
+# (`model_actor_steps` 0); the computed output and `docs/results/08_finetune.md` give the current numbers.
 #
 # Notebooks 03 and 07 leave the RL policies level with LQR at the inner μ and far below a planner's optimum
-# everywhere; notebook 03's diagnostics (and `docs/what-we-tried.md`, 2026-12-20) put the loss in the transient
+# everywhere; notebook 03's diagnostics (and `docs/experiments.md`) put the loss in the transient
 # from the chaotic initial state, where the critics' action gradient does not point uphill. This notebook
 # asks what the same actor can do when it is handed the *model's* gradient instead — a step the paper does not
 # take, so its results are reported beside, never instead of, the RL results.
@@ -37,14 +33,13 @@
 # state-feedback policy of the same size that sees only the current field; it has simply been trained with
 # the exact model, as LQR was built from it.
 #
-# Choices (parameters below, README's reproduction notes): horizon 60 control steps (the planner of notebook 07
+# Choices (parameters below, docs/reproduction.md): horizon 60 control steps (the planner of notebook 07
 # gets 95 % of its gain within 21–32 steps, and by 60 every controller is near its fixed point), 200 iterations,
 # lr 3·10⁻⁴, 64 states per step, plus a *late batch* of 16 states per step (`finetune_late_batch`): the actor
 # first runs them to a random step without gradient, then its return over a window of up to 60 steps after
 # the horizon is added, weighted so that in expectation the objective is the whole 250-step episode's return.
 # Without it the fixed point the policy settles to after step 60 is never optimised (at |μ| ≥ 0.225 it cost the MLP
-# policy 0.0011–0.0018 of return after step 60; 2026-12-20, e66a4e0). Measured on MLP seed 0 (`docs/what-we-tried.md`;
-# 2026-12-20, c70867b): lr 10⁻⁴ → 3·10⁻⁴ adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
+# policy 0.0011–0.0018 of return after step 60). Measured on MLP seed 0 (`docs/experiments.md`): lr 10⁻⁴ → 3·10⁻⁴ adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
 # (all of it at the outer μ: after step 60 it cuts the loss to LQR at μ = −0.25 from 0.0012 to 0.0004) for about 1.7 ×
 # the stage's time.
 

@@ -157,3 +157,23 @@ def test_repo_root_and_figures_dir_do_not_depend_on_cwd(tmp_path: Path, monkeypa
 def test_figures_dir_override(tmp_path: Path, monkeypatch):
     monkeypatch.setenv("HFRL_FIGURES_DIR", str(tmp_path / "figs"))
     assert figures_dir() == tmp_path / "figs" and (tmp_path / "figs").is_dir()
+
+
+@pytest.mark.parametrize("notebook", NOTEBOOKS, ids=lambda p: p.name)
+def test_papermill_infers_every_parameter(notebook: Path):
+    """papermill's parameter parser skips a line it cannot read (e.g. an ``=`` inside the comment) with only a log
+    warning, and ``papermill --help-notebook`` then leaves that parameter out: every assignment of the parameters
+    cell must come back from its inference."""
+    import ast
+
+    import papermill.inspection as inspection
+
+    from hfrl.nbio import read_text_notebook
+
+    nb = read_text_notebook(notebook)
+    for c in nb.cells:  # as papermill's own loader leaves them
+        c.metadata.setdefault("tags", [])
+    cell = next(c for c in nb.cells if "parameters" in c.metadata.get("tags", []))
+    assigned = [t.id for node in ast.parse(cell.source).body if isinstance(node, ast.Assign) for t in node.targets]
+    inferred = [p.name for p in inspection._infer_parameters(nb)]
+    assert inferred == assigned
