@@ -215,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=None, help="random seed of env, networks and sampling (default: 0)")
     t.add_argument("--case", type=int, choices=[1, 2, 3], default=None,
                    help="control case: 1 zero reference, 2 cosine reference, 3 reference with mean (default: 1)")
-    t.add_argument("--device", default=None, help="torch device, e.g. cpu, cuda, cuda:1 or auto (default: cpu)")
+    t.add_argument("--device", default=None,
+                   help="torch device, e.g. cpu, cuda, cuda:1 or auto (default: the profile's, paper auto, else cpu)")
     t.add_argument("--set", action="append", metavar="FIELD=VALUE",
                    help="override any TrainConfig field (repeatable), e.g. --set batch_size=2048 "
                         "--set total_env_steps=1e6 --set agent_kwargs.hidden=64; values are parsed as JSON "
