@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from hfrl.agents.critics import (actor_loss, huber, log_cost_actor_loss, nstep_returns, q_from_log_cost,
-                                 quantile_huber_loss, smoothed_target_action, td3_loss, td3_target, tqc_target)
+from hfrl.agents.critics import (actor_loss, huber, nstep_returns, quantile_huber_loss, smoothed_target_action,
+                                 td3_loss, td3_target, tqc_target)
 
 
 def test_tqc_target_pools_sorts_and_drops_top_d():
@@ -30,56 +30,6 @@ def test_tqc_target_paper_sizes():
     assert y.shape == (7, 45)
     pooled = np.sort(z.permute(1, 0, 2).reshape(7, 50).numpy(), axis=1)[:, :45]
     np.testing.assert_allclose(y.numpy(), pooled)
-
-
-@pytest.mark.parametrize("c0", [1e-3, 0.5])
-def test_log_cost_targets_are_the_linear_targets_mapped(c0):
-    """Log-cost critics: with atoms θ = log(K + c₀) of cost-to-go atoms K, the TQC / TD3 targets are the linear
-    targets of Z = −K mapped the same way — TQC keeps the same atoms (the largest returns dropped are the
-    smallest costs) in the same sorted order, TD3 takes the smaller Q."""
-    g = torch.Generator().manual_seed(4)
-    k_next = torch.rand(2, 6, 5, generator=g) * torch.logspace(-6, 1, 6)[None, :, None]  # costs over 7 decades
-    cost = torch.rand(6, generator=g) * 1e-3
-    disc = torch.tensor([0.99, 0.0, 0.97, 0.99, 0.5, 0.99])
-    theta = torch.log(k_next + c0)
-    y = tqc_target(theta, -cost, disc, top_drop=3, log_floor=c0)
-    lin = tqc_target(-k_next, -cost, disc, top_drop=3)
-    assert y.shape == lin.shape == (6, 7)
-    assert (y.diff(dim=1) >= 0).all()  # still sorted, as the quantile loss's target_sorted expects
-    torch.testing.assert_close(q_from_log_cost(y, c0), lin.flip(1), rtol=1e-5, atol=1e-7 * c0)
-    torch.testing.assert_close(y[1], torch.full((7,), float(torch.log(cost[1] + c0))))  # terminal: cost only
-    k1 = k_next[..., :1]
-    torch.testing.assert_close(q_from_log_cost(td3_target(torch.log(k1 + c0), -cost, disc, log_floor=c0), c0),
-                               td3_target(-k1, -cost, disc), rtol=1e-5, atol=1e-7 * c0)
-    # an atom below log c₀ (K < 0, impossible for costs) with no cost: the target's K is clamped at 0
-    y0 = tqc_target(torch.full((2, 1, 5), float(np.log(c0 / 2))), torch.zeros(1), torch.ones(1), 0, log_floor=c0)
-    torch.testing.assert_close(y0, torch.full((1, 10), float(np.log(c0))))
-    # a diverged atom stays finite in float32 (e^θ would overflow above 88.7)
-    diverged = tqc_target(torch.full((2, 1, 5), 200.0), -torch.ones(1), torch.ones(1), 0, log_floor=c0)
-    assert torch.isfinite(diverged).all()
-    for bad in (0.0, -1.0, float("nan"), True):
-        with pytest.raises(ValueError, match="log_floor"):
-            tqc_target(theta, -cost, disc, top_drop=3, log_floor=bad)
-        with pytest.raises(ValueError, match="log_floor"):
-            td3_target(theta[..., :1], -cost, disc, log_floor=bad)
-
-
-def test_log_cost_actor_loss_is_the_log_of_the_mean_cost_per_state():
-    """log(E[K] + c₀) per state over the atoms given, batch-averaged: by hand, and against the costs' own mean
-    (not the mean of the log-costs, which a wide atom spread would pull down)."""
-    torch.testing.assert_close(log_cost_actor_loss(torch.log(torch.tensor([[1.0, 3.0], [4.0, 4.0]]))),
-                               torch.tensor((np.log(2.0) + np.log(4.0)) / 2, dtype=torch.float32))
-    g = torch.Generator().manual_seed(5)
-    c0 = 0.01
-    scales = torch.logspace(-5, 0, 7, dtype=torch.float64)[None, :, None]
-    k = torch.rand(2, 7, 5, generator=g, dtype=torch.float64) * scales
-    theta = torch.log(k + c0)
-    torch.testing.assert_close(log_cost_actor_loss(theta), torch.log(k.mean((0, 2)) + c0).mean())
-    torch.testing.assert_close(log_cost_actor_loss(theta[0]), torch.log(k[0].mean(1) + c0).mean())
-    torch.testing.assert_close(log_cost_actor_loss(theta[0, :, 0]), theta[0, :, 0].mean())
-    assert log_cost_actor_loss(theta) > theta.mean()  # Jensen: the mean of the logs is the smaller, other objective
-    with pytest.raises(ValueError, match="theta"):
-        log_cost_actor_loss(theta[None])
 
 
 def test_huber_pieces():

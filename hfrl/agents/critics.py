@@ -11,19 +11,10 @@
 * TD3 baseline: smoothed target action, y = r + γ min_i Q_i⁻(s′, ũ′), MSE per critic (§2.2).
 * Actor objective: maximise the mean of critic 1's quantiles at (s, π(s)) (Algorithm 1), so the loss is its
   negative; for TD3 the mean of Q1.
-* Log-cost critics (``log_floor`` c₀ > 0; not in the paper): every reward here is a cost (r ≤ 0), so the
-  cost-to-go K = −Z ≥ 0 and the critics may learn θ = log(K + c₀) instead of Z. The targets are then
-  Y = log(max(0, −R⁽ⁿ⁾ + discount · (e^θ⁻ − c₀)) + c₀); a monotone map, so quantiles stay quantiles, TQC drops
-  the 2M − d *smallest* pooled θ⁻ (the largest returns) and TD3 takes the larger θ⁻ (the smaller Q). A fitting
-  error in θ is a relative error of K + c₀, so a state near the target (K ≪ 1) is fitted as finely, relative
-  to its own cost, as a chaotic one; c₀ bounds that zoom (K ≪ c₀: θ ≈ log c₀ + K/c₀, the linear critic / c₀).
-  Q = c₀ − e^θ (:func:`q_from_log_cost`); the actor minimises log(E[K] + c₀) per state
-  (:func:`log_cost_actor_loss`).
 """
 
 from __future__ import annotations
 
-import math
 from typing import Optional, Tuple
 
 import torch
@@ -63,44 +54,18 @@ def nstep_returns(rewards: torch.Tensor, terminated: torch.Tensor, gamma: float,
     return R, discount, n_eff
 
 
-def _check_floor(log_floor: Optional[float]) -> None:
-    _check("log_floor", log_floor is None or (isinstance(log_floor, (int, float)) and not isinstance(log_floor, bool)
-                                              and math.isfinite(log_floor) and log_floor > 0),
-           "None (linear critics) or a finite number > 0", log_floor)
-
-
-def _log_cost_target(rewards_n: torch.Tensor, discount_n: torch.Tensor, next_theta: torch.Tensor,
-                     log_floor: float) -> torch.Tensor:
-    """log(max(0, −R⁽ⁿ⁾ + discount · (e^θ⁻ − c₀)) + c₀), broadcast over θ⁻'s trailing atom axis if any."""
-    if next_theta.dim() == 2:
-        rewards_n, discount_n = rewards_n[:, None], discount_n[:, None]
-    # θ⁻ ≤ 80 keeps e^θ⁻ finite in float32 (overflow at 88.7; a cost-to-go of e^80 is already absurd)
-    cost_to_go = -rewards_n + discount_n * (next_theta.clamp(max=80.0).exp() - log_floor)
-    return torch.log(cost_to_go.clamp_min(0.0) + log_floor)  # K ≥ 0: rewards are costs; e^θ⁻ − c₀ ≥ −c₀
-
-
-def q_from_log_cost(theta: torch.Tensor, log_floor: float) -> torch.Tensor:
-    """Q = −K = c₀ − e^θ from log-cost critic outputs θ = log(K + c₀)."""
-    _check_floor(log_floor)
-    return log_floor - theta.exp()
-
-
 def tqc_target(next_quantiles: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor,
-               top_drop: int = 5, log_floor: Optional[float] = None) -> torch.Tensor:
-    """(B, 2M − d) sorted truncated targets Y = R⁽ⁿ⁾ + discount · sort(pool(Z⁻))[:2M−d] (no gradient). With
-    ``log_floor`` the atoms are log-costs (module docstring): the d smallest are dropped, the targets mapped."""
+               top_drop: int = 5) -> torch.Tensor:
+    """(B, 2M − d) sorted truncated targets Y = R⁽ⁿ⁾ + discount · sort(pool(Z⁻))[:2M−d] (no gradient)."""
     _check("next_quantiles", next_quantiles.dim() == 3 and next_quantiles.shape[0] == 2,
            "a (2, B, M) tensor", tuple(next_quantiles.shape))
     _, B, M = next_quantiles.shape
     _check("rewards_n", rewards_n.shape == (B,), f"shape ({B},)", tuple(rewards_n.shape))
     _check("discount_n", discount_n.shape == (B,), f"shape ({B},)", tuple(discount_n.shape))
     _check("top_drop", isinstance(top_drop, int) and 0 <= top_drop < 2 * M, f"an int in [0, {2 * M})", top_drop)
-    _check_floor(log_floor)
     with torch.no_grad():
         pooled = next_quantiles.permute(1, 0, 2).reshape(B, 2 * M)
         srt = torch.sort(pooled, dim=1).values
-        if log_floor is not None:  # the smallest log-costs are the largest returns
-            return _log_cost_target(rewards_n, discount_n, srt[:, top_drop:], log_floor)
         return rewards_n[:, None] + discount_n[:, None] * srt[:, : 2 * M - top_drop]
 
 
@@ -216,18 +181,13 @@ def _scalar_q(q: torch.Tensor, name: str) -> torch.Tensor:
     return q
 
 
-def td3_target(next_q: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor,
-               log_floor: Optional[float] = None) -> torch.Tensor:
-    """y = R⁽ⁿ⁾ + discount · min(Q1⁻, Q2⁻), shape (B,), no gradient (``log_floor``: the larger log-cost,
-    mapped as in the module docstring)."""
+def td3_target(next_q: torch.Tensor, rewards_n: torch.Tensor, discount_n: torch.Tensor) -> torch.Tensor:
+    """y = R⁽ⁿ⁾ + discount · min(Q1⁻, Q2⁻), shape (B,), no gradient."""
     q = _scalar_q(next_q, "next_q")
     B = q.shape[1]
     _check("rewards_n", rewards_n.shape == (B,), f"shape ({B},)", tuple(rewards_n.shape))
     _check("discount_n", discount_n.shape == (B,), f"shape ({B},)", tuple(discount_n.shape))
-    _check_floor(log_floor)
     with torch.no_grad():
-        if log_floor is not None:
-            return _log_cost_target(rewards_n, discount_n, q.max(0).values, log_floor)
         return rewards_n + discount_n * q.min(0).values
 
 
@@ -236,17 +196,6 @@ def td3_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     q = _scalar_q(q, "q")
     _check("target", target.shape == (q.shape[1],), f"shape ({q.shape[1]},)", tuple(target.shape))
     return ((q - target.detach()[None]) ** 2).mean(1).sum()
-
-
-def log_cost_actor_loss(theta: torch.Tensor) -> torch.Tensor:
-    """Actor loss of log-cost critics: the batch mean of log((1/J) Σ_j e^θⱼ) = log(E[K] + c₀) over the J atoms of
-    the critics given ((B,) or (B, M) for one critic, (2, B, M) for both). Per state a monotone map of the mean
-    Q, so each state's maximiser is the linear actor's, and each state's gradient is weighted by 1/(E[K] + c₀).
-    (The mean of the θⱼ themselves would be E[log(K + c₀)], a different, risk-seeking objective.)"""
-    _check("theta", theta.dim() in (1, 2, 3), "a (B,), (B, M) or (2, B, M) tensor", tuple(theta.shape))
-    t = theta.reshape(1, -1, 1) if theta.dim() == 1 else theta[None] if theta.dim() == 2 else theta
-    atoms = t.permute(1, 0, 2).reshape(t.shape[1], -1)  # (B, critics·M)
-    return (torch.logsumexp(atoms, 1) - math.log(atoms.shape[1])).mean()
 
 
 def actor_loss(q: torch.Tensor) -> torch.Tensor:
