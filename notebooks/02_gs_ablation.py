@@ -14,10 +14,9 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# The committed figures come in three sets: `figures/02_*_case1_cpu.*` the extended algorithm at cpu scale (two
-# seeds per GS), `figures/02_*_case1_cpu_paper-algorithm.*` the paper's algorithm at the same scale (two seeds per
-# GS), and `figures/02_*_case1_paper.*` the paper's algorithm at the paper's scale (GS 2, one seed, trained on two
-# CPU cores). `docs/results/02_gs_ablation.md` says which command made each.
+# The committed figures come in two sets: `figures/02_*_case1_cpu.*` the extended algorithm at cpu scale and
+# `figures/02_*_case1_cpu_paper-algorithm.*` the paper's algorithm at the same scale, two seeds per GS each.
+# `docs/results/02_gs_ablation.md` says which command made each.
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The
 # paper ablates GS ∈ {1, 2, 3, 4, 6, 8} with the MLP encoder and claims: higher GS climbs faster early but

@@ -17,7 +17,8 @@
 # The committed figures and the numbers below are the `cpu` profile's (extended algorithm, seeds 0 / 1).
 #
 # `concat` is the same actor and critic sizes as plain MLPs that take μ̃ as an extra input. With the extended
-# algorithm the hypernetwork policies are above it, and above LQR on the mean, but not at every μ (notebook 03). Which generated part earns that, and which loses the inner μ? The paper
+# algorithm the hypernetwork policies are above it, and above LQR on the mean, but not at every μ (notebook 03).
+# Which generated part earns that, and which loses the inner μ? The paper
 # generates the actor *and* both critics with the hypernetwork. This notebook swaps one part at a
 # time for `concat`'s plain MLP (`agent_kwargs.plain_part`, see `hfrl.agents.hyperconfig.HyperConfig`):
 #

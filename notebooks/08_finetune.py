@@ -39,7 +39,8 @@
 # first runs them to a random step without gradient, then its return over a window of up to 60 steps after
 # the horizon is added, weighted so that in expectation the objective is the whole 250-step episode's return.
 # Without it the fixed point the policy settles to after step 60 is never optimised (at |μ| ≥ 0.225 it cost the MLP
-# policy 0.0011–0.0018 of return after step 60). Measured on MLP seed 0 (`docs/experiments.md`): lr 10⁻⁴ → 3·10⁻⁴ adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
+# policy 0.0011–0.0018 of return after step 60). Measured on MLP seed 0 (`docs/experiments.md`): lr 10⁻⁴ → 3·10⁻⁴
+# adds 0.0012 to the wide-test mean gap over LQR, the late batch another 0.0003
 # (all of it at the outer μ: after step 60 it cuts the loss to LQR at μ = −0.25 from 0.0012 to 0.0004) for about 1.7 ×
 # the stage's time.
 

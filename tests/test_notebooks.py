@@ -8,14 +8,17 @@ is checked on throw-away notebooks in ``tmp_path``: one that passes, one with a 
 
 from __future__ import annotations
 
+import ast
 import shutil
 from pathlib import Path
 
+import papermill.inspection as inspection
 import pytest
 
 from hfrl.experiments.paths import figures_dir, repo_root
 from hfrl.experiments.profiles import PROFILES, resolve_profile
 from hfrl.experiments.notebook_smoke import execute_notebook_smoke
+from hfrl.nbio import read_text_notebook
 
 REPO = repo_root()
 BUILD_DIR = REPO / "build" / "nb"
@@ -164,16 +167,10 @@ def test_papermill_infers_every_parameter(notebook: Path):
     """papermill's parameter parser skips a line it cannot read (e.g. an ``=`` inside the comment) with only a log
     warning, and ``papermill --help-notebook`` then leaves that parameter out: every assignment of the parameters
     cell must come back from its inference."""
-    import ast
-
-    import papermill.inspection as inspection
-
-    from hfrl.nbio import read_text_notebook
-
     nb = read_text_notebook(notebook)
     for c in nb.cells:  # as papermill's own loader leaves them
         c.metadata.setdefault("tags", [])
-    cell = next(c for c in nb.cells if "parameters" in c.metadata.get("tags", []))
+    cell = next(c for c in nb.cells if "parameters" in c.metadata.tags)
     assigned = [t.id for node in ast.parse(cell.source).body if isinstance(node, ast.Assign) for t in node.targets]
     inferred = [p.name for p in inspection._infer_parameters(nb)]
     assert inferred == assigned
