@@ -14,8 +14,9 @@
 # %% [markdown]
 # # 02 — Gradient-steps ablation (paper §3.1, Table 2)
 #
-# The committed figures come in two sets: `figures/02_*_case1_cpu.*` the extended algorithm at cpu scale and
-# `figures/02_*_case1_cpu_paper-algorithm.*` the paper's algorithm at the same scale, two seeds per GS each.
+# The committed figures come in three sets: `figures/02_*_case1_cpu.*` the extended algorithm at cpu scale and
+# `figures/02_*_case1_cpu_paper-algorithm.*` the paper's algorithm at the same scale, two seeds per GS each, and
+# `figures/02_*_case1_paper.*` the paper's algorithm at the paper's scale (GS 2, one seed, on two CPU cores).
 # `docs/results/02_gs_ablation.md` says which command made each.
 #
 # FastTD3's reuse ratio is GS·B/N_env (= 32·GS in the paper's setting, B = 32,768, N_env = 1024). The

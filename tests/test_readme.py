@@ -226,3 +226,29 @@ def test_reproduction_lists_exactly_the_fields_the_extended_algorithm_changes():
     for field, values in diff.items():  # an agent_kwargs entry the paper algorithm leaves unset is HyperConfig's default
         shown = [str(getattr(HyperConfig(), field.split(".", 1)[1]) if v is None else v) for v in values]
         assert list(rows[field]) == shown, (field, rows[field], shown)
+
+
+def test_paper_scale_table_carries_the_files_and_the_papers_numbers():
+    """README's table of the paper-scale CPU run is written by hand; its numbers must be notebook 03's file at the
+    paper profile and the paper's Tables 2 and 3 (GS 2, MLP)."""
+    from hfrl.paper import TABLE2, TABLE3
+
+    _, body = _table_after("<!-- derived from figures/03_table3_case1_paper.csv")
+    rows = {r[0]: r[1:] for r in body}
+    t = {r["policy"]: r for r in _csv("03_table3_case1_paper.csv")}
+
+    def fmt(v, d):
+        return f"{float(v):.{d}f}".replace("-", "−")
+
+    ours, t2, t3 = (len(next(iter(rows.values()))) - 1, 0, 1)
+    assert rows["final eval"][t2] == fmt(TABLE2[2][3], 2) and rows["final eval"][t3] == fmt(TABLE3[("mlp", 2)][3], 2)
+    assert rows["final eval"][ours] == fmt(t["mlp-tqc"]["final_eval"], 2)
+    for col, paper in ((t2, TABLE2[2]), (t3, TABLE3[("mlp", 2)])):
+        assert rows["test range"][col] == f"[{fmt(paper[5], 2)}, {fmt(paper[6], 2)}]"
+    assert rows["test range"][ours] == f"[{fmt(t['mlp-tqc']['test_min'], 2)}, {fmt(t['mlp-tqc']['test_max'], 2)}]"
+    assert rows["test mean"][ours].startswith(fmt(t["mlp-tqc"]["test_mean"], 4))
+    assert rows["LQR / uncontrolled, same test"][ours] == (f"{fmt(t['lqr']['test_mean'], 4)} / "
+                                                           f"{fmt(t['uncontrolled']['test_mean'], 2)}")
+    assert rows["training time"][t2].startswith(TABLE2[2][0].replace("m ", " min ").rstrip("s") + " s")
+    hours = float(t["mlp-tqc"]["time_s"]) / 3600
+    assert rows["training time"][ours].startswith(f"{int(hours)} h {round((hours % 1) * 60):02d} min")
